@@ -1,0 +1,155 @@
+"""Identification experiments: a plant, an input, and the sampled states it produces."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._plant import CMSDParams, Convention
+from ._signals import paper_input
+from ._simulate import simulate_plant
+
+#: The paper's initial state X0 = (x1, Omega1, x2, Omega2) (Section IV-A-2).
+PAPER_X0 = (0.7, 0.0, 0.1, 0.0)
+
+
+class Dataset(eqx.Module):
+    """A sampled experiment: ``states[k]`` is measured at ``t = k dt`` and ``inputs[k]``
+    is held on ``[k dt, (k+1) dt)``.
+
+    **Fields:**
+
+    - `states`: measured states, shape `(N+1, 4)` (with measurement noise, if any).
+    - `inputs`: inputs, shape `(N, 2)`.
+    - `dt`: sample time (s), scalar.
+    - `clean_states`: the noise-free states, shape `(N+1, 4)` (equal to `states` for
+      a noise-free experiment).
+    """
+
+    states: Float[Array, "N+1 4"]
+    inputs: Float[Array, "N 2"]
+    dt: Float[Array, ""]
+    clean_states: Float[Array, "N+1 4"]
+
+    def __init__(self, states, inputs, dt, clean_states=None):
+        states = jnp.asarray(states)
+        inputs = jnp.asarray(inputs)
+        if (
+            states.ndim != 2
+            or inputs.ndim != 2
+            or states.shape[0] != inputs.shape[0] + 1
+        ):
+            raise ValueError(
+                "Dataset needs states of shape (N+1, n) and inputs of shape (N, m); "
+                f"got states {states.shape} and inputs {inputs.shape}"
+            )
+        clean_states = states if clean_states is None else jnp.asarray(clean_states)
+        if clean_states.shape != states.shape:
+            raise ValueError(
+                f"clean_states must have the shape of states {states.shape}, got "
+                f"{clean_states.shape}"
+            )
+        self.states = states
+        self.inputs = inputs
+        self.dt = jnp.asarray(dt, states.dtype)
+        self.clean_states = clean_states
+
+    @property
+    def n_samples(self) -> int:
+        """``N``, the number of input samples."""
+        return self.inputs.shape[-2]
+
+    @property
+    def ts(self) -> Float[Array, " N+1"]:
+        """Sample times ``k dt``, ``k = 0..N``."""
+        return jnp.arange(self.n_samples + 1, dtype=self.states.dtype) * self.dt
+
+
+def add_measurement_noise(dataset: Dataset, std, key) -> Dataset:
+    """Add white Gaussian measurement noise of standard deviation `std` to the states.
+
+    **Arguments:** `dataset`, a `Dataset`; `std` >= 0 (scalar, or shape `(4,)` per
+    state); `key`, a `jax.random` key.
+
+    **Returns:** a `Dataset` whose `states` are noisy and `clean_states` are not.
+    """
+    std = jnp.asarray(std, dataset.states.dtype)
+    std = eqx.error_if(std, jnp.any(~(std >= 0)), "noise std must be >= 0 and finite")
+    noise = jax.random.normal(key, dataset.clean_states.shape, dataset.states.dtype)
+    return Dataset(
+        dataset.clean_states + std * noise,
+        dataset.inputs,
+        dataset.dt,
+        dataset.clean_states,
+    )
+
+
+def run_experiment(
+    params: CMSDParams,
+    x0,
+    u,
+    dt,
+    *,
+    noise_std=0.0,
+    key=None,
+    **simulate_kwargs,
+) -> Dataset:
+    """Run the plant on a sampled input and return the dataset.
+
+    **Arguments:**
+
+    - `params`: a `CMSDParams`; `x0`: shape `(4,)`; `u`: shape `(N, 2)`; `dt` > 0.
+    - `noise_std`: standard deviation of additive measurement noise on the states.
+    - `key`: a `jax.random` key, required when `noise_std` is not zero.
+    - `simulate_kwargs`: passed to [`jaxcmsd.simulate_plant`][] (solver, tolerances).
+
+    **Returns:** a `Dataset`.
+
+    **Raises:** as `simulate_plant` (the run must not escape); `ValueError` if noise is
+    asked for without a key.
+    """
+    states = simulate_plant(params, x0, u, dt, **simulate_kwargs)
+    data = Dataset(states, jnp.asarray(u, states.dtype), dt)
+    if isinstance(noise_std, (int, float)) and noise_std == 0:
+        return data
+    if key is None:
+        raise ValueError("key is required when noise_std is not zero")
+    return add_measurement_noise(data, noise_std, key)
+
+
+def paper_experiment(
+    params: CMSDParams | None = None,
+    *,
+    convention: Convention = "printed",
+    n_samples: int = 3000,
+    dt: float = 0.01,
+    x0=PAPER_X0,
+    noise_std=0.0,
+    key=None,
+    dtype=None,
+    **simulate_kwargs,
+) -> Dataset:
+    """The paper's identification experiment (Section IV-A-3).
+
+    Inputs ``u1 = sin(k pi Te)/3``, ``u2 = sin(k pi Te)/5``, ``Te = 0.01 s``,
+    ``N = 3000``, from ``X0 = (0.7, 0, 0.1, 0)``. Note that ``u2 = 0.6 u1``: this
+    experiment is not persistently exciting (ERRATA note 7).
+
+    **Arguments:**
+
+    - `params`: the plant; default `CMSDParams.paper(convention)`.
+    - `convention`: `"printed"` (default) or `"table3"` (ERRATA note 4); ignored when
+      `params` is given.
+    - `n_samples`, `dt`, `x0`: the experiment, defaulting to the paper's.
+    - `noise_std`, `key`: optional additive measurement noise.
+    - `dtype`: floating dtype (default: JAX's default float).
+    - `simulate_kwargs`: passed to [`jaxcmsd.simulate_plant`][].
+
+    **Returns:** a `Dataset` with `.states` `(N+1, 4)`, `.inputs` `(N, 2)`, `.dt`.
+    """
+    params = CMSDParams.paper(convention) if params is None else params
+    u = paper_input(n_samples, dt, dtype)
+    x0 = jnp.asarray(x0, u.dtype)
+    return run_experiment(
+        params, x0, u, dt, noise_std=noise_std, key=key, **simulate_kwargs
+    )

@@ -1,0 +1,70 @@
+"""Safe files: atomic writes, NumPy archives without pickle, JSON.
+
+Every file is written to a temporary name in the destination folder and moved into
+place with `os.replace`, so an interrupted run never leaves a half-written file under
+the final name.
+"""
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+FORMAT_KEY = "__jaxcmsd__"
+
+
+def _atomic_write(path: Path, write) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_npz(path, arrays: dict, meta: dict | None = None) -> Path:
+    """Write `arrays` (name -> array) to a compressed `.npz`, atomically.
+
+    `meta` (JSON-serialisable) is stored as a JSON string under ``__jaxcmsd__``
+    together with the library version, so the file loads without pickle.
+    """
+    from . import __version__
+
+    if FORMAT_KEY in arrays:
+        raise ValueError(f"{FORMAT_KEY!r} is a reserved array name")
+    header = json.dumps({"version": __version__, "meta": meta or {}})
+    payload = {k: np.asarray(v) for k, v in arrays.items()}
+    payload[FORMAT_KEY] = np.asarray(header)
+    return _atomic_write(path, lambda f: np.savez_compressed(f, **payload))
+
+
+def load_npz(path) -> tuple[dict, dict]:
+    """Read a file written by `save_npz`: returns `(arrays, header)`.
+
+    **Raises:** `ValueError` if the file is not a jaxcmsd archive or is unreadable.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise ValueError(f"{path}: not a readable .npz file ({e})") from None
+    if FORMAT_KEY not in arrays:
+        raise ValueError(f"{path}: not a jaxcmsd file (no {FORMAT_KEY} header)")
+    header = json.loads(str(arrays.pop(FORMAT_KEY)))
+    return arrays, header
+
+
+def save_json(path, obj) -> Path:
+    """Write `obj` as indented JSON, atomically (NaN/inf are refused)."""
+    text = json.dumps(obj, indent=2, allow_nan=False, sort_keys=False) + "\n"
+    return _atomic_write(path, lambda f: f.write(text.encode()))

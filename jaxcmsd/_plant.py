@@ -1,0 +1,179 @@
+"""The coupled mass-spring-damper (CMSD) plant: parameters and eq. (21).
+
+State ``X = (x1, Omega1, x2, Omega2)`` (displacements and velocities of the two masses),
+input ``U = (u1, u2)`` (a force on each mass). The continuous dynamics are eq. (21):
+
+    m1 x1'' = -delta1 x1' - k1 x1 + mu1 x1^3 - k2 (x1 - x2) + mu2 (x1 - x2)^3 + u1
+    m2 x2'' = -delta2 x2' - k2 (x2 - x1) + mu2 (x2 - x1)^3 + u2
+
+The cubic terms carry a plus sign as printed, i.e. the springs *soften*: the restoring
+force of spring 1 vanishes at |x1| = sqrt(k1/mu1) ~ 1.55 m and beyond it the mass runs
+away in finite time. jaxcmsd keeps that sign (it is what the paper simulates).
+"""
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._custom_types import Input, ScalarLike, State
+
+Convention = Literal["printed", "table3"]
+
+_FIELDS = ("m1", "m2", "k1", "k2", "delta1", "delta2", "mu1", "mu2")
+
+
+class CMSDParams(eqx.Module):
+    """Physical parameters of the CMSD of eq. (21); defaults are Table I as printed.
+
+    Every field is a pytree leaf, so a batch of plants is a `CMSDParams` whose fields
+    are arrays with a leading batch axis (use `jax.vmap(..., in_axes=(0, ...))`), and
+    gradients with respect to any parameter are available.
+
+    **Mass convention (ERRATA note 4).** With Table I as printed (``m2 = 2``) the
+    identified coefficients of the second mass are four times smaller than the paper's
+    Table III (e.g. ``a41 ~ 0.005`` against the printed ``0.0196``). Table III is
+    reproduced when the second equation of (21) is *multiplied* by ``m2`` instead of
+    divided, which is the same as ``m2 = 0.5``. The default is the equations as printed;
+    `CMSDParams.paper("table3")` gives the convention that reproduces Table III.
+
+    **Fields** (all scalars, SI units): `m1`, `m2` masses (kg); `k1`, `k2` linear
+    spring constants (N/m); `delta1`, `delta2` damping (N s/m); `mu1`, `mu2` cubic
+    spring coefficients (N/m^3).
+    """
+
+    m1: ScalarLike = 1.0
+    m2: ScalarLike = 2.0
+    k1: ScalarLike = 0.4
+    k2: ScalarLike = 1.0
+    delta1: ScalarLike = 0.1
+    delta2: ScalarLike = 0.2
+    mu1: ScalarLike = 1.0 / 6.0
+    mu2: ScalarLike = 0.1
+
+    @classmethod
+    def paper(cls, convention: Convention = "printed") -> "CMSDParams":
+        """Table I in one of the two mass conventions (ERRATA note 4).
+
+        **Arguments:**
+
+        - `convention`: `"printed"` (eq. (21) and Table I as printed, ``m2 = 2``) or
+          `"table3"` (the convention that reproduces the paper's Table III: the second
+          equation multiplied by ``m2``, equivalently ``m2 = 0.5``).
+
+        **Returns:** a `CMSDParams`.
+
+        **Raises:** `ValueError` for any other convention.
+        """
+        if convention == "printed":
+            return cls()
+        if convention == "table3":
+            return cls(m2=0.5)
+        raise ValueError(
+            f"convention must be 'printed' or 'table3', got {convention!r}"
+        )
+
+    def astype(self, dtype) -> "CMSDParams":
+        """The same parameters as arrays of `dtype`."""
+        return jax.tree.map(lambda p: jnp.asarray(p, dtype), self)
+
+    def check(self) -> "CMSDParams":
+        """Return `self` with a runtime check (`eqx.error_if`) that every field is
+        finite and both masses are positive; works under `jit` and `vmap`."""
+        out = {}
+        for name in _FIELDS:
+            value = jnp.asarray(getattr(self, name))
+            value = eqx.error_if(
+                value,
+                ~jnp.isfinite(value),
+                f"CMSDParams.{name} must be finite",
+            )
+            if name in ("m1", "m2"):
+                value = eqx.error_if(
+                    value, value <= 0, f"CMSDParams.{name} must be positive"
+                )
+            out[name] = value
+        return CMSDParams(**out)
+
+
+def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
+    """Right-hand side of eq. (21) in first-order form, ``dX/dt = f(X, U)``.
+
+    **Arguments:**
+
+    - `params`: a `CMSDParams`.
+    - `x`: state ``(x1, Omega1, x2, Omega2)``, shape `(4,)`.
+    - `u`: input forces ``(u1, u2)``, shape `(2,)`.
+
+    **Returns:** ``dX/dt``, shape `(4,)`. Differentiable in `x`, `u` and every field of
+    `params`.
+    """
+    x1, v1, x2, v2 = x[0], x[1], x[2], x[3]
+    d = x1 - x2
+    p = params
+    a1 = -p.delta1 * v1 - p.k1 * x1 + p.mu1 * x1**3 - p.k2 * d + p.mu2 * d**3 + u[0]
+    a2 = -p.delta2 * v2 + p.k2 * d - p.mu2 * d**3 + u[1]
+    return jnp.stack([v1, a1 / p.m1, v2, a2 / p.m2])
+
+
+def linearised_plant(params: CMSDParams, dtype=None):
+    """The continuous-time linearisation of eq. (21) at the origin.
+
+    **Arguments:**
+
+    - `params`: a `CMSDParams`.
+    - `dtype`: floating dtype of the result (default: JAX's default float).
+
+    **Returns:** `(A, B)` of shapes `(4, 4)` and `(4, 2)` with
+    ``dX/dt = A X + B U + O(|X|^3)``.
+    """
+    p = params
+    zero = jnp.zeros((), dtype)
+    a = (
+        jnp.array(
+            [
+                [0.0, 1.0, 0.0, 0.0],
+                [-(p.k1 + p.k2) / p.m1, -p.delta1 / p.m1, p.k2 / p.m1, 0.0],
+                [0.0, 0.0, 0.0, 1.0],
+                [p.k2 / p.m2, 0.0, -p.k2 / p.m2, -p.delta2 / p.m2],
+            ]
+        )
+        + zero
+    )
+    b = jnp.array([[0.0, 0.0], [1.0 / p.m1, 0.0], [0.0, 0.0], [0.0, 1.0 / p.m2]]) + zero
+    return a, b
+
+
+def zoh_discretise(a, b, dt):
+    """Exact zero-order-hold discretisation of ``dX/dt = A X + B U``.
+
+    Uses the block matrix exponential ``expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]``
+    (Van Loan), so that ``X_{k+1} = Ad X_k + Bd U_k`` holds exactly for inputs held
+    constant over each sample interval.
+
+    **Arguments:**
+
+    - `a`: shape `(n, n)`; `b`: shape `(n, m)`; `dt`: sample time > 0.
+
+    **Returns:** `(Ad, Bd)` of shapes `(n, n)` and `(n, m)`.
+
+    **Raises:** `ValueError` if the shapes of `a` and `b` do not fit.
+    """
+    a = jnp.asarray(a)
+    b = jnp.asarray(b)
+    if (
+        a.ndim != 2
+        or a.shape[0] != a.shape[1]
+        or b.ndim != 2
+        or b.shape[0] != a.shape[0]
+    ):
+        raise ValueError(
+            f"zoh_discretise needs a of shape (n, n) and b of shape (n, m); got "
+            f"a {a.shape} and b {b.shape}"
+        )
+    n, m = b.shape
+    top = jnp.concatenate([a, b], axis=1)
+    block = jnp.concatenate([top, jnp.zeros((m, n + m), top.dtype)], axis=0)
+    e = jax.scipy.linalg.expm(block * dt)
+    return e[:n, :n], e[:n, n:]

@@ -1,0 +1,69 @@
+"""The `jaxcmsd` command line."""
+
+import argparse
+import sys
+
+
+class _UserError(Exception):
+    """A mistake in the command line or its inputs: one line, non-zero exit."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxcmsd",
+        description="Identify and control the coupled mass-spring-damper with "
+        "Kronecker-power polynomial models (JAX).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    rep = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper end to end into a folder",
+        description="Run the paper's study and write data (.npz), figures (.png) and "
+        "report.json into --out.",
+    )
+    rep.add_argument("--out", required=True, help="output folder (created if missing)")
+    rep.add_argument(
+        "--quick", action="store_true", help="small sizes, for smoke tests"
+    )
+    _add_precision(rep)
+    return parser
+
+
+def _add_precision(parser):
+    parser.add_argument(
+        "--precision",
+        choices=("float64", "float32"),
+        default="float64",
+        help="floating precision of the run (default float64, the precision the "
+        "paper's tables need; the library itself keeps whatever its caller uses)",
+    )
+
+
+def _reproduce(args) -> int:
+    from pathlib import Path
+
+    from ._report import ReproduceConfig, reproduce
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise _UserError(f"--out {out}: exists and is not a folder")
+    reproduce(out, ReproduceConfig(quick=args.quick, precision=args.precision))
+    return 0
+
+
+def main(argv=None) -> int:
+    """Entry point of the `jaxcmsd` console script; returns the exit code."""
+    import jax
+
+    args = _parser().parse_args(argv)
+    try:
+        # A scoped switch for this command only: the library never flips precision.
+        with jax.enable_x64(args.precision == "float64"):
+            return {"reproduce": _reproduce}[args.command](args)
+    except _UserError as e:
+        print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

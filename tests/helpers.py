@@ -1,0 +1,61 @@
+"""Independent NumPy/SciPy references for the tests (no jaxcmsd code inside)."""
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+
+def cmsd_rhs_numpy(p, y, u):
+    """Eq. (21) written out again in NumPy, from the paper, for cross-checking."""
+    x1, v1, x2, v2 = y
+    d = x1 - x2
+    a1 = (
+        -p["delta1"] * v1
+        - p["k1"] * x1
+        + p["mu1"] * x1**3
+        - p["k2"] * d
+        + p["mu2"] * d**3
+        + u[0]
+    ) / p["m1"]
+    a2 = (
+        -p["delta2"] * v2 - p["k2"] * (x2 - x1) + p["mu2"] * (x2 - x1) ** 3 + u[1]
+    ) / p["m2"]
+    return np.array([v1, a1, v2, a2])
+
+
+def params_dict(params):
+    return {
+        k: float(getattr(params, k))
+        for k in ("m1", "m2", "k1", "k2", "delta1", "delta2", "mu1", "mu2")
+    }
+
+
+def scipy_zoh(params, x0, u, dt, rtol=1e-11, atol=1e-13):
+    """ZOH simulation with SciPy DOP853, one solve_ivp per sample interval."""
+    p = params_dict(params)
+    u = np.asarray(u, dtype=np.float64)
+    xs = [np.asarray(x0, dtype=np.float64)]
+    for k in range(u.shape[0]):
+        sol = solve_ivp(
+            lambda t, y: cmsd_rhs_numpy(p, y, u[k]),
+            (0.0, dt),
+            xs[-1],
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+        )
+        xs.append(sol.y[:, -1])
+    return np.array(xs)
+
+
+def scipy_continuous(params, x0, u_fn, ts, rtol=1e-11, atol=1e-13):
+    p = params_dict(params)
+    sol = solve_ivp(
+        lambda t, y: cmsd_rhs_numpy(p, y, u_fn(t)),
+        (ts[0], ts[-1]),
+        np.asarray(x0, dtype=np.float64),
+        method="DOP853",
+        t_eval=ts,
+        rtol=rtol,
+        atol=atol,
+    )
+    return sol.y.T

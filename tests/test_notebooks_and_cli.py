@@ -1,0 +1,118 @@
+"""The notebooks run, the command line works, files round-trip safely."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxcmsd import cli
+from jaxcmsd._io import _atomic_write, load_npz, save_json, save_npz
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_runs(path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(path, as_version=4)
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3").execute(
+        cwd=str(path.parent)
+    )
+    errors = [
+        o for c in nb.cells for o in c.get("outputs", []) if o.output_type == "error"
+    ]
+    assert not errors
+
+
+def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
+    assert cli.main(["reproduce", "--out", str(tmp_path), "--quick"]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert set(report) >= {"experiment", "timings", "versions", "config"}
+    for convention in ("printed", "table3"):
+        arrays, header = load_npz(tmp_path / f"paper_experiment_{convention}.npz")
+        assert arrays["states"].shape == (501, 4)
+        assert arrays["inputs"].shape == (500, 2)
+        assert header["meta"]["convention"] == convention
+        assert np.all(np.isfinite(arrays["states"]))
+    png = (tmp_path / "fig_open_loop.png").read_bytes()
+    assert png.startswith(b"\x89PNG") and len(png) > 10_000
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_cli_user_errors_are_one_line_and_nonzero(tmp_path):
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x")
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxcmsd.cli", "reproduce", "--out", str(a_file)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert (
+        proc.stderr.strip()
+        == f"jaxcmsd reproduce: error: --out {a_file}: exists and is not a folder"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxcmsd.cli", "reproduce"],
+        capture_output=True,
+        text=True,
+    )
+    assert (
+        proc.returncode == 2
+        and "--out" in proc.stderr
+        and "Traceback" not in proc.stderr
+    )
+
+
+def test_npz_round_trip_is_exact_and_pickle_free(tmp_path):
+    arrays = {"a": np.arange(6.0).reshape(2, 3), "b": np.array([1, 2], np.int32)}
+    save_npz(tmp_path / "x.npz", arrays, meta={"note": "hi"})
+    back, header = load_npz(tmp_path / "x.npz")
+    for k in arrays:
+        np.testing.assert_array_equal(back[k], arrays[k])
+        assert back[k].dtype == arrays[k].dtype
+    assert header["meta"] == {"note": "hi"} and "version" in header
+    np.savez(tmp_path / "foreign.npz", a=np.zeros(2))
+    with pytest.raises(ValueError, match="not a jaxcmsd file"):
+        load_npz(tmp_path / "foreign.npz")
+    (tmp_path / "broken.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable"):
+        load_npz(tmp_path / "broken.npz")
+
+
+def test_json_refuses_nan(tmp_path):
+    with pytest.raises(ValueError):
+        save_json(tmp_path / "r.json", {"x": float("nan")})
+    save_json(tmp_path / "r.json", {"x": [1.5, 2]})
+    assert json.loads((tmp_path / "r.json").read_text()) == {"x": [1.5, 2]}
+
+
+def test_interrupted_write_leaves_the_old_file_and_no_partial_one(tmp_path):
+    target = tmp_path / "data.npz"
+    save_npz(target, {"a": np.ones(3)})
+
+    def crash(f):
+        f.write(b"half of a file")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _atomic_write(target, crash)
+    np.testing.assert_array_equal(load_npz(target)[0]["a"], np.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["data.npz"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_matches_its_source(path):
+    nbformat = pytest.importorskip("nbformat")
+    sys.path.insert(0, str(ROOT / "tools"))
+    from make_notebooks import cells_of
+
+    src = ROOT / "notebooks" / "src" / f"{path.stem}.py"
+    want = [c.source for c in cells_of(src.read_text())]
+    got = [c.source for c in nbformat.read(path, as_version=4).cells]
+    assert got == want, "regenerate with: python tools/make_notebooks.py"

@@ -1,0 +1,91 @@
+"""jit, vmap and grad of the plant simulation."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcmsd as jc
+
+N = 100
+DT = 0.01
+U = jc.paper_input(N, DT)
+X0 = jnp.array([0.7, 0.0, 0.1, 0.0])
+FIELDS = ("m1", "m2", "k1", "k2", "delta1", "delta2", "mu1", "mu2")
+
+
+def test_jit_of_a_user_function_matches_eager():
+    @jax.jit
+    def final_x1(x0, u):
+        return jc.simulate_plant(jc.CMSDParams(), x0, u, DT)[-1, 0]
+
+    want = jc.simulate_plant(jc.CMSDParams(), X0, U, DT)[-1, 0]
+    np.testing.assert_allclose(final_x1(X0, U), want, rtol=1e-14)
+
+
+def test_vmap_over_initial_states_equals_a_loop(key):
+    x0s = 0.5 * jax.random.normal(key, (5, 4))
+    batched = jax.vmap(lambda x0: jc.simulate_plant(jc.CMSDParams(), x0, U, DT))(x0s)
+    assert batched.shape == (5, N + 1, 4)
+    for i in range(5):
+        single = jc.simulate_plant(jc.CMSDParams(), x0s[i], U, DT)
+        np.testing.assert_allclose(batched[i], single, rtol=1e-12, atol=1e-14)
+
+
+def test_vmap_over_parameter_sets_equals_a_loop(key):
+    scale = jax.random.uniform(key, (4, 8), minval=0.8, maxval=1.2)
+    base = jnp.array([getattr(jc.CMSDParams(), f) for f in FIELDS])
+    batch = jc.CMSDParams(*(scale * base).T)
+    batched = jax.vmap(lambda p: jc.simulate_plant(p, X0, U, DT))(batch)
+    for i in range(4):
+        single = jc.simulate_plant(jc.CMSDParams(*(scale[i] * base)), X0, U, DT)
+        np.testing.assert_allclose(batched[i], single, rtol=1e-12, atol=1e-14)
+
+
+def _objective(params, x0, u):
+    states = jc.simulate_plant(params, x0, u, DT)
+    return jnp.sum(states[:, 0] ** 2 + 0.5 * states[:, 2] ** 2 + 0.1 * states[:, 3])
+
+
+def _central_difference(f, x, eps):
+    return (f(x + eps) - f(x - eps)) / (2 * eps)
+
+
+_grads = jax.jit(jax.grad(_objective, argnums=(0, 1, 2)))
+
+
+def test_grad_wrt_every_parameter_matches_finite_differences():
+    params = jc.CMSDParams()
+    g_params, _, _ = _grads(params, X0, U)
+    for name in FIELDS:
+        value = float(getattr(params, name))
+
+        def f(v, name=name):
+            return _objective(jc.CMSDParams(**{name: v}), X0, U)
+
+        fd = _central_difference(f, value, 1e-6 * max(1.0, value))
+        np.testing.assert_allclose(getattr(g_params, name), fd, rtol=1e-6, err_msg=name)
+
+
+def test_grad_wrt_initial_state_and_inputs_matches_finite_differences():
+    params = jc.CMSDParams()
+    _, g_x0, g_u = _grads(params, X0, U)
+    basis = jnp.eye(4)
+    for i in range(4):
+        fd = _central_difference(
+            lambda s: _objective(params, X0 + s * basis[i], U), 0.0, 1e-6
+        )
+        np.testing.assert_allclose(g_x0[i], fd, rtol=1e-6)
+    for k, c in [(0, 0), (37, 1), (N - 1, 0)]:
+        e = jnp.zeros_like(U).at[k, c].set(1.0)
+        fd = _central_difference(lambda s: _objective(params, X0, U + s * e), 0.0, 1e-6)
+        np.testing.assert_allclose(g_u[k, c], fd, rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_grad_keeps_dtype(dtype):
+    g = jax.grad(_objective, argnums=1)(
+        jc.CMSDParams(), X0.astype(dtype), U.astype(dtype)
+    )
+    assert g.dtype == dtype
+    assert np.all(np.isfinite(g))
