@@ -4,20 +4,50 @@ models, in JAX. Its first system is the coupled mass-spring-damper (CMSD) of
 Polynomial Structures" (equation numbers in the docstrings refer to that paper).
 """
 
+from . import _xla_workaround  # noqa: F401  (must run before any computation)
+from ._diagnostics import (
+    CollinearGroup as CollinearGroup,
+    RegressorDiagnostics as RegressorDiagnostics,
+    regressor_diagnostics as regressor_diagnostics,
+)
 from ._experiments import (
     Dataset as Dataset,
     add_measurement_noise as add_measurement_noise,
     paper_experiment as paper_experiment,
     run_experiment as run_experiment,
 )
+from ._identify import (
+    ModelFit as ModelFit,
+    evaluate_model as evaluate_model,
+    identify as identify,
+)
+from ._kron import (
+    input_kron as input_kron,
+    kron_gain_lift as kron_gain_lift,
+    kron_power as kron_power,
+    kron_to_unique as kron_to_unique,
+    monomials as monomials,
+    n_monomials as n_monomials,
+    unique_monomials as unique_monomials,
+    unique_to_kron as unique_to_kron,
+)
+from ._metrics import mse as mse, vaf as vaf
+from ._model import PolynomialModel as PolynomialModel
 from ._plant import (
     CMSDParams as CMSDParams,
     cmsd_vector_field as cmsd_vector_field,
     linearised_plant as linearised_plant,
     zoh_discretise as zoh_discretise,
 )
+from ._rls import (
+    RecursiveLeastSquares as RecursiveLeastSquares,
+    RLSResult as RLSResult,
+    RLSState as RLSState,
+    rls as rls,
+)
 from ._signals import (
     multisine as multisine,
+    multisine_frequencies as multisine_frequencies,
     paper_input as paper_input,
     prbs as prbs,
 )
@@ -29,5 +59,6 @@ from ._status import (
     SUCCESS as SUCCESS,
     status_name as status_name,
 )
+from ._structure import Structure as Structure
 
 __version__ = "0.1.0"

@@ -47,3 +47,31 @@ def plot_open_loop(datasets: dict, path) -> Path:
         )
     finally:
         plt.close(fig)
+
+
+def plot_identification(ts, real, models: dict, state: int, path, title: str) -> Path:
+    """Figures 2 and 3: one state of the real system beside free-run models (top) and
+    the model errors (bottom)."""
+    plt = _pyplot()
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    ts = np.asarray(ts)
+    real = np.asarray(real)
+    top.plot(ts, real[:, state], "k", lw=2.0, label="plant (diffrax)")
+    for name, states in models.items():
+        states = np.asarray(states)
+        top.plot(ts, states[:, state], "--", lw=1.2, label=name)
+        bottom.plot(ts, states[:, state] - real[:, state], lw=1.0, label=name)
+    top.set_ylabel(_LABELS[state])
+    bottom.set_ylabel("model - plant")
+    bottom.set_xlabel("t (s)")
+    for ax in (top, bottom):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    try:
+        return _atomic_write(
+            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
+        )
+    finally:
+        plt.close(fig)

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._experiments import PAPER_X0, paper_experiment
-from ._io import save_json, save_npz
+from . import _studies
+from ._io import _atomic_write, save_json, save_npz
 from ._plant import CMSDParams
 
 
@@ -23,8 +23,8 @@ class ReproduceConfig:
     quick: bool = False
     precision: str = "float64"
     n_samples: int = 3000
-    dt: float = 0.01
-    x0: tuple = PAPER_X0
+    n_realisations: int = 100
+    seed: int = 0
 
     def __post_init__(self):
         if self.precision not in ("float32", "float64"):
@@ -33,6 +33,7 @@ class ReproduceConfig:
             )
         if self.quick:
             object.__setattr__(self, "n_samples", min(self.n_samples, 500))
+            object.__setattr__(self, "n_realisations", min(self.n_realisations, 8))
 
 
 class _Stages:
@@ -83,7 +84,8 @@ def reproduce(
     """Run the pipeline and write its files into `out_dir`; return the report dict.
 
     Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
-    ``fig_open_loop.png`` and ``report.json``.
+    ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``report.json`` and
+    ``report.md``.
     """
     stream = sys.stdout if stream is None else stream
     dtype = jnp.dtype(config.precision)
@@ -96,21 +98,21 @@ def reproduce(
     out.mkdir(parents=True, exist_ok=True)
     stages = _Stages(stream)
     start = time.perf_counter()
+    n = config.n_samples
 
-    datasets = {}
-    experiment = {}
+    # 1. The paper's experiment and identification, in both mass conventions.
+    idents, experiment = {}, {}
     for convention in ("printed", "table3"):
-        params = CMSDParams.paper(convention)
-        data = stages.run(
-            f"paper experiment ({convention} convention)",
-            paper_experiment,
-            params,
-            n_samples=config.n_samples,
-            dt=config.dt,
-            x0=config.x0,
-            dtype=dtype,
+        ident = stages.run(
+            f"paper experiment + RLS, paper structure ({convention} convention)",
+            _studies.identify_paper,
+            convention,
+            n,
+            dtype,
         )
-        datasets[convention] = data
+        idents[convention] = ident
+        data = ident.dataset
+        params = CMSDParams.paper(convention)
         fname = f"paper_experiment_{convention}.npz"
         save_npz(
             out / fname,
@@ -124,23 +126,92 @@ def reproduce(
             "max_abs_state": np.max(np.abs(states), axis=0).tolist(),
             "final_state": states[-1].tolist(),
         }
+    table2 = {c: _studies.table2(i) for c, i in idents.items()}
+    table3 = {c: _studies.table3(i) for c, i in idents.items()}
+    diagnostics = {c: i.diagnostics.to_json() for c, i in idents.items()}
+    diagnostics["explanation"] = _DIAGNOSTICS_EXPLANATION
 
-    from ._plots import plot_open_loop
-
-    stages.run(
-        "figure: open loop",
-        plot_open_loop,
-        {f"{c} convention": d for c, d in datasets.items()},
-        out / "fig_open_loop.png",
+    # 2. Beyond the paper: persistently exciting input, degree-3 structure, noise.
+    beyond, _, models = stages.run(
+        "multisine identification, degree 3 vs paper structure",
+        _studies.beyond_paper,
+        "printed",
+        n,
+        dtype,
+        jax.random.key(config.seed),
     )
+    noise = stages.run(
+        "noise study (vmapped RLS over seeded realisations)",
+        _studies.noise_study,
+        "printed",
+        n,
+        dtype,
+        jax.random.key(config.seed + 1),
+        n_realisations=config.n_realisations,
+    )
+
+    # 3. Figures.
+    from ._plots import plot_identification, plot_open_loop
+
+    paper_ident = idents["printed"]
+    data = paper_ident.dataset
+    runs = {
+        "paper structure, RLS on the paper's input": paper_ident.model.simulate(
+            data.states[0], data.inputs, return_status=True
+        )[0],
+        "degree 3, RLS on a multisine": models["degree3_unique_B1"].simulate(
+            data.states[0], data.inputs, return_status=True
+        )[0],
+    }
+
+    def figures():
+        plot_open_loop(
+            {f"{c} convention": i.dataset for c, i in idents.items()},
+            out / "fig_open_loop.png",
+        )
+        for state, fname, label in ((0, "fig2_x1.png", "x1"), (2, "fig3_x2.png", "x2")):
+            plot_identification(
+                data.ts,
+                data.states,
+                runs,
+                state,
+                out / fname,
+                f"Open loop {label}: plant vs free-run models (printed convention)",
+            )
+
+    stages.run("figures", figures)
     stages.timings["total"] = round(time.perf_counter() - start, 3)
     report = {
         "experiment": experiment,
-        "figures": {"open_loop": "fig_open_loop.png"},
+        "table2": table2,
+        "table3": table3,
+        "diagnostics": diagnostics,
+        "beyond_paper": beyond,
+        "noise_study": noise,
+        "figures": {
+            "open_loop": "fig_open_loop.png",
+            "fig2_x1": "fig2_x1.png",
+            "fig3_x2": "fig3_x2.png",
+        },
         "timings": stages.timings,
         "versions": _versions(),
         "config": dataclasses.asdict(config),
     }
     save_json(out / "report.json", report)
-    print(f"[jaxcmsd] wrote {out / 'report.json'}", file=stream)
+    from ._markdown import report_markdown
+
+    _atomic_write(
+        out / "report.md", lambda f: f.write(report_markdown(report).encode())
+    )
+    print(f"[jaxcmsd] wrote {out / 'report.json'} and {out / 'report.md'}", file=stream)
     return report
+
+
+_DIAGNOSTICS_EXPLANATION = (
+    "The paper's input has u2 = 0.6 u1 at every sample and its structure holds x1·x2 "
+    "twice, so six directions of the 19-dimensional parameter space are not measured "
+    "by the data at all. Along them RLS keeps what the prior (P0 = 1e6 I, theta0 = 0) "
+    "says: only the combination b0_r1 + 0.6 b0_r2 of each row of B0 is identified, "
+    "and the split between b0_r1 and b0_r2 is set by the prior, not by the plant. An "
+    "LQR designed on that B0 rests on an input matrix the experiment never measured."
+)

@@ -21,6 +21,7 @@ from numbers import Real
 
 import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -79,7 +80,6 @@ def _raise_on_failure(states, code):
     )
 
 
-@eqx.filter_jit
 def simulate_plant(
     params: CMSDParams,
     x0,
@@ -143,6 +143,42 @@ def simulate_plant(
     """
     if not isinstance(params, CMSDParams):
         raise ValueError(f"params must be a CMSDParams, got {type(params).__name__}")
+    # Parameters become arrays so that new values never trigger a recompile.
+    params = jax.tree.map(jnp.asarray, params)
+    return _simulate_plant(
+        params,
+        x0,
+        u,
+        dt,
+        ts=ts,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        escape_radius=escape_radius,
+        adjoint=adjoint,
+        return_status=return_status,
+    )
+
+
+@eqx.filter_jit
+def _simulate_plant(
+    params,
+    x0,
+    u,
+    dt,
+    *,
+    ts,
+    solver,
+    rtol,
+    atol,
+    stepsize_controller,
+    max_steps,
+    escape_radius,
+    adjoint,
+    return_status,
+):
     x0 = jnp.asarray(x0)
     if x0.shape != (4,):
         raise ValueError(f"x0 must have shape (4,), got {x0.shape}")

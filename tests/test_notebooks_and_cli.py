@@ -32,7 +32,21 @@ def test_notebook_runs(path):
 def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
     assert cli.main(["reproduce", "--out", str(tmp_path), "--quick"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    assert set(report) >= {"experiment", "timings", "versions", "config"}
+    assert set(report) >= {
+        "experiment",
+        "table2",
+        "table3",
+        "diagnostics",
+        "timings",
+        "versions",
+        "config",
+    }
+    assert report["diagnostics"]["printed"]["rank"] == 13
+    assert set(report["table3"]) == {"printed", "table3"}
+    md = (tmp_path / "report.md").read_text()
+    assert "Table II" in md and "Table III" in md and "rank 13 of 19" in md
+    for fig in ("fig2_x1.png", "fig3_x2.png"):
+        assert (tmp_path / fig).read_bytes().startswith(b"\x89PNG")
     for convention in ("printed", "table3"):
         arrays, header = load_npz(tmp_path / f"paper_experiment_{convention}.npz")
         assert arrays["states"].shape == (501, 4)

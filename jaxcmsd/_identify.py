@@ -1,0 +1,84 @@
+"""Identification: a structure, a dataset and RLS give a `PolynomialModel`; the
+model is then judged by MSE and VAF (eq. (9)-(10)) one step ahead and in free run."""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._experiments import Dataset
+from ._metrics import mse, vaf
+from ._model import PolynomialModel
+from ._rls import RLSResult, rls
+from ._structure import Structure
+
+
+def identify(
+    dataset: Dataset,
+    structure: Structure,
+    *,
+    forgetting=1.0,
+    p0=1e6,
+    theta0=None,
+    checkpoints=(),
+    block_size: int = 256,
+    throw: bool = True,
+) -> tuple[PolynomialModel, RLSResult]:
+    """Estimate the free coefficients of `structure` from `dataset` by RLS (eq. (7)).
+
+    The targets are ``X_{k+1}`` and the regressors ``psi(X_k, U_k)``, ``k = 0..N-1``;
+    the four state equations share one covariance. Arguments after `structure` are
+    those of [`jaxcmsd.rls`][]. jit- and vmap-able (e.g. over noise realisations).
+
+    **Returns:** `(model, result)`: the `PolynomialModel` of the final estimate and the
+    `RLSResult` (checkpointed estimates as theta, shape `(c, n_params, n)`; turn one
+    into a model with `structure.to_model`).
+    """
+    if (
+        dataset.states.shape[-1] != structure.n
+        or dataset.inputs.shape[-1] != structure.m
+    ):
+        raise ValueError(
+            f"the structure has n={structure.n}, m={structure.m}; the dataset has "
+            f"states {dataset.states.shape} and inputs {dataset.inputs.shape}"
+        )
+    psi = structure.regressors(dataset.states, dataset.inputs)
+    result = rls(
+        psi,
+        dataset.states[1:],
+        forgetting=forgetting,
+        p0=p0,
+        theta0=theta0,
+        checkpoints=checkpoints,
+        block_size=block_size,
+        throw=throw,
+    )
+    return structure.to_model(result.theta), result
+
+
+class ModelFit(eqx.Module):
+    """MSE and VAF per state, one step ahead and in free run, on one dataset.
+
+    **Fields:** `one_step_mse`, `one_step_vaf`, `free_run_mse`, `free_run_vaf`, each
+    shape `(n,)`; `free_run_status`, the free run's status (0 = success; a model that
+    diverges is flagged and its metrics are computed on the held states).
+    """
+
+    one_step_mse: jnp.ndarray
+    one_step_vaf: jnp.ndarray
+    free_run_mse: jnp.ndarray
+    free_run_vaf: jnp.ndarray
+    free_run_status: jnp.ndarray
+
+
+def evaluate_model(model: PolynomialModel, dataset: Dataset) -> ModelFit:
+    """Judge `model` on `dataset` (eq. (9)-(10)).
+
+    One step ahead: ``X_hat_{k+1} = f(X_k, U_k)`` from the measured states, compared
+    with ``X_{k+1}``, ``k = 0..N-1``. Free run: the model iterated from ``X_0`` on the
+    inputs alone, compared with ``X_1..X_N``.
+    """
+    y = dataset.states[1:]
+    one = model.predict(dataset.states, dataset.inputs)
+    free, status = model.simulate(dataset.states[0], dataset.inputs, return_status=True)
+    return ModelFit(
+        mse(y, one), vaf(y, one), mse(y, free[1:]), vaf(y, free[1:]), status
+    )

@@ -1,0 +1,207 @@
+"""`report.md`: the numbers of `report.json` as tables a reader can check, paper
+beside ours, with the disagreements stated."""
+
+from . import paper
+
+
+def _g(x, digits=4) -> str:
+    if isinstance(x, str):
+        return x
+    if x == 0:
+        return "0"
+    return f"{x:.{digits}g}"
+
+
+def _table(header, rows) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _table2_section(t2) -> str:
+    rows = []
+    for state, r in t2["rows"].items():
+        rows.append(
+            [
+                state,
+                _g(r["paper"]["mse"]),
+                _g(r["paper"]["vaf"], 6),
+                _g(r["one_step"]["mse"]),
+                _g(r["one_step"]["vaf"], 8),
+                _g(r["free_run"]["mse"]),
+                _g(r["free_run"]["vaf"], 6),
+                _g(t2["state_variance"][state]),
+            ]
+        )
+    x2 = t2["rows"]["x2"]["paper"]
+    implied = x2["mse"] / (1 - x2["vaf"] / 100)
+    return (
+        _table(
+            [
+                "state",
+                "paper MSE",
+                "paper VAF %",
+                "ours 1-step MSE",
+                "ours 1-step VAF %",
+                "ours free-run MSE",
+                "ours free-run VAF %",
+                "var(state)",
+            ],
+            rows,
+        )
+        + f"\nThe paper's x2 row (MSE {_g(x2['mse'])}, VAF {x2['vaf']} %) would need "
+        f"var(x2 error) / var(x2) = {_g(1 - x2['vaf'] / 100)}, i.e. var(x2) ~ "
+        f"{_g(implied)}, but var(x2) here is {_g(t2['state_variance']['x2'])}: "
+        "Table II is not self-consistent (ERRATA note 9). Ours are reported both "
+        "one step ahead and in free run; the quadratic structure cannot represent "
+        "the cubic springs (ERRATA note 8), which shows in free run.\n"
+    )
+
+
+def _table3_section(t3) -> str:
+    ks = t3["iterations"]
+    rows = []
+    for r in t3["rows"]:
+        paper_vals = r.get("paper")
+        rows.append(
+            [r["name"]]
+            + ([_g(v) for v in paper_vals] if paper_vals else ["-"] * 3)
+            + [_g(v) for v in r["ours"]]
+        )
+    head = (
+        ["coefficient"]
+        + [f"paper k={k}" for k in paper.TABLE3_ITERATIONS]
+        + [f"ours k={k}" for k in ks]
+    )
+    printed = ", ".join(
+        f"{b['printed_label']} = {_g(b['paper'][-1])}" for b in t3["b1_as_printed"]
+    )
+    return _table(head, rows) + f"\n{t3['note']} Printed B1 at k=3000: {printed}.\n"
+
+
+def _diagnostics_section(diag) -> str:
+    out = []
+    for conv in ("printed", "table3"):
+        d = diag[conv]
+        out.append(
+            f"- **{conv} convention:** rank {d['rank']} of {d['n_columns']}, "
+            f"condition {d['condition']}; collinear: "
+            + "; ".join(g["relation"] for g in d["collinear_groups"])
+        )
+    return "\n".join(out) + "\n\n" + diag["explanation"] + "\n"
+
+
+def _b0_section(t3) -> str:
+    rows = {r["name"]: r["ours"][-1] for r in t3["rows"]}
+    lines = []
+    for r in range(1, 5):
+        b1, b2 = rows[f"b0_{r}1"], rows[f"b0_{r}2"]
+        lines.append([f"row {r}", _g(b1), _g(b2), _g(b1 + 0.6 * b2)])
+    return _table(
+        ["B0", "b0_r1 (ours)", "b0_r2 (ours)", "b0_r1 + 0.6 b0_r2 (identified)"], lines
+    )
+
+
+def _beyond_section(b) -> str:
+    rows = []
+    for key in ("degree3_unique_B1", "paper_structure"):
+        e = b[key]
+        v = e["validation"]
+        rows.append(
+            [key, e["n_params"], e["rank"], _g(e["condition"])]
+            + [_g(v[s]["free_run"]["vaf"], 8) for s in paper.STATE_NAMES]
+            + [_g(e["B0_relative_error"], 3)]
+        )
+    ex = b["excitation"]
+    return (
+        "Identification on a random-phase multisine per channel "
+        f"({ex['n_tones']} tones up to {ex['f_max']} Hz, peak {ex['amplitude']}, "
+        f"N = {ex['n_samples']}), judged in free run on a second multisine "
+        f"({b['convention']} convention). B0 error is relative (Frobenius) to the "
+        "exact ZOH discretisation of the linearised plant.\n\n"
+        + _table(
+            ["structure", "params/state", "rank", "condition"]
+            + [f"free-run VAF {s} %" for s in paper.STATE_NAMES]
+            + ["B0 rel. error"],
+            rows,
+        )
+    )
+
+
+def _mean_std(e) -> str:
+    return f"{_g(e['mean'], 6)} ± {_g(e['std'], 2)} ({_g(e['truth'], 6)})"
+
+
+def _noise_section(ns) -> str:
+    rows = [
+        [
+            _g(r["noise_std"]),
+            r["forgetting"],
+            r["realisations"],
+            r["failed"],
+            _g(r["B0_bias_rel"], 3),
+            _g(r["B0_spread_rel"], 3),
+            _mean_std(r["b0_21"]),
+        ]
+        for r in ns["rows"]
+    ]
+    return (
+        ns["note"]
+        + "\n\n"
+        + _table(
+            [
+                "noise std",
+                "forgetting",
+                "runs",
+                "failed",
+                "B0 bias (rel.)",
+                "B0 spread (rel.)",
+                "b0_21 mean ± std (truth)",
+            ],
+            rows,
+        )
+    )
+
+
+def report_markdown(report: dict) -> str:
+    """Render `report` (as written to `report.json`) as Markdown."""
+    t = report["timings"]
+    parts = [
+        "# jaxcmsd: reproduction of the CMSD polynomial identification paper\n",
+        f"Generated by `jaxcmsd reproduce` (jaxcmsd {report['versions']['jaxcmsd']}, "
+        f"JAX {report['versions']['jax']}, {report['versions']['default_float']}); "
+        f"total {t['total']:.1f} s. Every number below comes from this run.\n",
+        "## Table II: performance indicators (paper vs ours)\n",
+    ]
+    for conv in ("printed", "table3"):
+        parts.append(f"### {conv} convention\n")
+        parts.append(_table2_section(report["table2"][conv]))
+    parts.append("## Table III: RLS estimates at the paper's iterations\n")
+    parts.append(
+        "The printed convention (m2 = 2) gives second-mass coefficients four times "
+        "smaller than Table III; the table3 convention (m2 = 0.5) matches them "
+        "(ERRATA note 4). Our B0 differs from the paper's in both: see the "
+        "diagnostics.\n"
+    )
+    for conv in ("table3", "printed"):
+        parts.append(f"### {conv} convention\n")
+        parts.append(_table3_section(report["table3"][conv]))
+    parts.append("## Diagnostics of the paper's experiment\n")
+    parts.append(_diagnostics_section(report["diagnostics"]))
+    parts.append(
+        "\nB0 estimated from the paper's experiment (table3 convention, "
+        "last iteration):\n\n"
+    )
+    parts.append(_b0_section(report["table3"]["table3"]))
+    parts.append(
+        "\n## Beyond the paper: persistently exciting input, degree-3 structure\n"
+    )
+    parts.append(_beyond_section(report["beyond_paper"]))
+    parts.append("\n## Measurement noise and forgetting\n")
+    parts.append(_noise_section(report["noise_study"]))
+    parts.append("\n## Figures\n")
+    for name, f in report["figures"].items():
+        parts.append(f"![{name}]({f})\n")
+    parts.append("\n## Timings (s)\n")
+    parts.append(_table(["stage", "seconds"], [[k, v] for k, v in t.items()]))
+    return "\n".join(parts)

@@ -1,0 +1,356 @@
+"""Recursive least squares (eq. (5)-(8)), multi-output, with forgetting, compiled.
+
+**Form.** The estimator propagates the *information matrix* ``R_k = P_k^-1`` (eq. (8)
+inverted) and the information vector ``b_k = R_k theta_k = R_0 theta_0 + sum psi y^T``
+instead of the covariance ``P_k`` and ``theta_k`` of eq. (7). The two are the same
+recursion: eq. (7) is the matrix inversion lemma applied to
+``R_k = R_{k-1} + psi_k psi_k^T``, and ``theta_k = R_k^-1 b_k`` is, at every k, the
+estimate eq. (7) produces (a test checks eq. (7) written out in NumPy). The
+information form is chosen because it is robust and fast: ``R`` only ever
+*accumulates* positive semi-definite terms (no subtraction that can make it indefinite
+after millions of float32 samples), so ``P = R^-1`` is symmetric positive definite by
+construction; the update needs no solve (``theta`` is a Cholesky solve, done when it
+is asked for: at the checkpoints and at the end).
+
+**Blocks.** ``B`` samples are absorbed at once, ``R <- lam^B R + Psi^T W Psi`` with the
+forgetting weights ``W = diag(lam^(B-1-j))``, so the result does not depend on the
+block size (only speed and rounding do); ``B = 1`` is the sample-by-sample recursion.
+
+**Forgetting toward the prior.** With ``lam < 1`` the forgotten information is replaced
+by the prior's, ``R_k = lam R_{k-1} + psi_k psi_k^T + (1 - lam) R_0`` with
+``R_0 = P0^-1``, so that ``P_k <= P0`` in every direction: no covariance wind-up when
+the data excite only some directions (the failure of plain exponential forgetting, in
+which ``P`` grows as ``lam^-k``; padasip issue #5). For ``lam = 1`` this is plain RLS.
+
+After N samples the estimate is therefore exactly
+
+    theta_N = argmin_theta  sum_k lam^(N-k) |y_k - theta^T psi_k|^2
+                           + tr((theta - theta0)^T P0^-1 (theta - theta0)),
+
+which the tests check against a batch solve.
+"""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jaxtyping import Array, Bool, Float
+
+
+class RLSState(NamedTuple):
+    """The evolving state of `RecursiveLeastSquares`: the information matrix and
+    vector, a sufficient statistic from which the estimate and the covariance follow."""
+
+    information: Float[Array, "p p"]  # R_k = P_k^-1, eq. (8) inverted
+    information_vector: Float[Array, "p q"]  # b_k = R_k theta_k
+    prior_information: Float[Array, "p p"]  # R_0 = P0^-1 (constant)
+    theta0: Float[Array, "p q"]  # the prior estimate (constant)
+
+    @property
+    def theta(self) -> Float[Array, "p q"]:
+        """The estimate ``theta_k = R_k^-1 b_k`` (a Cholesky solve)."""
+        chol = jnp.linalg.cholesky(self.information)
+        return jax.scipy.linalg.cho_solve((chol, True), self.information_vector)
+
+    @property
+    def P(self) -> Float[Array, "p p"]:
+        """The covariance (gain) matrix of eq. (7)-(8), ``P = R^-1``."""
+        p = jnp.linalg.inv(self.information)
+        return 0.5 * (p + jnp.swapaxes(p, -1, -2))
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_forgetting(forgetting):
+    """Trace-time check of a concrete forgetting factor."""
+    value = np.asarray(forgetting)
+    if value.shape != () or not (0 < float(value) <= 1):
+        raise ValueError(f"forgetting must be a scalar in (0, 1], got {forgetting}")
+
+
+def _valid_forgetting(forgetting):
+    lam = jnp.asarray(forgetting)
+    return (lam > 0) & (lam <= 1)
+
+
+class RecursiveLeastSquares(eqx.Module):
+    """RLS configuration (eq. (7)); the state is passed in and out (`init`, `update`),
+    as diffrax's solvers and optax's transformations do.
+
+    **Fields:**
+
+    - `forgetting`: ``lam`` in (0, 1]; 1 is the paper's RLS.
+    - `p0`: initial covariance ``P0``: a positive scalar (``P0 = p0 I``) or a
+      symmetric positive definite `(p, p)` matrix.
+    - `theta0`: initial estimate `(p, q)`, or `None` for zeros.
+    """
+
+    forgetting: Float[Array, ""] | float = 1.0
+    p0: Float[Array, "..."] | float = 1e6
+    theta0: Float[Array, "p q"] | None = None
+
+    def __check_init__(self):
+        if _is_concrete(self.forgetting):
+            _check_forgetting(self.forgetting)
+
+    def _prior(self, n_params: int, dtype):
+        """``R_0 = P0^-1``, with the checks on `p0`."""
+        p0 = jnp.asarray(self.p0, dtype)
+        eye = jnp.eye(n_params, dtype=dtype)
+        if p0.ndim == 0:
+            if _is_concrete(self.p0) and not float(np.asarray(self.p0)) > 0:
+                raise ValueError(f"p0 must be positive, got {self.p0}")
+            p0 = eqx.error_if(p0, ~(p0 > 0), "p0 must be positive")
+            return eye / p0
+        if p0.shape != (n_params, n_params):
+            raise ValueError(
+                f"p0 must be a scalar or of shape ({n_params}, {n_params}), got "
+                f"{p0.shape}"
+            )
+        chol = jnp.linalg.cholesky(p0)
+        asymmetric = jnp.any(jnp.abs(p0 - p0.T) > 1e-6 * jnp.max(jnp.abs(p0)))
+        chol = eqx.error_if(
+            chol,
+            ~jnp.all(jnp.isfinite(chol)) | asymmetric,
+            "p0 must be symmetric positive definite",
+        )
+        r0 = jax.scipy.linalg.cho_solve((chol, True), eye)
+        return 0.5 * (r0 + r0.T)
+
+    def _theta0(self, n_params: int, n_outputs: int, dtype):
+        if self.theta0 is None:
+            return jnp.zeros((n_params, n_outputs), dtype)
+        theta = jnp.asarray(self.theta0, dtype)
+        if theta.shape != (n_params, n_outputs):
+            raise ValueError(
+                f"theta0 must have shape ({n_params}, {n_outputs}), got {theta.shape}"
+            )
+        return theta
+
+    def init(self, n_params: int, n_outputs: int, dtype=None) -> RLSState:
+        """The state before any sample: ``theta0`` and ``R_0 = P0^-1``.
+
+        **Raises:** `ValueError` for shapes that do not fit `(n_params, n_outputs)` or
+        a non-positive scalar `p0`; a run-time error if a matrix `p0` is not
+        symmetric positive definite.
+        """
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        theta0 = self._theta0(n_params, n_outputs, dtype)
+        r0 = self._prior(n_params, dtype)
+        # Value checks live here, outside the per-block loop of `update`; a concrete
+        # forgetting factor was already checked at construction.
+        if not _is_concrete(self.forgetting):
+            r0 = eqx.error_if(
+                r0, ~_valid_forgetting(self.forgetting), "forgetting must be in (0, 1]"
+            )
+        return RLSState(r0, r0 @ theta0, r0, theta0)
+
+    def update(self, state: RLSState, psi, y) -> RLSState:
+        """Absorb one sample (`psi` `(p,)`, `y` `(q,)`: eq. (7)) or a block of samples
+        (`psi` `(B, p)`, `y` `(B, q)`, oldest first).
+
+        **Returns:** the new `RLSState`.
+        """
+        r = state.information
+        psi, y = jnp.asarray(psi, r.dtype), jnp.asarray(y, r.dtype)
+        if psi.ndim == 1:
+            psi, y = psi[None], y[None]
+        p, q = state.information_vector.shape
+        if psi.ndim != 2 or psi.shape[1] != p or y.shape != (psi.shape[0], q):
+            raise ValueError(
+                f"update needs psi (B, {p}) and y (B, {q}); got {psi.shape} and "
+                f"{y.shape}"
+            )
+        w = self._weights(psi.shape[0], r.dtype)
+        gram = psi.T @ psi if w is None else (psi.T * w) @ psi
+        return self._absorb(state, psi, y, gram)
+
+    def _weights(self, b: int, dtype):
+        """Forgetting weights ``lam^(b-1-j)`` of a block (oldest first); None for 1."""
+        if _is_concrete(self.forgetting) and float(self.forgetting) == 1.0:
+            return None
+        lam = jnp.asarray(self.forgetting, dtype)
+        return lam ** jnp.arange(b - 1, -1, -1, dtype=dtype)
+
+    def _absorb(self, state: RLSState, psi, y, gram) -> RLSState:
+        """`update` given the block's weighted Gram matrix ``Psi^T W Psi`` (which
+        `rls` computes for all blocks at once, outside the sequential loop)."""
+        r, v = state.information, state.information_vector
+        r0, theta0 = state.prior_information, state.theta0
+        w = self._weights(psi.shape[0], r.dtype)
+        if w is None:
+            r = r + gram
+            v = v + psi.T @ y
+        else:
+            lam_b = jnp.asarray(self.forgetting, r.dtype) ** psi.shape[0]
+            c = 1.0 - lam_b
+            r = lam_b * r + gram + c * r0
+            v = lam_b * v + (psi.T * w) @ y + c * (r0 @ theta0)
+        return RLSState(0.5 * (r + r.T), v, r0, theta0)
+
+
+class RLSResult(eqx.Module):
+    """What `rls` returns.
+
+    **Fields:** `theta` `(p, q)` and `P` `(p, p)` after all samples; `theta_at`
+    `(len(checkpoints), p, q)`, the estimate after the first k samples for each
+    checkpoint k; `ok`, a boolean, false if the information matrix stopped being
+    numerically positive definite (data too ill-conditioned for the precision); and
+    `checkpoints`, the static tuple of sample counts.
+    """
+
+    theta: Float[Array, "p q"]
+    P: Float[Array, "p p"]
+    theta_at: Float[Array, "c p q"]
+    ok: Bool[Array, ""]
+    checkpoints: tuple[int, ...] = eqx.field(static=True)
+
+    def at(self, k: int):
+        """The estimate after k samples, for a checkpoint k."""
+        if k not in self.checkpoints:
+            raise ValueError(f"{k} is not a checkpoint; have {self.checkpoints}")
+        return self.theta_at[self.checkpoints.index(k)]
+
+
+def _first_bad_row_error(x, name):
+    """Raise naming the first sample (row) of `x` that is not finite."""
+    bad_rows = ~jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim)))
+    if _is_concrete(x):
+        bad = np.nonzero(np.asarray(bad_rows))[0]
+        if bad.size:
+            raise ValueError(
+                f"{name} is not finite at sample {int(bad[0])} (and {bad.size - 1} "
+                "more)"
+            )
+        return x
+    # Under jit: one message per sample for moderate N, per range of samples beyond.
+    n = x.shape[0]
+    width = max(1, -(-n // 4096))
+    msgs = tuple(
+        f"{name} is not finite at sample {k}"
+        if width == 1
+        else f"{name} is not finite at a sample in [{k}, {min(k + width, n)})"
+        for k in range(0, n, width)
+    )
+    first = jnp.argmax(bad_rows) // width
+    return eqx.branched_error_if(x, jnp.any(bad_rows), first, msgs)
+
+
+def rls(
+    regressors,
+    targets,
+    *,
+    forgetting=1.0,
+    p0=1e6,
+    theta0=None,
+    checkpoints=(),
+    block_size: int = 256,
+    throw: bool = True,
+) -> RLSResult:
+    """Run RLS (eq. (7)) over a dataset with `lax.scan`; jit- and vmap-able.
+
+    **Arguments:**
+
+    - `regressors`: ``psi_k``, shape `(N, p)`.
+    - `targets`: ``y_k``, shape `(N, q)` (all outputs share the covariance).
+    - `forgetting`: ``lam`` in (0, 1]; with ``lam < 1`` forgotten information is
+      replaced by the prior's, so ``P`` never exceeds ``P0`` (no wind-up).
+    - `p0`: initial covariance, a positive scalar or an SPD `(p, p)` matrix.
+    - `theta0`: initial estimate `(p, q)` (default zeros).
+    - `checkpoints`: sample counts k (1 <= k <= N) at which to keep the estimate
+      (Table III uses 1000, 2500, 3000).
+    - `block_size`: samples absorbed per step (an exact block update; 1 is eq. (7)
+      sample by sample). Only speed and rounding depend on it.
+    - `throw`: if `True` (default) raise when the estimate is not finite (the
+      information matrix lost positive definiteness in this precision); if `False`
+      return it flagged by `.ok = False` instead, so a vmapped sweep carries on.
+
+    **Returns:** an `RLSResult` with `.theta` `(p, q)`, `.P` `(p, p)` and
+    `.theta_at` for the checkpoints.
+
+    **Raises:** `ValueError` at trace time for mismatched lengths or shapes, a
+    forgetting factor outside (0, 1], a non-positive scalar `p0` or bad checkpoints,
+    and (for concrete arrays) non-finite data, naming the first bad sample; the same
+    checks run under `jit` through `eqx.error_if`.
+    """
+    regressors, targets = jnp.asarray(regressors), jnp.asarray(targets)
+    if regressors.ndim != 2 or targets.ndim != 2:
+        raise ValueError(
+            f"regressors must be (N, p) and targets (N, q); got {regressors.shape} "
+            f"and {targets.shape}"
+        )
+    if regressors.shape[0] != targets.shape[0]:
+        raise ValueError(
+            f"regressors and targets need the same length N; got {regressors.shape[0]}"
+            f" and {targets.shape[0]}"
+        )
+    n, p = regressors.shape
+    q = targets.shape[1]
+    if int(block_size) < 1:
+        raise ValueError(f"block_size must be >= 1, got {block_size}")
+    checkpoints = tuple(int(k) for k in checkpoints)
+    if any(not 1 <= k <= n for k in checkpoints) or list(checkpoints) != sorted(
+        set(checkpoints)
+    ):
+        raise ValueError(
+            f"checkpoints must be increasing sample counts in [1, {n}], got "
+            f"{checkpoints}"
+        )
+    if _is_concrete(forgetting):
+        _check_forgetting(forgetting)
+    dtype = jnp.result_type(float, regressors, targets)
+    regressors = _first_bad_row_error(regressors.astype(dtype), "regressors")
+    targets = _first_bad_row_error(targets.astype(dtype), "targets")
+    est = RecursiveLeastSquares(forgetting, p0, theta0)
+    state = est.init(p, q, dtype)
+
+    saved, start = [], 0
+    for end in checkpoints + (n,):
+        state = _run_segment(
+            est, state, regressors[start:end], targets[start:end], int(block_size)
+        )
+        saved.append(state.theta)
+        start = end
+    theta_at = (
+        jnp.stack(saved[: len(checkpoints)])
+        if checkpoints
+        else jnp.zeros((0, p, q), dtype)
+    )
+    theta, P = saved[-1], state.P
+    ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(P))
+    if checkpoints:
+        ok = ok & jnp.all(jnp.isfinite(theta_at))
+    if throw:
+        ok = eqx.error_if(
+            ok,
+            ~ok,
+            "rls: the information matrix is not numerically positive definite (the "
+            "regressors are too ill-conditioned for this precision; use float64 or a "
+            "larger p0^-1); pass throw=False to get a flagged result instead",
+        )
+    return RLSResult(theta, P, theta_at, ok, checkpoints)
+
+
+def _run_segment(est, state, psi, y, block):
+    length = psi.shape[0]
+    n_blocks, rest = divmod(length, block)
+    if n_blocks:
+        head = n_blocks * block
+        psi_b = psi[:head].reshape(n_blocks, block, -1)
+        y_b = y[:head].reshape(n_blocks, block, -1)
+        # The Gram matrices of all blocks in one batched product: the flops leave the
+        # sequential loop, which keeps only the p x p recursion.
+        w = est._weights(block, psi.dtype)
+        weighted = psi_b if w is None else psi_b * w[:, None]
+        grams = jnp.einsum("kbi,kbj->kij", weighted, psi_b)
+        state, _ = lax.scan(
+            lambda s, b: (est._absorb(s, *b), None), state, (psi_b, y_b, grams)
+        )
+    if rest:
+        state = est.update(state, psi[length - rest :], y[length - rest :])
+    return state
