@@ -4,7 +4,6 @@ models, in JAX. Its first system is the coupled mass-spring-damper (CMSD) of
 Polynomial Structures" (equation numbers in the docstrings refer to that paper).
 """
 
-from . import _xla_workaround  # noqa: F401  (must run before any computation)
 from ._diagnostics import (
     CollinearGroup as CollinearGroup,
     RegressorDiagnostics as RegressorDiagnostics,

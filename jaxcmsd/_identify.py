@@ -19,7 +19,7 @@ def identify(
     p0=1e6,
     theta0=None,
     checkpoints=(),
-    block_size: int = 256,
+    block_size: int | None = None,
     throw: bool = True,
 ) -> tuple[PolynomialModel, RLSResult]:
     """Estimate the free coefficients of `structure` from `dataset` by RLS (eq. (7)).

@@ -10,7 +10,8 @@ information form is chosen because it is robust and fast: ``R`` only ever
 *accumulates* positive semi-definite terms (no subtraction that can make it indefinite
 after millions of float32 samples), so ``P = R^-1`` is symmetric positive definite by
 construction; the update needs no solve (``theta`` is a Cholesky solve, done when it
-is asked for: at the checkpoints and at the end).
+is asked for: at the checkpoints and at the end; the solves are `jaxcmsd._linalg`'s,
+not LAPACK's, which can deadlock when vmapped on CPU).
 
 **Blocks.** ``B`` samples are absorbed at once, ``R <- lam^B R + Psi^T W Psi`` with the
 forgetting weights ``W = diag(lam^(B-1-j))``, so the result does not depend on the
@@ -39,6 +40,8 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
+from ._linalg import cho_solve, cholesky, spd_inverse
+
 
 class RLSState(NamedTuple):
     """The evolving state of `RecursiveLeastSquares`: the information matrix and
@@ -52,14 +55,12 @@ class RLSState(NamedTuple):
     @property
     def theta(self) -> Float[Array, "p q"]:
         """The estimate ``theta_k = R_k^-1 b_k`` (a Cholesky solve)."""
-        chol = jnp.linalg.cholesky(self.information)
-        return jax.scipy.linalg.cho_solve((chol, True), self.information_vector)
+        return cho_solve(cholesky(self.information), self.information_vector)
 
     @property
     def P(self) -> Float[Array, "p p"]:
         """The covariance (gain) matrix of eq. (7)-(8), ``P = R^-1``."""
-        p = jnp.linalg.inv(self.information)
-        return 0.5 * (p + jnp.swapaxes(p, -1, -2))
+        return spd_inverse(cholesky(self.information))
 
 
 def _is_concrete(x) -> bool:
@@ -112,15 +113,14 @@ class RecursiveLeastSquares(eqx.Module):
                 f"p0 must be a scalar or of shape ({n_params}, {n_params}), got "
                 f"{p0.shape}"
             )
-        chol = jnp.linalg.cholesky(p0)
+        chol = cholesky(p0)
         asymmetric = jnp.any(jnp.abs(p0 - p0.T) > 1e-6 * jnp.max(jnp.abs(p0)))
         chol = eqx.error_if(
             chol,
             ~jnp.all(jnp.isfinite(chol)) | asymmetric,
             "p0 must be symmetric positive definite",
         )
-        r0 = jax.scipy.linalg.cho_solve((chol, True), eye)
-        return 0.5 * (r0 + r0.T)
+        return spd_inverse(chol)
 
     def _theta0(self, n_params: int, n_outputs: int, dtype):
         if self.theta0 is None:
@@ -167,8 +167,8 @@ class RecursiveLeastSquares(eqx.Module):
                 f"{y.shape}"
             )
         w = self._weights(psi.shape[0], r.dtype)
-        gram = psi.T @ psi if w is None else (psi.T * w) @ psi
-        return self._absorb(state, psi, y, gram)
+        weighted = psi if w is None else psi * w[:, None]
+        return self._absorb(state, psi.shape[0], weighted.T @ psi, weighted.T @ y)
 
     def _weights(self, b: int, dtype):
         """Forgetting weights ``lam^(b-1-j)`` of a block (oldest first); None for 1."""
@@ -177,20 +177,19 @@ class RecursiveLeastSquares(eqx.Module):
         lam = jnp.asarray(self.forgetting, dtype)
         return lam ** jnp.arange(b - 1, -1, -1, dtype=dtype)
 
-    def _absorb(self, state: RLSState, psi, y, gram) -> RLSState:
-        """`update` given the block's weighted Gram matrix ``Psi^T W Psi`` (which
-        `rls` computes for all blocks at once, outside the sequential loop)."""
+    def _absorb(self, state: RLSState, length: int, gram, cross) -> RLSState:
+        """Absorb a block of `length` samples given its weighted statistics
+        ``Psi^T W Psi`` and ``Psi^T W Y`` (which `rls` computes outside its loop)."""
         r, v = state.information, state.information_vector
         r0, theta0 = state.prior_information, state.theta0
-        w = self._weights(psi.shape[0], r.dtype)
-        if w is None:
+        if self._weights(1, r.dtype) is None:
             r = r + gram
-            v = v + psi.T @ y
+            v = v + cross
         else:
-            lam_b = jnp.asarray(self.forgetting, r.dtype) ** psi.shape[0]
+            lam_b = jnp.asarray(self.forgetting, r.dtype) ** length
             c = 1.0 - lam_b
             r = lam_b * r + gram + c * r0
-            v = lam_b * v + (psi.T * w) @ y + c * (r0 @ theta0)
+            v = lam_b * v + cross + c * (r0 @ theta0)
         return RLSState(0.5 * (r + r.T), v, r0, theta0)
 
 
@@ -217,28 +216,58 @@ class RLSResult(eqx.Module):
         return self.theta_at[self.checkpoints.index(k)]
 
 
-def _first_bad_row_error(x, name):
-    """Raise naming the first sample (row) of `x` that is not finite."""
-    bad_rows = ~jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim)))
-    if _is_concrete(x):
-        bad = np.nonzero(np.asarray(bad_rows))[0]
-        if bad.size:
-            raise ValueError(
-                f"{name} is not finite at sample {int(bad[0])} (and {bad.size - 1} "
-                "more)"
-            )
-        return x
-    # Under jit: one message per sample for moderate N, per range of samples beyond.
-    n = x.shape[0]
+def _bad_rows(x):
+    return ~jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim)))
+
+
+def _check_concrete_rows(x, name):
+    """Eager check (concrete arrays): `ValueError` naming the first bad sample."""
+    bad = np.nonzero(np.asarray(_bad_rows(x)))[0]
+    if bad.size:
+        raise ValueError(
+            f"{name} is not finite at sample {int(bad[0])} (and {bad.size - 1} more)"
+        )
+
+
+_NOT_PD = (
+    "rls: the information matrix is not numerically positive definite (the "
+    "regressors are too ill-conditioned for this precision, or too large; use "
+    "float64 or a larger p0^-1); pass throw=False to get a flagged result instead"
+)
+
+
+def _raise_if_failed(ok, regressors, targets):
+    """Under jit: if `ok` is false, raise naming the first non-finite sample of the
+    data (found only then, inside a `lax.cond`, so a successful run pays nothing
+    for it), or the loss of positive definiteness if the data are finite."""
+    n = regressors.shape[0]
     width = max(1, -(-n // 4096))
-    msgs = tuple(
-        f"{name} is not finite at sample {k}"
-        if width == 1
-        else f"{name} is not finite at a sample in [{k}, {min(k + width, n)})"
-        for k in range(0, n, width)
-    )
-    first = jnp.argmax(bad_rows) // width
-    return eqx.branched_error_if(x, jnp.any(bad_rows), first, msgs)
+    starts = range(0, n, width)
+
+    def names(name):
+        if width == 1:
+            return [f"{name} is not finite at sample {k}" for k in starts]
+        return [
+            f"{name} is not finite at a sample in [{k}, {min(k + width, n)})"
+            for k in starts
+        ]
+
+    msgs = (_NOT_PD, *names("regressors"), *names("targets"))
+    n_ranges = len(starts)
+
+    def locate():
+        bad_x, bad_y = _bad_rows(regressors), _bad_rows(targets)
+        index = jnp.where(
+            jnp.any(bad_x),
+            1 + jnp.argmax(bad_x) // width,
+            jnp.where(jnp.any(bad_y), 1 + n_ranges + jnp.argmax(bad_y) // width, 0),
+        )
+        return jnp.where(ok, 0, index)
+
+    # `unvmap_any` keeps the predicate unbatched under vmap, so the cond stays a cond.
+    failed = eqx.internal.unvmap_any(~ok)
+    index = lax.cond(failed, locate, lambda: jnp.zeros((), jnp.result_type(int)))
+    return eqx.branched_error_if(ok, ~ok, index, msgs)
 
 
 def rls(
@@ -249,10 +278,10 @@ def rls(
     p0=1e6,
     theta0=None,
     checkpoints=(),
-    block_size: int = 256,
+    block_size: int | None = None,
     throw: bool = True,
 ) -> RLSResult:
-    """Run RLS (eq. (7)) over a dataset with `lax.scan`; jit- and vmap-able.
+    """Run RLS (eq. (7)) over a dataset; jit- and vmap-able.
 
     **Arguments:**
 
@@ -264,19 +293,27 @@ def rls(
     - `theta0`: initial estimate `(p, q)` (default zeros).
     - `checkpoints`: sample counts k (1 <= k <= N) at which to keep the estimate
       (Table III uses 1000, 2500, 3000).
-    - `block_size`: samples absorbed per step (an exact block update; 1 is eq. (7)
-      sample by sample). Only speed and rounding depend on it.
-    - `throw`: if `True` (default) raise when the estimate is not finite (the
-      information matrix lost positive definiteness in this precision); if `False`
-      return it flagged by `.ok = False` instead, so a vmapped sweep carries on.
+    - `block_size`: samples absorbed per step of a `lax.scan` (an exact block
+      update; 1 is eq. (7) sample by sample). The default `None` absorbs everything
+      between two checkpoints at once, as one matrix product, the fastest form. Only
+      speed and rounding depend on it.
+    - `throw`: if `True` (default) raise when the estimate is not finite: naming the
+      first non-finite sample of the data, or saying that the information matrix
+      lost positive definiteness in this precision; if `False` return it flagged by
+      `.ok = False` instead, so that a vmapped sweep carries on.
 
     **Returns:** an `RLSResult` with `.theta` `(p, q)`, `.P` `(p, p)` and
     `.theta_at` for the checkpoints.
 
     **Raises:** `ValueError` at trace time for mismatched lengths or shapes, a
     forgetting factor outside (0, 1], a non-positive scalar `p0` or bad checkpoints,
-    and (for concrete arrays) non-finite data, naming the first bad sample; the same
-    checks run under `jit` through `eqx.error_if`.
+    and (for concrete arrays) non-finite data, naming the first bad sample; under
+    `jit` the value checks run through `eqx.error_if`.
+
+    **Batches.** `jax.vmap(rls)` runs many datasets at once. For very large batches
+    on CPU, `lax.map(..., batch_size=16)` over the datasets is faster still: it keeps
+    each chunk's data in cache between the two products that read it
+    (`benchmarks/rls.py` measures both).
     """
     regressors, targets = jnp.asarray(regressors), jnp.asarray(targets)
     if regressors.ndim != 2 or targets.ndim != 2:
@@ -291,8 +328,8 @@ def rls(
         )
     n, p = regressors.shape
     q = targets.shape[1]
-    if int(block_size) < 1:
-        raise ValueError(f"block_size must be >= 1, got {block_size}")
+    if block_size is not None and int(block_size) < 1:
+        raise ValueError(f"block_size must be >= 1 or None, got {block_size}")
     checkpoints = tuple(int(k) for k in checkpoints)
     if any(not 1 <= k <= n for k in checkpoints) or list(checkpoints) != sorted(
         set(checkpoints)
@@ -304,15 +341,17 @@ def rls(
     if _is_concrete(forgetting):
         _check_forgetting(forgetting)
     dtype = jnp.result_type(float, regressors, targets)
-    regressors = _first_bad_row_error(regressors.astype(dtype), "regressors")
-    targets = _first_bad_row_error(targets.astype(dtype), "targets")
+    regressors, targets = regressors.astype(dtype), targets.astype(dtype)
+    if throw and _is_concrete(regressors) and _is_concrete(targets):
+        _check_concrete_rows(regressors, "regressors")
+        _check_concrete_rows(targets, "targets")
     est = RecursiveLeastSquares(forgetting, p0, theta0)
     state = est.init(p, q, dtype)
 
     saved, start = [], 0
     for end in checkpoints + (n,):
         state = _run_segment(
-            est, state, regressors[start:end], targets[start:end], int(block_size)
+            est, state, regressors[start:end], targets[start:end], block_size
         )
         saved.append(state.theta)
         start = end
@@ -322,35 +361,42 @@ def rls(
         else jnp.zeros((0, p, q), dtype)
     )
     theta, P = saved[-1], state.P
+    # Non-finite data always reach the information matrix or vector (NaN and inf
+    # survive the sums: 0 * inf = NaN), so this one check also catches them.
     ok = jnp.all(jnp.isfinite(theta)) & jnp.all(jnp.isfinite(P))
     if checkpoints:
         ok = ok & jnp.all(jnp.isfinite(theta_at))
     if throw:
-        ok = eqx.error_if(
-            ok,
-            ~ok,
-            "rls: the information matrix is not numerically positive definite (the "
-            "regressors are too ill-conditioned for this precision; use float64 or a "
-            "larger p0^-1); pass throw=False to get a flagged result instead",
-        )
+        ok = _raise_if_failed(ok, regressors, targets)
     return RLSResult(theta, P, theta_at, ok, checkpoints)
+
+
+def _block_stats(est, psi, y):
+    """``Psi^T W [Psi, Y]`` of a block: its weighted Gram matrix and cross term in
+    one product (the data are read once)."""
+    p = psi.shape[-1]
+    w = est._weights(psi.shape[-2], psi.dtype)
+    weighted = psi if w is None else psi * w[:, None]
+    both = jnp.swapaxes(weighted, -1, -2) @ jnp.concatenate([psi, y], axis=-1)
+    return both[..., :p], both[..., p:]
 
 
 def _run_segment(est, state, psi, y, block):
     length = psi.shape[0]
-    n_blocks, rest = divmod(length, block)
-    if n_blocks:
-        head = n_blocks * block
-        psi_b = psi[:head].reshape(n_blocks, block, -1)
-        y_b = y[:head].reshape(n_blocks, block, -1)
-        # The Gram matrices of all blocks in one batched product: the flops leave the
-        # sequential loop, which keeps only the p x p recursion.
-        w = est._weights(block, psi.dtype)
-        weighted = psi_b if w is None else psi_b * w[:, None]
-        grams = jnp.einsum("kbi,kbj->kij", weighted, psi_b)
-        state, _ = lax.scan(
-            lambda s, b: (est._absorb(s, *b), None), state, (psi_b, y_b, grams)
-        )
+    if block is None or block >= length:
+        gram, cross = _block_stats(est, psi, y)
+        return est._absorb(state, length, gram, cross)
+    n_blocks, rest = divmod(length, int(block))
+    head = n_blocks * block
+    psi_b = psi[:head].reshape(n_blocks, block, -1)
+    y_b = y[:head].reshape(n_blocks, block, -1)
+    # The statistics of all blocks in one batched product: the flops leave the
+    # sequential loop, which keeps only the p x p recursion.
+    grams, crosses = _block_stats(est, psi_b, y_b)
+    state, _ = lax.scan(
+        lambda s, gc: (est._absorb(s, block, *gc), None), state, (grams, crosses)
+    )
     if rest:
-        state = est.update(state, psi[length - rest :], y[length - rest :])
+        gram, cross = _block_stats(est, psi[head:], y[head:])
+        state = est._absorb(state, rest, gram, cross)
     return state

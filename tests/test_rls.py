@@ -185,3 +185,17 @@ def test_mse_and_vaf_follow_eq9_eq10(key):
     np.testing.assert_allclose(jc.vaf(y, -5 * y), 0.0)
     with pytest.raises(ValueError, match="same shape"):
         jc.vaf(y, y[:, :2])
+
+
+def test_nonfinite_member_of_a_vmapped_batch_is_flagged_or_named(key):
+    x, y, _ = _data(key, n=120, p=4, q=2)
+    xs = jnp.stack([x, x.at[80, 1].set(jnp.nan), x])
+    ys = jnp.stack([y, y, y])
+    flagged = jax.jit(jax.vmap(lambda a, b: jc.rls(a, b, throw=False)))(xs, ys)
+    np.testing.assert_array_equal(flagged.ok, [True, False, True])
+    np.testing.assert_allclose(flagged.theta[0], flagged.theta[2])
+    assert np.all(np.isfinite(np.asarray(flagged.theta[0])))
+    # Eager, throw=False: flagged, not raised.
+    assert not bool(jc.rls(xs[1], ys[1], throw=False).ok)
+    with pytest.raises(RUNTIME_ERRORS, match="regressors is not finite at sample 80"):
+        jax.block_until_ready(jax.jit(jax.vmap(jc.rls))(xs, ys).theta)
