@@ -128,6 +128,7 @@ def main():
         1 + 1e-3 * jax.random.normal(jax.random.key(0), (args.batch, 1, 1))
     )
     ys = jnp.broadcast_to(y, (args.batch, n, q))
+
     def one(a, b):
         return jc.rls(a, b, block_size=args.block).theta
 

@@ -4,16 +4,30 @@ models, in JAX. Its first system is the coupled mass-spring-damper (CMSD) of
 Polynomial Structures" (equation numbers in the docstrings refer to that paper).
 """
 
+from ._closed_loop import (
+    BatchRollout as BatchRollout,
+    PolynomialClosedLoop as PolynomialClosedLoop,
+)
+from ._controllers import (
+    LinearController as LinearController,
+    PolynomialController as PolynomialController,
+)
+from ._dare import solve_dare as solve_dare
 from ._diagnostics import (
     CollinearGroup as CollinearGroup,
     RegressorDiagnostics as RegressorDiagnostics,
     regressor_diagnostics as regressor_diagnostics,
 )
 from ._experiments import (
+    PAPER_X0 as PAPER_X0,
     Dataset as Dataset,
     add_measurement_noise as add_measurement_noise,
     paper_experiment as paper_experiment,
     run_experiment as run_experiment,
+)
+from ._gains import (
+    closed_loop_coefficients as closed_loop_coefficients,
+    kronecker_gains as kronecker_gains,
 )
 from ._identify import (
     ModelFit as ModelFit,
@@ -30,6 +44,7 @@ from ._kron import (
     unique_monomials as unique_monomials,
     unique_to_kron as unique_to_kron,
 )
+from ._lqr import dlqr as dlqr, lqr_gain as lqr_gain
 from ._metrics import mse as mse, vaf as vaf
 from ._model import PolynomialModel as PolynomialModel
 from ._plant import (
@@ -44,6 +59,11 @@ from ._rls import (
     RLSState as RLSState,
     rls as rls,
 )
+from ._rollout import (
+    Rollout as Rollout,
+    rollout_model as rollout_model,
+    rollout_plant as rollout_plant,
+)
 from ._signals import (
     multisine as multisine,
     multisine_frequencies as multisine_frequencies,
@@ -54,6 +74,7 @@ from ._simulate import simulate_plant as simulate_plant
 from ._status import (
     ESCAPED as ESCAPED,
     NONFINITE as NONFINITE,
+    NOT_CONVERGED as NOT_CONVERGED,
     SOLVER_FAILED as SOLVER_FAILED,
     SUCCESS as SUCCESS,
     status_name as status_name,

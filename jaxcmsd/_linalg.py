@@ -20,7 +20,7 @@ differentiable (fixed trip counts).
 
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 
 def cholesky(a: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
@@ -90,3 +90,141 @@ def spd_inverse(low: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
     eye = jnp.broadcast_to(jnp.eye(n, dtype=low.dtype), low.shape)
     inv = cho_solve(low, eye)
     return 0.5 * (inv + jnp.swapaxes(inv, -1, -2))
+
+
+def lu_factor(
+    a: Float[Array, "*batch n n"],
+) -> tuple[Float[Array, "*batch n n"], Int[Array, "*batch n"]]:
+    """LU factorisation with partial pivoting, ``a[perm] = L U``.
+
+    **Arguments:**
+
+    - `a`: square matrices, shape `(*batch, n, n)`.
+
+    **Returns:** `(lu, perm)`: `lu` `(*batch, n, n)` holds ``U`` in its upper triangle
+    and the multipliers of the unit lower-triangular ``L`` below the diagonal (the
+    LAPACK ``getrf`` layout); `perm` `(*batch, n)` is the row permutation, so that
+    ``a[..., perm, :] = L U``. A singular `a` gives a zero pivot, and `lu_solve`
+    then returns inf/NaN (callers flag it with `jnp.isfinite`).
+    """
+    a = jnp.asarray(a)
+    n = a.shape[-1]
+    idx = jnp.arange(n)
+    perm0 = jnp.broadcast_to(idx, a.shape[:-1])
+
+    def column(k, carry):
+        lu, perm = carry
+        # Pivot: the largest |entry| of column k at or below the diagonal.
+        candidates = jnp.where(idx >= k, jnp.abs(lu[..., :, k]), -1)
+        p = jnp.argmax(candidates, axis=-1)
+        is_p = idx == p[..., None]
+        row_k, row_p = lu[..., k, :], jnp.sum(jnp.where(is_p[..., None], lu, 0), -2)
+        lu = jnp.where(
+            (idx == k)[:, None],
+            row_p[..., None, :],
+            jnp.where(is_p[..., None], row_k[..., None, :], lu),
+        )
+        perm_k = perm[..., k]
+        perm_p = jnp.sum(jnp.where(is_p, perm, 0), -1)
+        perm = jnp.where(
+            idx == k, perm_p[..., None], jnp.where(is_p, perm_k[..., None], perm)
+        )
+        # Eliminate below the pivot.
+        below = idx > k
+        mult = jnp.where(below, lu[..., :, k] / lu[..., k, k, None], 0)
+        pivot_row = jnp.where(below, lu[..., k, :], 0)
+        lu = lu - mult[..., :, None] * pivot_row[..., None, :]
+        lu = jnp.where((below[:, None]) & (idx == k)[None, :], mult[..., :, None], lu)
+        return lu, perm
+
+    return lax.fori_loop(0, n, column, (a, perm0))
+
+
+def lu_solve(
+    lu: Float[Array, "*batch n n"],
+    perm: Int[Array, "*batch n"],
+    b: Float[Array, "*batch n k"],
+) -> Float[Array, "*batch n k"]:
+    """``a^-1 b`` given ``(lu, perm) = lu_factor(a)``."""
+    lu, b = jnp.asarray(lu), jnp.asarray(b)
+    n = lu.shape[-1]
+    b = jnp.take_along_axis(b, perm[..., :, None], axis=-2)
+
+    def forward(i, y):
+        # Unit lower triangle: rows >= i of y are still the permuted b.
+        low = jnp.where(jnp.arange(n) < i, lu[..., i, :], 0)
+        r = b[..., i, :] - jnp.einsum("...j,...jk->...k", low, y)
+        return y.at[..., i, :].set(r)
+
+    def backward(t, x):
+        i = n - 1 - t
+        up = jnp.where(jnp.arange(n) > i, lu[..., i, :], 0)
+        r = y[..., i, :] - jnp.einsum("...j,...jk->...k", up, x)
+        return x.at[..., i, :].set(r / lu[..., i, i, None])
+
+    y = lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+    return lax.fori_loop(0, n, backward, jnp.zeros_like(b))
+
+
+def solve(
+    a: Float[Array, "*batch n n"], b: Float[Array, "*batch n k"]
+) -> Float[Array, "*batch n k"]:
+    """``a^-1 b`` for a general square `a` (LU with partial pivoting), as
+    `jnp.linalg.solve` with a matrix right-hand side.
+
+    **Arguments:**
+
+    - `a`: nonsingular matrices, shape `(*batch, n, n)`.
+    - `b`: right-hand sides, shape `(*batch, n, k)` (the same leading shape as `a`).
+
+    **Returns:** the solution, shape `(*batch, n, k)`; inf/NaN where `a` is
+    (numerically) singular.
+    """
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    if a.ndim < 2 or a.shape[-1] != a.shape[-2]:
+        raise ValueError(f"solve needs square matrices a, got shape {a.shape}")
+    if b.ndim != a.ndim or b.shape[:-2] != a.shape[:-2] or b.shape[-2] != a.shape[-1]:
+        raise ValueError(
+            f"solve needs b of shape (*batch, n, k) matching a {a.shape}; got {b.shape}"
+        )
+    lu, perm = lu_factor(a)
+    return lu_solve(lu, perm, b)
+
+
+def spectral_radius(
+    a: Float[Array, "*batch n n"], squarings: int = 60
+) -> Float[Array, "*batch"]:
+    """The spectral radius ``max |eig(a)|`` without an eigensolver, by Gelfand's
+    formula ``rho = lim |a^k|^(1/k)`` with ``k = 2^squarings``.
+
+    The powers are formed by repeated squaring, each square rescaled to unit norm
+    (the logarithms of the scales are summed), so nothing overflows. With the
+    default 60 squarings the factor ``C^(1/k)`` that a Jordan block or a
+    non-normal `a` contributes is 1 to working precision; the estimate is as
+    accurate as the eigenvalues of `a` are well conditioned. It is not meant to be
+    differentiated (the gradient is stopped).
+
+    **Arguments:**
+
+    - `a`: square matrices, shape `(*batch, n, n)`.
+    - `squarings`: number of squarings (static).
+
+    **Returns:** the spectral radii, shape `(*batch,)` (0 for a nilpotent `a`).
+    """
+    a = lax.stop_gradient(jnp.asarray(a))
+
+    def norm(p):
+        return jnp.sqrt(jnp.sum(p * p, axis=(-2, -1)))
+
+    def step(j, carry):
+        p, log_rho = carry
+        c = norm(p)
+        safe = jnp.where(c > 0, c, 1)
+        # p_j = a^(2^j) / scale; |a^(2^j)|^(2^-j) accumulates 2^-j log c_j.
+        log_rho = log_rho + jnp.where(c > 0, jnp.log(safe), -jnp.inf) * 0.5**j
+        p = p / safe[..., None, None]
+        return p @ p, log_rho
+
+    zero = jnp.zeros(a.shape[:-2], a.dtype)
+    _, log_rho = lax.fori_loop(0, squarings, step, (a, zero))
+    return jnp.exp(log_rho)

@@ -163,6 +163,93 @@ def _noise_section(ns) -> str:
     )
 
 
+def _matrix(m, digits=4) -> str:
+    return "<br>".join("[" + ", ".join(_g(v, digits) for v in row) + "]" for row in m)
+
+
+def _control_section(report) -> str:
+    k1, k2 = report["K1"], report["K2"]
+    out = [
+        _table(
+            ["K1", "value"],
+            [
+                ["paper (printed)", _matrix(k1["paper"])],
+                ["dlqr on Table III (k = 3000)", _matrix(k1["from_table3_matrices"])],
+                [
+                    "dlqr on our paper-structure model",
+                    _matrix(k1["from_our_paper_structure_model"]),
+                ],
+                ["dlqr on our degree-3 model", _matrix(k1["from_our_degree3_model"])],
+            ],
+        ),
+        "\nMax |K1 (Table III) - K1 (paper)| = "
+        f"{_g(k1['max_abs_error_vs_paper'], 3)}. {k1['note']}\n",
+        f"\nK2 (ours, from the printed K1) vs the paper's: max |difference| = "
+        f"{_g(k2['max_abs_difference'], 3)}; max |B0^T C_2| = "
+        f"{_g(k2['range_of_B0_residual'], 3)}. {k2['note']}\n\n",
+        _table(
+            ["K2 row", "paper", "ours"],
+            [
+                [
+                    str(i + 1),
+                    _matrix([k2["paper"][i]], 3),
+                    _matrix([k2["ours_from_printed_k1"][i]], 3),
+                ]
+                for i in range(2)
+            ],
+        ),
+    ]
+    cl = report["closed_loop"]
+    out.append(
+        f"\n### Closed loop on the true plant ({cl['convention']} convention, "
+        f"X0 = {cl['x0']}, {cl['n_steps']} steps)\n\n"
+        f"Cost {cl['cost']}. Independent check for the printed K1: cost "
+        f"{cl['independent_check']['cost']}, max |u| "
+        f"{cl['independent_check']['max_abs_u']}.\n\n"
+    )
+    out.append(
+        _table(
+            ["design", "status", "cost", "max abs u1", "max abs u2", "final max abs x"],
+            [
+                [
+                    name,
+                    r["status"],
+                    _g(r["cost"], 6),
+                    _g(r["max_abs_u"][0]),
+                    _g(r["max_abs_u"][1]),
+                    _g(r["final_max_abs_x"], 3),
+                ]
+                for name, r in cl["runs"].items()
+            ],
+        )
+    )
+    roa = report["region_of_attraction"]
+    g = roa["grid"]
+    out.append(
+        f"\n### Region of attraction ({g['n']}x{g['n']} grid over "
+        f"[-{g['extent']}, {g['extent']}]^2 of (x1, x2) at rest, "
+        f"{roa['horizon_s']} s; converged = {roa['converged']})\n\n"
+    )
+    out.append(
+        _table(
+            ["design", "fraction converged", "within [-4, 4]^2", "statuses"],
+            [
+                [
+                    r["design"],
+                    f"{100 * r['fraction']:.1f} %",
+                    f"{100 * r['fraction_within_4']:.1f} %",
+                    ", ".join(f"{k}: {v}" for k, v in r["counts"].items()),
+                ]
+                for r in roa["rows"]
+            ],
+        )
+    )
+    out.append(f"\nIndependent check: {roa['independent_check']}.\n")
+    if "finding" in roa:
+        out.append(f"\n{roa['finding']}\n")
+    return "".join(out)
+
+
 def report_markdown(report: dict) -> str:
     """Render `report` (as written to `report.json`) as Markdown."""
     t = report["timings"]
@@ -199,6 +286,9 @@ def report_markdown(report: dict) -> str:
     parts.append(_beyond_section(report["beyond_paper"]))
     parts.append("\n## Measurement noise and forgetting\n")
     parts.append(_noise_section(report["noise_study"]))
+    if "K1" in report:
+        parts.append("\n## Control: K1, K2, closed loops (eq. (18), (20), (23))\n")
+        parts.append(_control_section(report))
     parts.append("\n## Figures\n")
     for name, f in report["figures"].items():
         parts.append(f"![{name}]({f})\n")

@@ -75,3 +75,69 @@ def plot_identification(ts, real, models: dict, state: int, path, title: str) ->
         )
     finally:
         plt.close(fig)
+
+
+def _save(fig, path, plt) -> Path:
+    try:
+        return _atomic_write(
+            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
+        )
+    finally:
+        plt.close(fig)
+
+
+def plot_control_signals(ts, runs: dict, path) -> Path:
+    """Figure 4: the control signals u1, u2 of closed loops (name -> `Rollout`)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    ts = np.asarray(ts)
+    for name, out in runs.items():
+        inputs = np.asarray(out.inputs)
+        for i, ax in enumerate(axes):
+            ax.step(ts[:-1], inputs[:, i], where="post", lw=1.1, label=name)
+    for i, ax in enumerate(axes):
+        ax.set_ylabel(f"$u_{i + 1}$ (N)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle("Figure 4: control signals on the true plant (Table III convention)")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_closed_loop_states(ts, runs: dict, path) -> Path:
+    """Figure 5: closed-loop x1 and x2 on the true plant."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    ts = np.asarray(ts)
+    for name, out in runs.items():
+        states = np.asarray(out.states)
+        for ax, i in zip(axes, (0, 2)):
+            ax.plot(ts, states[:, i], lw=1.1, label=name)
+    for ax, i in zip(axes, (0, 2)):
+        ax.set_ylabel(_LABELS[i])
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle("Figure 5: closed-loop x1, x2 on the true plant")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_region_of_attraction(grid, maps: dict, path) -> Path:
+    """Converged (filled) initial displacements (x1, x2) per design."""
+    plt = _pyplot()
+    k = len(maps)
+    fig, axes = plt.subplots(1, k, figsize=(3.2 * k, 3.4), sharey=True)
+    axes = np.atleast_1d(axes)
+    g = np.asarray(grid)
+    extent = (g[0], g[-1], g[0], g[-1])
+    for ax, (name, status) in zip(axes, maps.items()):
+        ok = (np.asarray(status) == 0).astype(float)
+        ax.imshow(ok.T, origin="lower", extent=extent, cmap="Greens", vmin=0, vmax=1.3)
+        ax.set_title(f"{name}\n{100 * ok.mean():.1f} % converge", fontsize=8)
+        ax.set_xlabel(r"$x_1(0)$ (m)")
+    axes[0].set_ylabel(r"$x_2(0)$ (m)")
+    fig.suptitle("Region of attraction on the true plant (30 s, max |x| < 1e-3)")
+    fig.tight_layout()
+    return _save(fig, path, plt)

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _studies
+from . import _studies, paper
 from ._io import _atomic_write, save_json, save_npz
 from ._plant import CMSDParams
 
@@ -25,6 +25,9 @@ class ReproduceConfig:
     n_samples: int = 3000
     n_realisations: int = 100
     seed: int = 0
+    roa_grid: int = 41
+    roa_extent: float = 6.0
+    control_steps: int = 3000
 
     def __post_init__(self):
         if self.precision not in ("float32", "float64"):
@@ -34,6 +37,8 @@ class ReproduceConfig:
         if self.quick:
             object.__setattr__(self, "n_samples", min(self.n_samples, 500))
             object.__setattr__(self, "n_realisations", min(self.n_realisations, 8))
+            object.__setattr__(self, "roa_grid", min(self.roa_grid, 7))
+            object.__setattr__(self, "control_steps", min(self.control_steps, 1000))
 
 
 class _Stages:
@@ -84,7 +89,8 @@ def reproduce(
     """Run the pipeline and write its files into `out_dir`; return the report dict.
 
     Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
-    ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``report.json`` and
+    ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
+    ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``, ``report.json`` and
     ``report.md``.
     """
     stream = sys.stdout if stream is None else stream
@@ -150,8 +156,64 @@ def reproduce(
         n_realisations=config.n_realisations,
     )
 
-    # 3. Figures.
-    from ._plots import plot_identification, plot_open_loop
+    # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
+    from . import _control_studies as cs
+
+    cubic = stages.run(
+        "degree-3 identification on the Table III plant (for K3)",
+        cs.degree3_model,
+        n,
+        dtype,
+    )
+    gains = stages.run(
+        "design: dlqr K1 (eq. (18)), Kronecker gains K2, K3 (eq. (20))",
+        cs.gains,
+        idents[cs.CONVENTION].model,
+        cubic,
+        dtype,
+    )
+    designs = cs.designs_for(gains)
+    loop_designs = {
+        k: designs[k]
+        for k in ("printed K1", "printed K1 + printed K2", "printed K1 + our K2")
+    }
+    closed_loop, loop_runs = stages.run(
+        "the paper's closed loop on the true plant",
+        cs.paper_loop,
+        loop_designs,
+        config.control_steps,
+        dtype,
+    )
+    roa_designs = {
+        k: designs[k]
+        for k in (
+            "printed K1",
+            "printed K1 + printed K2",
+            "paper-structure model: K1 + K2",
+            "degree-3 model: K1",
+            "degree-3 model: K1 + K2 + K3",
+        )
+    }
+    roa, (roa_grid, roa_maps) = stages.run(
+        f"region of attraction ({config.roa_grid}x{config.roa_grid} grid x "
+        f"{len(roa_designs)} designs, vmapped)",
+        cs.region_of_attraction,
+        roa_designs,
+        config.roa_grid,
+        config.roa_extent,
+        config.control_steps,
+        dtype,
+    )
+    roa["finding"] = cs.roa_finding(roa, gains["k2_json"])
+
+    # 4. Figures.
+    from ._plots import (
+        plot_closed_loop_states,
+        plot_control_signals,
+        plot_identification,
+        plot_open_loop,
+        plot_region_of_attraction,
+    )
 
     paper_ident = idents["printed"]
     data = paper_ident.dataset
@@ -179,6 +241,13 @@ def reproduce(
                 f"Open loop {label}: plant vs free-run models (printed convention)",
             )
 
+        loop_ts = np.arange(config.control_steps + 1) * paper.TE
+        plot_control_signals(loop_ts, loop_runs, out / "fig4_control.png")
+        plot_closed_loop_states(loop_ts, loop_runs, out / "fig5_closed_loop.png")
+        plot_region_of_attraction(
+            roa_grid, roa_maps, out / "fig_region_of_attraction.png"
+        )
+
     stages.run("figures", figures)
     stages.timings["total"] = round(time.perf_counter() - start, 3)
     report = {
@@ -188,10 +257,17 @@ def reproduce(
         "diagnostics": diagnostics,
         "beyond_paper": beyond,
         "noise_study": noise,
+        "K1": gains["json"],
+        "K2": gains["k2_json"],
+        "closed_loop": closed_loop,
+        "region_of_attraction": roa,
         "figures": {
             "open_loop": "fig_open_loop.png",
             "fig2_x1": "fig2_x1.png",
             "fig3_x2": "fig3_x2.png",
+            "fig4_control": "fig4_control.png",
+            "fig5_closed_loop": "fig5_closed_loop.png",
+            "region_of_attraction": "fig_region_of_attraction.png",
         },
         "timings": stages.timings,
         "versions": _versions(),

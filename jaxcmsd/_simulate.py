@@ -207,23 +207,11 @@ def _simulate_plant(
             raise ValueError(f"dt must be a scalar, got shape {dt.shape}")
         dtype = _float_dtype(x0, u)
 
-    default_rtol, default_atol = _DEFAULT_TOLERANCES[jnp.dtype(dtype).itemsize]
-    if stepsize_controller is None:
-        stepsize_controller = diffrax.PIDController(
-            rtol=default_rtol if rtol is None else rtol,
-            atol=default_atol if atol is None else atol,
-        )
-    solver = diffrax.Dopri8() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    solver, solve_kwargs = _solver_setup(
+        dtype, solver, rtol, atol, stepsize_controller, adjoint, escape_radius
+    )
     params = params.check().astype(dtype)
     x0 = _check_finite(x0.astype(dtype), "x0")
-    event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > escape_radius)
-    solve_kwargs = dict(
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        event=event,
-        throw=False,
-    )
 
     if continuous:
         states, code = _simulate_continuous(
@@ -233,43 +221,84 @@ def _simulate_plant(
         u = _check_finite(u.astype(dtype), "u")
         dt = dt.astype(dtype)
         dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
-        states, code = _simulate_zoh(
+        states, _, code = zoh_scan(
             params,
             x0,
-            u,
             dt,
             solver,
             512 if max_steps is None else max_steps,
             solve_kwargs,
+            lambda x, u_k: u_k,
+            u,
         )
     if return_status:
         return states, code
     return _raise_on_failure(states, code)
 
 
-def _simulate_zoh(params, x0, u, dt, solver, max_steps, solve_kwargs):
+def _solver_setup(dtype, solver, rtol, atol, stepsize_controller, adjoint, radius):
+    """The solver and `diffeqsolve` keywords shared by every plant integration:
+    defaults by dtype, and the escape event."""
+    default_rtol, default_atol = _DEFAULT_TOLERANCES[jnp.dtype(dtype).itemsize]
+    if stepsize_controller is None:
+        stepsize_controller = diffrax.PIDController(
+            rtol=default_rtol if rtol is None else rtol,
+            atol=default_atol if atol is None else atol,
+        )
+    solver = diffrax.Dopri8() if solver is None else solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > radius)
+    return solver, dict(
+        stepsize_controller=stepsize_controller,
+        adjoint=adjoint,
+        event=event,
+        throw=False,
+    )
+
+
+def zoh_scan(
+    params, x0, dt, solver, max_steps, solve_kwargs, input_fn, xs, length=None
+):
+    """Integrate the plant over sample intervals with the input held on each.
+
+    `input_fn(x_k, xs_k)` gives the input held on ``[k dt, (k+1) dt)`` from the
+    state at its start (a feedback law) and the scanned `xs_k` (a given input
+    sequence); `xs` may be `None` with `length` steps. Returns the states
+    `(N+1, 4)`, the inputs applied `(N, 2)` and the status; after a failure the
+    states are held and the inputs are zero.
+    """
     term = diffrax.ODETerm(lambda t, y, args: cmsd_vector_field(args[0], y, args[1]))
     zero = jnp.zeros((), dt.dtype)
 
-    def interval(carry, u_k):
+    def interval(carry, xs_k):
         x, code = carry
         alive = code == st.SUCCESS
+        u_k = jnp.asarray(input_fn(x, xs_k), x.dtype)
+        u_k = jnp.where(alive, u_k, 0.0)
         # A member that has already failed integrates the zero state (one cheap step),
         # so that under vmap it does not hold the batch's while-loop hostage.
         y0 = jnp.where(alive, x, 0.0)
-        args = (params, jnp.where(alive, u_k, 0.0))
         # The plant is autonomous: every interval is integrated over [0, dt].
         sol = diffrax.diffeqsolve(
-            term, solver, zero, dt, dt, y0, args, max_steps=max_steps, **solve_kwargs
+            term,
+            solver,
+            zero,
+            dt,
+            dt,
+            y0,
+            (params, u_k),
+            max_steps=max_steps,
+            **solve_kwargs,
         )
         y1 = sol.ys[-1]
         code = jnp.where(alive, _classify(sol.result, y1), code)
+        code = jnp.where(jnp.all(jnp.isfinite(u_k)), code, st.NONFINITE)
         x = jnp.where(code == st.SUCCESS, y1, x)
-        return (x, code), x
+        return (x, code), (x, u_k)
 
     init = (x0, jnp.asarray(st.SUCCESS, jnp.int32))
-    (_, code), xs = lax.scan(interval, init, u)
-    return jnp.concatenate([x0[None], xs]), code
+    (_, code), (xs_out, us) = lax.scan(interval, init, xs, length=length)
+    return jnp.concatenate([x0[None], xs_out]), us, code
 
 
 def _simulate_continuous(params, x0, u_fn: Callable, ts, solver, max_steps, kw):

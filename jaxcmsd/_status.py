@@ -16,12 +16,17 @@ ESCAPED = 1
 SOLVER_FAILED = 2
 #: A non-finite value appeared in the state or the input.
 NONFINITE = 3
+#: Closed loops only: the run stayed bounded and finite but its final state is not
+#: within the convergence tolerance (not stabilised in the horizon). A closed loop
+#: that does converge reports `SUCCESS`; one that diverges reports `ESCAPED`.
+NOT_CONVERGED = 4
 
 STATUS_NAMES = {
     SUCCESS: "success",
     ESCAPED: "escaped",
     SOLVER_FAILED: "solver_failed",
     NONFINITE: "nonfinite",
+    NOT_CONVERGED: "not_converged",
 }
 
 
@@ -33,8 +38,8 @@ def status_name(code) -> str | np.ndarray:
     - `code`: an integer status (Python int or array of any shape) as returned by
       [`jaxcmsd.simulate_plant`][] with `return_status=True`.
 
-    **Returns:** `"success"`, `"escaped"`, `"solver_failed"` or `"nonfinite"` (a NumPy
-    array of such strings for array input).
+    **Returns:** `"success"`, `"escaped"`, `"solver_failed"`, `"nonfinite"` or
+    `"not_converged"` (a NumPy array of such strings for array input).
 
     **Raises:** `ValueError` for a code that is not one of the above.
     """

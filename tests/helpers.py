@@ -59,3 +59,30 @@ def scipy_continuous(params, x0, u_fn, ts, rtol=1e-11, atol=1e-13):
         atol=atol,
     )
     return sol.y.T
+
+
+def scipy_closed_loop(params, gain_fn, x0, n_steps, dt, rtol=1e-11, atol=1e-13):
+    """Sampled-data closed loop with SciPy DOP853: u_k = gain_fn(x_k) held over each
+    interval. Returns states (N+1, 4) and inputs (N, 2)."""
+    p = params_dict(params)
+    xs, us = [np.asarray(x0, dtype=np.float64)], []
+    for _ in range(n_steps):
+        u = np.asarray(gain_fn(xs[-1]), dtype=np.float64)
+        sol = solve_ivp(
+            lambda t, y: cmsd_rhs_numpy(p, y, u),
+            (0.0, dt),
+            xs[-1],
+            method="DOP853",
+            rtol=rtol,
+            atol=atol,
+        )
+        xs.append(sol.y[:, -1])
+        us.append(u)
+    return np.array(xs), np.array(us)
+
+
+def kron_power_numpy(x, i):
+    out = np.ones(1)
+    for _ in range(i):
+        out = np.kron(out, x)
+    return out

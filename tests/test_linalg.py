@@ -70,9 +70,7 @@ def test_vmapped_rls_and_identify_contain_no_lapack_call():
     def fit(x, y):
         return jc.rls(x, y, checkpoints=(50,), throw=False).theta
 
-    calls = _custom_calls(
-        jax.vmap(fit), jnp.ones((3, 100, 6)), jnp.ones((3, 100, 2))
-    )
+    calls = _custom_calls(jax.vmap(fit), jnp.ones((3, 100, 6)), jnp.ones((3, 100, 2)))
     assert not any("lapack" in c for c in calls), calls
     # Guard the guard: the same check does see LAPACK where it is used.
     calls = _custom_calls(jax.vmap(jnp.linalg.cholesky), jnp.ones((3, 4, 4)))

@@ -37,15 +37,33 @@ def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
         "table2",
         "table3",
         "diagnostics",
+        "K1",
+        "K2",
+        "closed_loop",
+        "region_of_attraction",
         "timings",
         "versions",
         "config",
     }
     assert report["diagnostics"]["printed"]["rank"] == 13
+    assert report["K1"]["max_abs_error_vs_paper"] < 0.05
+    assert report["K2"]["range_of_B0_residual"] < 1e-9
+    printed = report["closed_loop"]["runs"]["printed K1"]
+    assert printed["status"] == "success"
+    assert abs(printed["max_abs_u"][0] - 5.83) < 0.01
+    rows = {r["design"]: r for r in report["region_of_attraction"]["rows"]}
+    assert len(rows) >= 3 and all(0 <= r["fraction"] <= 1 for r in rows.values())
     assert set(report["table3"]) == {"printed", "table3"}
     md = (tmp_path / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and "rank 13 of 19" in md
-    for fig in ("fig2_x1.png", "fig3_x2.png"):
+    assert "Region of attraction" in md and "K2 row" in md
+    for fig in (
+        "fig2_x1.png",
+        "fig3_x2.png",
+        "fig4_control.png",
+        "fig5_closed_loop.png",
+        "fig_region_of_attraction.png",
+    ):
         assert (tmp_path / fig).read_bytes().startswith(b"\x89PNG")
     for convention in ("printed", "table3"):
         arrays, header = load_npz(tmp_path / f"paper_experiment_{convention}.npz")

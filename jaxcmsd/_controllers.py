@@ -1,0 +1,80 @@
+"""State-feedback laws as pytrees: linear ``U = -K_1 X`` (eq. (15)) and polynomial
+``U = -sum_j K_j X^[j]`` (eq. (12), (23)), optionally saturated.
+
+A controller is an `eqx.Module` whose gains are leaves: it can be vmapped over
+(a batch of designs), differentiated (the tuning of Q/R differentiates through the
+gains) and passed to the rollouts of `jaxcmsd._rollout`.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._kron import kron_power
+
+
+def _saturate(u, u_max):
+    if u_max is None:
+        return u
+    u_max = jnp.asarray(u_max, u.dtype)
+    return jnp.clip(u, -u_max, u_max)
+
+
+def _check_u_max(u_max, m: int):
+    if u_max is None:
+        return None
+    u_max = jnp.asarray(u_max)
+    if u_max.shape not in ((), (m,)):
+        raise ValueError(
+            f"u_max must be a scalar or of shape ({m},), got {u_max.shape}"
+        )
+    return u_max
+
+
+class LinearController(eqx.Module):
+    """``U = sat(-K X)``, eq. (15).
+
+    **Fields:** `K` shape `(m, n)`; `u_max` `None` (no saturation), a scalar or
+    shape `(m,)`: each input is clipped to ``[-u_max_i, u_max_i]``.
+    """
+
+    K: jnp.ndarray
+    u_max: jnp.ndarray | None = None
+
+    def __init__(self, K, u_max=None):
+        self.K = jnp.asarray(K)
+        if self.K.ndim != 2:
+            raise ValueError(f"K must have shape (m, n), got {self.K.shape}")
+        self.u_max = _check_u_max(u_max, self.K.shape[0])
+
+    def __call__(self, x):
+        """The input for state `x` `(n,)`; returns shape `(m,)`."""
+        return _saturate(-self.K @ x, self.u_max)
+
+
+class PolynomialController(eqx.Module):
+    """``U = sat(-sum_{j=1}^r K_j X^[j])``, eq. (12) (eq. (23) is ``r = 2``).
+
+    **Fields:** `gains` a tuple ``(K_1, ..., K_r)``, ``K_j`` of shape `(m, n^j)`
+    (e.g. from [`jaxcmsd.kronecker_gains`][]); `u_max` as in `LinearController`.
+
+    **Raises:** `ValueError` if the gains' shapes do not fit.
+    """
+
+    gains: tuple
+    u_max: jnp.ndarray | None = None
+
+    def __init__(self, gains, u_max=None):
+        gains = tuple(jnp.asarray(k) for k in gains)
+        if not gains or gains[0].ndim != 2:
+            raise ValueError("gains must start with K_1 of shape (m, n)")
+        m, n = gains[0].shape
+        for j, k in enumerate(gains, start=1):
+            if k.shape != (m, n**j):
+                raise ValueError(f"K_{j} must have shape ({m}, {n**j}), got {k.shape}")
+        self.gains = gains
+        self.u_max = _check_u_max(u_max, m)
+
+    def __call__(self, x):
+        """The input for state `x` `(n,)`; returns shape `(m,)`."""
+        u = -sum(k @ kron_power(x, j) for j, k in enumerate(self.gains, start=1))
+        return _saturate(u, self.u_max)

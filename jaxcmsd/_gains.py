@@ -1,0 +1,116 @@
+"""Higher-order Kronecker feedback gains K_j (eq. (12), (13), (20); ERRATA note 2).
+
+**Derivation.** Take the model of eq. (1)-(3),
+``X+ = sum_{i>=1} A_i X^[i] + sum_{i>=0} B_i (I_m (x) X^[i]) U``, and the polynomial
+feedback of eq. (12), ``U = -sum_{j>=1} K_j X^[j]`` with ``K_j`` of shape
+`(m, n^j)`. The identity ``(I_m (x) X^[i]) K_j X^[j] = (K_j (x) I_{n^i}) X^[i+j]``
+(`kron_gain_lift`) turns every product of an input term and a gain into a single
+Kronecker power, so the closed loop (eq. (13)) is itself polynomial,
+``X+ = sum_{p>=1} C_p X^[p]``, with
+
+    C_1 = A_1 - B_0 K_1,
+    C_p = A_p - B_0 K_p - sum_{i=1}^{p-1} B_i (K_{p-i} (x) I_{n^i}),   p >= 2,
+
+where ``A_p = 0`` beyond the model's degree, ``B_i = 0`` beyond its input degree and
+``K_p = 0`` beyond the controller's. ``K_1`` is the DLQR gain (eq. (18)). Each
+``K_p``, ``p >= 2``, enters ``C_p`` only through ``B_0 K_p``, so the best it can do is
+remove the part of ``C_p`` in the range of ``B_0``: the least-squares choice
+
+    K_p = B_0^+ (A_p - sum_{i=1}^{p-1} B_i (K_{p-i} (x) I_{n^i})),
+
+which makes ``B_0^T C_p = 0``. This is eq. (20) with two corrections: the printed
+index ``K_{1-i}`` must read ``K_{p-i}``, and the printed signs (a leading minus, a
+``+`` inside the bracket) are those of the law ``U = +sum K_j X^[j]``; with eq. (12)'s
+``U = -sum K_j X^[j]``, which eq. (15)-(18) use for ``K_1``, they are as above.
+What remains of ``C_p`` lies outside the range of ``B_0``: no static polynomial
+feedback of this form can cancel it. (For the CMSD both masses are actuated, so the
+cubic spring forces lie almost entirely in the range of ``B_0`` and ``K_3`` removes
+most of them; `jaxcmsd reproduce` measures what that does to the region of
+attraction.)
+"""
+
+import jax.numpy as jnp
+
+from ._kron import kron_gain_lift
+from ._linalg import cho_solve, cholesky
+from ._model import PolynomialModel
+
+
+def _check_k1(model: PolynomialModel, k1):
+    k1 = jnp.asarray(k1)
+    if k1.shape != (model.m, model.n):
+        raise ValueError(
+            f"K1 must have shape (m, n) = ({model.m}, {model.n}), got {k1.shape}"
+        )
+    return k1
+
+
+def _input_pinv(b0):
+    """``B_0^+ = (B_0^T B_0)^-1 B_0^T`` for a full-column-rank `b0` `(n, m)` (NaN if
+    rank deficient, so a caller can flag it)."""
+    return cho_solve(cholesky(b0.T @ b0), b0.T)
+
+
+def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
+    """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
+    corrected eq. (20) (see the module docstring for the derivation).
+
+    **Arguments:**
+
+    - `model`: the identified [`jaxcmsd.PolynomialModel`][] (any degrees).
+    - `K1`: the linear gain, shape `(m, n)`, e.g. from [`jaxcmsd.dlqr`][] on
+      ``(A_1, B_0)`` (eq. (14)-(18)).
+    - `degree`: ``r >= 1``, the highest power of the feedback.
+
+    **Returns:** a tuple of `degree` arrays, ``K_p`` of shape `(m, n^p)`, in the dtype
+    of the model. jit-, vmap- and grad-able (differentiable in `model` and `K1`).
+    ``B_0`` must have full column rank; otherwise the gains are NaN.
+
+    **Raises:** `ValueError` for a `degree` < 1 or a `K1` of the wrong shape.
+    """
+    if not isinstance(degree, int) or degree < 1:
+        raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
+    k1 = _check_k1(model, K1)
+    b0 = model.B[0]
+    pinv = _input_pinv(b0)
+    gains = [k1.astype(b0.dtype)]
+    for p in range(2, degree + 1):
+        gains.append(pinv @ _uncancelled(model, gains, p))
+    return tuple(gains)
+
+
+def _uncancelled(model: PolynomialModel, gains, p: int):
+    """``A_p - sum_{i=1}^{p-1} B_i (K_{p-i} (x) I_{n^i})``: the degree-p closed-loop
+    coefficient before ``B_0 K_p`` is subtracted, shape `(n, n^p)`."""
+    n = model.n
+    dtype = model.B[0].dtype
+    out = model.A[p - 1] if p <= len(model.A) else jnp.zeros((n, n**p), dtype)
+    for i in range(1, p):
+        j = p - i
+        if i < len(model.B) and j <= len(gains):
+            out = out - model.B[i] @ kron_gain_lift(gains[j - 1], n, i)
+    return out
+
+
+def closed_loop_coefficients(model: PolynomialModel, gains) -> tuple:
+    """The coefficients ``(C_1, ..., C_P)`` of the closed loop
+    ``X+ = sum_p C_p X^[p]`` of eq. (13) under ``U = -sum_j K_j X^[j]``, for every
+    power ``P`` that occurs (up to the model's degrees plus the controller's).
+
+    **Arguments:** `model`; `gains` a tuple ``(K_1, ..., K_r)``, ``K_j`` `(m, n^j)`.
+
+    **Returns:** a tuple of arrays ``C_p`` of shape `(n, n^p)`.
+    """
+    gains = tuple(jnp.asarray(k) for k in gains)
+    n, m = model.n, model.m
+    for j, k in enumerate(gains, start=1):
+        if k.shape != (m, n**j):
+            raise ValueError(f"K_{j} must have shape ({m}, {n**j}), got {k.shape}")
+    top = max(len(model.A), len(model.B) - 1 + len(gains))
+    out = []
+    for p in range(1, top + 1):
+        c = _uncancelled(model, gains, p)
+        if p <= len(gains):
+            c = c - model.B[0] @ gains[p - 1]
+        out.append(c)
+    return tuple(out)

@@ -1,0 +1,259 @@
+"""Kronecker gains (eq. (20), ERRATA note 2), controllers, and closed-loop rollouts on
+a polynomial model and on the true plant, against NumPy/SciPy references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import kron_power_numpy, scipy_closed_loop
+
+import jaxcmsd as jc
+from jaxcmsd import paper
+
+N, M = 4, 2
+
+
+def _random_model(seed, degree_a=3, degree_b=2, scale=0.1, diag=1.0):
+    rng = np.random.default_rng(seed)
+    a = [scale * rng.normal(size=(N, N**i)) for i in range(1, degree_a + 1)]
+    a[0] = diag * np.eye(N) + 0.05 * rng.normal(size=(N, N))
+    b = [scale * rng.normal(size=(N, M * N**i)) for i in range(degree_b + 1)]
+    b[0] = rng.normal(size=(N, M))
+    return jc.PolynomialModel(a, b)
+
+
+def _gains_numpy(model, k1, degree):
+    """Corrected eq. (20) written out with NumPy's pinv and kron."""
+    a = [np.asarray(x) for x in model.A]
+    b = [np.asarray(x) for x in model.B]
+    pinv = np.linalg.pinv(b[0])
+    gains = [np.asarray(k1)]
+    for p in range(2, degree + 1):
+        c = a[p - 1].copy() if p <= len(a) else np.zeros((N, N**p))
+        for i in range(1, min(p, len(b))):
+            c -= b[i] @ np.kron(gains[p - i - 1], np.eye(N**i))
+        gains.append(pinv @ c)
+    return gains
+
+
+def test_kronecker_gains_match_numpy_and_cancel_the_range_of_b0():
+    model = _random_model(0)
+    k1 = np.random.default_rng(1).normal(size=(M, N))
+    gains = jc.kronecker_gains(model, k1, 3)
+    assert [g.shape for g in gains] == [(M, N), (M, N**2), (M, N**3)]
+    for ours, ref in zip(gains, _gains_numpy(model, k1, 3)):
+        np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-12)
+    coeffs = jc.closed_loop_coefficients(model, gains)
+    b0 = np.asarray(model.B[0])
+    np.testing.assert_allclose(coeffs[0], model.A[0] - b0 @ k1, atol=1e-14)
+    # The defining property: the part of C_p (2 <= p <= r) in the range of B0 vanishes.
+    for p in (2, 3):
+        np.testing.assert_allclose(b0.T @ np.asarray(coeffs[p - 1]), 0, atol=1e-12)
+    # And not for p > r, where no gain acts (so the check has teeth).
+    assert np.abs(b0.T @ np.asarray(coeffs[3])).max() > 1e-3
+
+
+def test_closed_loop_map_equals_the_sum_of_c_p_x_p():
+    model = _random_model(2)
+    k1 = np.random.default_rng(3).normal(size=(M, N))
+    gains = jc.kronecker_gains(model, k1, 3)
+    controller = jc.PolynomialController(gains)
+    coeffs = jc.closed_loop_coefficients(model, gains)
+    assert len(coeffs) == 5  # B_2 (x) K_3 reaches degree 5
+    for x in np.random.default_rng(4).normal(size=(5, N)):
+        direct = model.step(x, controller(x))
+        expanded = sum(
+            np.asarray(c) @ kron_power_numpy(x, p) for p, c in enumerate(coeffs, 1)
+        )
+        np.testing.assert_allclose(direct, expanded, rtol=1e-11, atol=1e-12)
+
+
+def test_gains_jit_vmap_grad():
+    model = _random_model(5, degree_a=2, degree_b=1)
+    k1 = jnp.asarray(np.random.default_rng(6).normal(size=(M, N)))
+    f = jax.jit(lambda k: jc.kronecker_gains(model, k, 2)[1])
+    np.testing.assert_allclose(f(k1), jc.kronecker_gains(model, k1, 2)[1])
+    batch = jax.vmap(f)(jnp.stack([k1, 2 * k1]))
+    np.testing.assert_allclose(batch[1], f(2 * k1), rtol=1e-12)
+
+    def loss(model):
+        return jnp.sum(jnp.sin(jc.kronecker_gains(model, k1, 2)[1]))
+
+    g = jax.grad(loss)(model)
+    eps = 1e-6
+    for idx in [(0, 1), (2, 1), (3, 0)]:
+        bump = np.zeros((N, M))
+        bump[idx] = eps
+        plus = jc.PolynomialModel(model.A, (model.B[0] + bump, model.B[1]))
+        minus = jc.PolynomialModel(model.A, (model.B[0] - bump, model.B[1]))
+        fd = (loss(plus) - loss(minus)) / (2 * eps)
+        np.testing.assert_allclose(g.B[0][idx], fd, rtol=1e-6, atol=1e-9)
+
+
+def test_controllers_saturate_and_check_shapes():
+    k = np.arange(8.0).reshape(2, 4)
+    x = np.array([1.0, -1.0, 2.0, 0.5])
+    np.testing.assert_allclose(jc.LinearController(k)(x), -k @ x)
+    np.testing.assert_allclose(jc.LinearController(k, u_max=1.0)(x), [-1.0, -1.0])
+    sat = jc.LinearController(k, u_max=jnp.array([10.0, 3.0]))(x)
+    np.testing.assert_allclose(sat, np.clip(-k @ x, [-10, -3], [10, 3]))
+    with pytest.raises(ValueError, match="K_2 must have shape"):
+        jc.PolynomialController((k, np.zeros((2, 4))))
+    with pytest.raises(ValueError, match="u_max must be"):
+        jc.LinearController(k, u_max=np.ones(3))
+    with pytest.raises(ValueError, match="K1 must have shape"):
+        jc.kronecker_gains(_random_model(0), np.zeros((4, 2)), 2)
+    with pytest.raises(ValueError, match="degree must be"):
+        jc.kronecker_gains(_random_model(0), np.zeros((2, 4)), 0)
+
+
+def test_model_rollout_matches_a_numpy_loop_and_flags_divergence():
+    model = _random_model(7, degree_a=2, degree_b=1, scale=0.02, diag=0.8)
+    k1 = 0.1 * np.random.default_rng(8).normal(size=(2, 4))
+    controller = jc.PolynomialController(jc.kronecker_gains(model, k1, 2), u_max=5.0)
+    x0 = np.array([0.3, 0.0, -0.2, 0.1])
+    out = jc.rollout_model(model, controller, x0, 50, tol=1e9)
+    xs, us = [x0], []
+    for _ in range(50):
+        u = np.clip(np.asarray(controller(xs[-1])), -5, 5)
+        xs.append(np.asarray(model.step(xs[-1], u)))
+        us.append(u)
+    xs, us = np.array(xs), np.array(us)
+    np.testing.assert_allclose(out.states, xs, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(out.inputs, us, rtol=1e-12, atol=1e-14)
+    want = np.sum(xs[:-1] ** 2) + 0.01 * np.sum(us**2)
+    np.testing.assert_allclose(out.cost, want, rtol=1e-12)
+    assert jc.status_name(out.status) == "success"
+    # A divergent member is flagged under vmap; the others are unaffected.
+    unstable = jc.PolynomialModel((3 * np.eye(4),), (np.zeros((4, 2)),))
+    batch = jax.vmap(
+        lambda m: jc.rollout_model(m, jc.LinearController(np.zeros((2, 4))), x0, 40)
+    )(
+        jax.tree.map(
+            lambda a, b: jnp.stack([a, b]),
+            unstable,
+            jc.PolynomialModel((0.5 * np.eye(4),), (np.zeros((4, 2)),)),
+        )
+    )
+    assert list(jc.status_name(batch.status)) == ["escaped", "success"]
+    assert np.all(np.isfinite(np.asarray(batch.states)))
+
+
+@pytest.fixture(scope="module")
+def paper_loop():
+    params = jc.CMSDParams.paper("table3")
+    f = jax.jit(
+        lambda x0, k: jc.rollout_plant(
+            params, jc.LinearController(k), x0, 3000, paper.TE
+        )
+    )
+    return params, f
+
+
+def test_printed_k1_stabilises_the_true_plant_as_errata_note_6(paper_loop):
+    _, f = paper_loop
+    out = f(jnp.asarray(jc.PAPER_X0), jnp.asarray(paper.K1))
+    assert jc.status_name(out.status) == "success"
+    np.testing.assert_allclose(out.cost, 55.08, atol=0.01)
+    np.testing.assert_allclose(np.abs(out.inputs).max(0), [5.83, 1.51], atol=0.01)
+    assert np.abs(np.asarray(out.states[-1])).max() < 1e-10
+
+
+def test_plant_rollout_matches_scipy_sampled_data_loop():
+    params = jc.CMSDParams.paper("table3")
+    k = np.asarray(paper.K1)
+    ctrl = jc.LinearController(k, u_max=4.0)
+    x0 = np.array([1.2, 0.0, -0.8, 0.0])
+    out = jc.rollout_plant(params, ctrl, x0, 150, paper.TE)
+    xs, us = scipy_closed_loop(
+        params, lambda x: np.clip(-k @ x, -4, 4), x0, 150, paper.TE
+    )
+    np.testing.assert_allclose(out.states, xs, atol=1e-8)
+    np.testing.assert_allclose(out.inputs, us, atol=1e-8)
+    assert np.abs(us).max() == pytest.approx(4.0)  # saturation is active
+
+
+def test_plant_rollout_vmap_over_states_and_params_and_grad_wrt_gain():
+    base = jc.CMSDParams.paper("table3")
+    k = jnp.asarray(paper.K1)
+
+    def run(params, x0, k):
+        return jc.rollout_plant(params, jc.LinearController(k), x0, 60, paper.TE)
+
+    x0s = jnp.array([[0.7, 0, 0.1, 0], [40.0, 0, 0, 0], [-1.0, 0, 0.5, 0]])
+    batch = jax.jit(jax.vmap(run, in_axes=(None, 0, None)))(base, x0s, k)
+    assert jc.status_name(batch.status)[1] == "escaped"
+    single = run(base, x0s[2], k)
+    np.testing.assert_allclose(batch.states[2], single.states, atol=1e-12)
+    masses = jnp.array([0.8, 1.0, 1.2])
+    stacked = jax.vmap(
+        lambda s: jax.tree.map(
+            lambda v: v * 1.0,
+            base.__class__(
+                m1=base.m1 * s,
+                m2=base.m2,
+                k1=base.k1,
+                k2=base.k2,
+                delta1=base.delta1,
+                delta2=base.delta2,
+                mu1=base.mu1,
+                mu2=base.mu2,
+            ),
+        )
+    )(masses)
+    over_params = jax.jit(jax.vmap(run, in_axes=(0, None, None)))(stacked, x0s[0], k)
+    assert over_params.cost.shape == (3,)
+    assert len(set(np.round(np.asarray(over_params.cost), 8))) == 3
+
+    def cost(k):
+        return run(base, x0s[0], k).cost
+
+    g = jax.grad(cost)(k)
+    eps = 1e-6
+    for idx in [(0, 0), (1, 2), (0, 3)]:
+        e = jnp.zeros_like(k).at[idx].set(eps)
+        fd = (cost(k + e) - cost(k - e)) / (2 * eps)
+        np.testing.assert_allclose(g[idx], fd, rtol=1e-5)
+
+
+def test_rollout_bad_arguments():
+    params = jc.CMSDParams.paper("table3")
+    ctrl = jc.LinearController(np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="x0 must have shape"):
+        jc.rollout_plant(params, ctrl, np.zeros(3), 10, 0.01)
+    with pytest.raises(ValueError, match="n_steps must be"):
+        jc.rollout_plant(params, ctrl, np.zeros(4), 0, 0.01)
+    with pytest.raises(ValueError, match="Q must have shape"):
+        jc.rollout_plant(params, ctrl, np.zeros(4), 10, 0.01, Q=np.eye(3))
+
+
+def test_polynomial_closed_loop_batch_equals_vmapped_rollout_model():
+    model = _random_model(9, degree_a=2, degree_b=1, scale=0.05, diag=0.9)
+    k1 = 0.05 * np.random.default_rng(10).normal(size=(M, N))
+    gains = jc.kronecker_gains(model, k1, 2)
+    loop = jc.PolynomialClosedLoop.from_design(model, gains)
+    assert loop.state_coefficients.shape == (N, 4 + 10 + 20)
+    assert loop.input_coefficients.shape == (M, 4 + 10)
+    x0s = np.random.default_rng(11).uniform(-0.5, 0.5, size=(7, N))
+    x0s[2] = [1e4, 0, 0, 0]  # escapes
+    q, r = np.diag([1.0, 2.0, 3.0, 4.0]), np.array([[0.1, 0.02], [0.02, 0.2]])
+    fast = jax.jit(
+        lambda x: loop.rollout_batch(x, 80, Q=q, R=r, tol=0.05, chunk_size=3)
+    )(x0s)
+    ref = jax.vmap(
+        lambda x0: jc.rollout_model(
+            model, jc.PolynomialController(gains), x0, 80, Q=q, R=r, tol=0.05
+        )
+    )(jnp.asarray(x0s))
+    np.testing.assert_array_equal(fast.status, ref.status)
+    assert jc.status_name(int(fast.status[2])) == "escaped"
+    assert {"success", "not_converged"} & set(jc.status_name(fast.status))
+    np.testing.assert_allclose(fast.final_states, ref.states[:, -1], rtol=1e-10)
+    np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-10)
+    # One step, unbatched, is the same map.
+    x = x0s[0]
+    y, u = loop.step(jnp.asarray(x))
+    np.testing.assert_allclose(y, model.step(x, jc.PolynomialController(gains)(x)))
+    np.testing.assert_allclose(u, jc.PolynomialController(gains)(x))
+    with pytest.raises(ValueError, match="x0s must have shape"):
+        loop.rollout_batch(np.zeros((3, 5)), 10)
