@@ -2,9 +2,10 @@
 
 (a) DARE: 1024 random stabilizable 4x2 problems, `jax.jit(jax.vmap(solve_dare))`
     against a loop of `scipy.linalg.solve_discrete_are`. Target >= 20x.
-(b) Closed-loop Monte-Carlo on the paper-structure model (degree 2 with B1, the
-    printed K1 + our K2, unsaturated): `--states` initial states (default 10^5)
-    x 3000 steps, the cost and status of every run. Formulations:
+(b) Closed-loop Monte-Carlo on the paper-structure model (degree 2 with B1,
+    identified on a multisine; the printed K1 + our K2, unsaturated): `--states`
+    initial states (default 10^5) x 3000 steps, the cost and status of every run.
+    Formulations:
     - `vmap(rollout_model)`: the generic batch-major `lax.scan` (controller, then
       the model's Kronecker products), run on `--vmap-states` states and scaled;
     - `PolynomialClosedLoop.rollout_batch`: the closed loop as one polynomial map
@@ -18,7 +19,10 @@
 (c) True-plant sampled-data closed loop (printed K1, Table III convention), 1024
     initial states x 30 s, `jax.jit(jax.vmap(rollout_plant))` against a loop of
     SciPy `solve_ivp(DOP853)` per sample interval at the same tolerances, timed on
-    `--scipy-runs` trajectories and scaled. Target >= 50x.
+    `--scipy-runs` trajectories and scaled; jaxcmsd as one vmapped batch and as
+    `lax.map(..., batch_size=256)` (chunks of vmapped runs: an adaptive solver under
+    vmap steps as often as its hardest member needs), the faster counting. Target
+    >= 50x.
 Run: `.venv/bin/python benchmarks/control.py [--json out.json]`.
 """
 
@@ -88,8 +92,12 @@ def bench_dare(n_problems):
 
 
 def _paper_design():
-    data = jc.paper_experiment(convention="table3")
-    model, _ = jc.identify(data, jc.Structure.paper())
+    """The paper's structure identified on a multisine (Table III convention), with
+    the printed K1 and our K2: the design `jaxcmsd reproduce` reports as stabilising
+    the true plant."""
+    from jaxcmsd._control_studies import multisine_models
+
+    model = multisine_models(3000, jnp.float64)["paper_structure"]
     gains = jc.kronecker_gains(model, jnp.asarray(paper.K1), 2)
     return model, gains
 
@@ -225,24 +233,27 @@ def _scipy_loop(params, k, x0, n_steps, dt):
     return x
 
 
-def bench_plant(n_states, scipy_runs):
+def bench_plant(n_states, scipy_runs, chunk=256):
     params = jc.CMSDParams.paper("table3")
     k = np.asarray(paper.K1)
     rng = np.random.default_rng(3)
     x0s = np.zeros((n_states, 4))
     x0s[:, [0, 2]] = rng.uniform(-2, 2, size=(n_states, 2))
     ctrl = jc.LinearController(k)
-    f = jax.jit(
-        jax.vmap(
-            lambda x0: (lambda r: (r.states[-1], r.status))(
-                jc.rollout_plant(params, ctrl, x0, 3000, paper.TE, rtol=RTOL, atol=ATOL)
-            )
-        )
-    )
+
+    def one(x0):
+        out = jc.rollout_plant(params, ctrl, x0, 3000, paper.TE, rtol=RTOL, atol=ATOL)
+        return out.states[-1], out.status
+
+    f = jax.jit(jax.vmap(one))
+    chunked = jax.jit(lambda x: jax.lax.map(one, x, batch_size=chunk))
+    x0j = jnp.asarray(x0s)
     t0 = time.perf_counter()
-    final, status = jax.block_until_ready(f(jnp.asarray(x0s)))
+    final, status = jax.block_until_ready(f(x0j))
     compile_s = time.perf_counter() - t0
-    jax_s = timed(lambda: f(jnp.asarray(x0s)))
+    vmap_s = timed(lambda: f(x0j))
+    chunked_s = timed(lambda: chunked(x0j))
+    jax_s = min(vmap_s, chunked_s)
     p = jax.tree.map(float, params)
     t0 = time.perf_counter()
     ref = [_scipy_loop(p, k, x0s[i], 3000, paper.TE) for i in range(scipy_runs)]
@@ -251,6 +262,8 @@ def bench_plant(n_states, scipy_runs):
     return {
         "states": n_states,
         "jax_s": jax_s,
+        "vmap_s": vmap_s,
+        f"lax_map_batch_{chunk}_s": chunked_s,
         "jax_first_call_s": compile_s,
         "scipy_s_per_trajectory": per_traj,
         "scipy_runs_timed": scipy_runs,
@@ -319,8 +332,9 @@ def main():
         pl = bench_plant(args.plant_states, args.scipy_runs)
         result["plant"] = pl
         print(
-            f"(c) true plant, {pl['states']} states x 30 s: jax {pl['jax_s']:.2f} s "
-            f"(first call {pl['jax_first_call_s']:.1f} s); SciPy "
+            f"(c) true plant, {pl['states']} states x 30 s: vmap {pl['vmap_s']:.2f} s,"
+            f" lax.map(batch_size=256) {pl['lax_map_batch_256_s']:.2f} s (first call "
+            f"{pl['jax_first_call_s']:.1f} s); SciPy "
             f"{pl['scipy_s_per_trajectory']:.2f} s per trajectory (timed on "
             f"{pl['scipy_runs_timed']}) -> {pl['ratio']:.0f}x (target >= 50x); max "
             f"|diff| {pl['max_abs_final_state_difference']:.1e}; {pl['statuses']}"

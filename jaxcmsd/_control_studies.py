@@ -34,43 +34,58 @@ def _k1(model: PolynomialModel, dtype):
     return k
 
 
-def degree3_model(n_samples: int, dtype, convention: str = CONVENTION):
-    """The degree-3 model (unique monomials with B1) identified on a multisine, on
-    the plant of `convention`: its A3 holds the cubic springs."""
+def multisine_models(n_samples: int, dtype, convention: str = CONVENTION) -> dict:
+    """The paper's structure (eq. (22)) and the degree-3 structure (unique monomials
+    with B1, whose A3 holds the cubic springs), both identified on one persistently
+    exciting multisine experiment on the plant of `convention`."""
     params = CMSDParams.paper(convention)
     u = multisine(jax.random.key(0), n_samples, paper.TE, dtype=dtype,
                   **_multisine_design(n_samples))  # fmt: skip
     data = run_experiment(params, jnp.asarray(PAPER_X0, dtype), u, paper.TE)
-    model, _ = identify(data, Structure.unique(4, 2, 3, 1))
-    return model
+    return {
+        "paper_structure": identify(data, Structure.paper())[0],
+        "degree3": identify(data, Structure.unique(4, 2, 3, 1))[0],
+    }
 
 
-def gains(paper_model: PolynomialModel, cubic_model: PolynomialModel, dtype) -> dict:
-    """K1 from the printed Table III matrices and from our models; K2 (and K3)."""
-    a1, a2, b0 = (jnp.asarray(m, dtype) for m in paper.table3_matrices(3000))
-    k1_table3, _, e_table3 = dlqr(
-        a1, b0, jnp.asarray(Q_PAPER, dtype), jnp.asarray(R_PAPER, dtype)
-    )
-    k1_ours = _k1(paper_model, dtype)
-    k1_cubic = _k1(cubic_model, dtype)
+def _b0_json(model: PolynomialModel) -> dict:
+    b0 = np.asarray(model.B[0])
+    return {
+        "B0": b0.tolist(),
+        "B0_condition_number": float(np.linalg.cond(b0)),
+        "B0_column_ratio": (b0[:, 1] / b0[:, 0]).tolist(),
+    }
+
+
+def gains(experiment_model: PolynomialModel, models: dict, dtype) -> dict:
+    """K1 from the printed Table III matrices and from our models; K2 and K3 by the
+    corrected eq. (20).
+
+    `experiment_model` is the paper-structure model identified on the paper's own
+    experiment (B0 not identifiable, ERRATA note 7); `models` holds the
+    paper-structure and degree-3 models identified on a multisine."""
+    q, r = jnp.asarray(Q_PAPER, dtype), jnp.asarray(R_PAPER, dtype)
+    a1, _, b0 = (jnp.asarray(m, dtype) for m in paper.table3_matrices(3000))
+    k1_table3, _, e_table3 = dlqr(a1, b0, q, r)
     printed_k1 = jnp.asarray(paper.K1, dtype)
-    k2_ours = kronecker_gains(paper_model, printed_k1, 2)[1]
-    paper_gains = kronecker_gains(paper_model, k1_ours, 2)
-    cubic_gains = kronecker_gains(cubic_model, k1_cubic, 3)
-    # The defining property (B0^T C_p = 0) on our paper-structure design, as a check.
-    coeffs = closed_loop_coefficients(paper_model, paper_gains)
-    residual = float(jnp.max(jnp.abs(paper_model.B[0].T @ coeffs[1])))
-    b0 = np.asarray(paper_model.B[0])
-    b0_cond = float(np.linalg.cond(b0))
-    b0_ratio = (b0[:, 1] / b0[:, 0]).tolist()
+    ms_paper, cubic = models["paper_structure"], models["degree3"]
+    k1_experiment = _k1(experiment_model, dtype)
+    k1_ms_paper = _k1(ms_paper, dtype)
+    k1_cubic = _k1(cubic, dtype)
+    # "Our K2" (eq. (23) with the printed K1): on the paper's structure identified
+    # from a multisine, and, to show what goes wrong, from the paper's experiment.
+    k2_ours = kronecker_gains(ms_paper, printed_k1, 2)[1]
+    k2_experiment = kronecker_gains(experiment_model, printed_k1, 2)[1]
+    # The defining property (B0^T C_2 = 0), as a check in the report.
+    coeffs = closed_loop_coefficients(ms_paper, (printed_k1, k2_ours))
+    residual = float(jnp.max(jnp.abs(ms_paper.B[0].T @ coeffs[1])))
     return {
         "printed_k1": printed_k1,
-        "k1_table3": k1_table3,
-        "k1_ours": k1_ours,
-        "k1_cubic": k1_cubic,
         "k2_ours": k2_ours,
-        "paper_gains": paper_gains,
-        "cubic_gains": cubic_gains,
+        "k2_experiment": k2_experiment,
+        "paper_gains": kronecker_gains(ms_paper, k1_ms_paper, 2),
+        "k1_cubic": k1_cubic,
+        "cubic_gains": kronecker_gains(cubic, k1_cubic, 3),
         "json": {
             "Q": Q_PAPER.tolist(),
             "R": R_PAPER.tolist(),
@@ -80,14 +95,18 @@ def gains(paper_model: PolynomialModel, cubic_model: PolynomialModel, dtype) -> 
                 np.abs(np.asarray(k1_table3) - paper.K1).max()
             ),
             "closed_loop_eigenvalues_table3": _complex_json(e_table3),
-            "from_our_paper_structure_model": np.asarray(k1_ours).tolist(),
+            "from_our_paper_experiment_model": np.asarray(k1_experiment).tolist(),
+            "from_our_multisine_paper_structure_model": np.asarray(
+                k1_ms_paper
+            ).tolist(),
             "from_our_degree3_model": np.asarray(k1_cubic).tolist(),
             "note": (
                 "K1 = dlqr(A1, B0, Q = I4, R = 0.01 I2) on Table III (k = 3000) "
-                "reproduces the printed K1 (ERRATA note 5). Our paper-structure "
-                "model's B0 is not identifiable from the paper's input (rank 13 of "
-                "19), so its K1 rests on an unmeasured input matrix; the degree-3 "
-                "model was identified on a multisine."
+                "reproduces the printed K1 (ERRATA note 5). The paper-structure "
+                "model identified on the paper's own experiment has an unidentifiable "
+                "B0 (rank 13 of 19), so its K1 rests on an input matrix the experiment "
+                "never measured; the other two models were identified on a multisine "
+                "(Table III convention)."
             ),
         },
         "k2_json": {
@@ -95,19 +114,29 @@ def gains(paper_model: PolynomialModel, cubic_model: PolynomialModel, dtype) -> 
             "ours_from_printed_k1": np.asarray(k2_ours).tolist(),
             "max_abs_difference": float(np.abs(np.asarray(k2_ours) - paper.K2).max()),
             "range_of_B0_residual": residual,
-            "B0_condition_number": b0_cond,
-            "B0_column_ratio": b0_ratio,
+            "model": "paper structure (eq. (22)) identified on a multisine",
+            "multisine_model": _b0_json(ms_paper),
+            "from_paper_experiment": {
+                "max_abs_entry": float(np.abs(np.asarray(k2_experiment)).max()),
+                **_b0_json(experiment_model),
+            },
             "note": (
-                "K2 by the corrected eq. (20) (ERRATA note 2) on our paper-structure "
-                "model (Table III convention) with the printed K1. The printed K2 "
-                "cannot be recomputed from Table III, whose B1 rows are garbled "
-                "(ERRATA note 10); ours is checked by its defining property: the part "
-                "of C_2 in the range of B0 vanishes (max |B0^T C_2| above). Ours is "
-                "huge because our B0 is nearly rank one: the paper's input has "
-                "u2 = 0.6 u1, so RLS only measures b0_r1 + 0.6 b0_r2 and its "
-                "minimum-norm answer puts the columns of B0 in the ratio 0.6 "
-                f"(measured {min(b0_ratio):.4f}..{max(b0_ratio):.4f}, condition "
-                f"number {b0_cond:.3g}); B0^+ then amplifies A2 into K2."
+                "K2 by the corrected eq. (20) (ERRATA note 2) with the printed K1, on "
+                "the paper's structure identified from a multisine (Table III "
+                "convention). The printed K2 cannot be recomputed from Table III, "
+                "whose B1 rows are garbled (ERRATA note 10); ours is checked by its "
+                "defining property, the part of C_2 in the range of B0 vanishes "
+                "(max |B0^T C_2| above). The same computation on the model identified "
+                "from the paper's own experiment gives a K2 of order "
+                "{experiment_max:.2g}: the paper's input has u2 = 0.6 u1, so RLS only "
+                "measures b0_r1 + 0.6 b0_r2, its minimum-norm answer puts the columns "
+                "of B0 in the ratio 0.6, B0 is nearly rank one (condition number "
+                "{experiment_cond:.3g}) and B0^+ amplifies A2 into K2."
+            ).format(
+                experiment_max=float(np.abs(np.asarray(k2_experiment)).max()),
+                experiment_cond=float(
+                    np.linalg.cond(np.asarray(experiment_model.B[0]))
+                ),
             ),
         },
     }
@@ -132,10 +161,9 @@ def paper_loop(designs: dict, n_steps: int, dtype):
     """Each design (name -> controller) on the true plant from the paper's X0."""
     params = CMSDParams.paper(CONVENTION)
     x0 = jnp.asarray(PAPER_X0, dtype)
-    runs = {
-        name: rollout_plant(params, ctrl, x0, n_steps, paper.TE)
-        for name, ctrl in designs.items()
-    }
+    degree = max(len(_gains_of(c)) for c in designs.values())
+    run = jax.jit(lambda ctrl: rollout_plant(params, ctrl, x0, n_steps, paper.TE))
+    runs = {name: run(_padded(ctrl, degree)) for name, ctrl in designs.items()}
     summary = {
         "convention": CONVENTION,
         "x0": list(PAPER_X0),
@@ -163,11 +191,17 @@ def region_of_attraction(
     @jax.jit
     def statuses(ctrl):
         run = lambda x0: rollout_plant(params, ctrl, x0, n_steps, paper.TE).status  # noqa: E731
-        return jax.vmap(run)(x0s)
+        # Chunks of vmapped runs, in sequence: an adaptive solver under vmap steps as
+        # often as its hardest member needs, so small chunks of neighbouring initial
+        # states waste less than one batch of all (measured 2.6x faster here).
+        return jax.lax.map(run, x0s, batch_size=512)
 
     maps, rows = {}, []
+    # One pytree structure for every design (gains padded with zeros to the highest
+    # degree), so that one compiled program serves them all.
+    degree = max(len(_gains_of(c)) for c in designs.values())
     for name, ctrl in designs.items():
-        s = np.asarray(statuses(ctrl)).reshape(x1.shape)
+        s = np.asarray(statuses(_padded(ctrl, degree))).reshape(x1.shape)
         maps[name] = s
         ok = s.ravel() == st.SUCCESS
         rows.append(
@@ -195,15 +229,32 @@ def region_of_attraction(
     return summary, (g, maps)
 
 
+def _gains_of(ctrl):
+    return (ctrl.K,) if isinstance(ctrl, LinearController) else ctrl.gains
+
+
+def _padded(ctrl, degree: int) -> PolynomialController:
+    """`ctrl` as a `PolynomialController` of `degree` (zero higher gains): the same
+    feedback law."""
+    gains = _gains_of(ctrl)
+    m, n = gains[0].shape
+    zeros = [
+        jnp.zeros((m, n**j), gains[0].dtype) for j in range(len(gains) + 1, degree + 1)
+    ]
+    return PolynomialController((*gains, *zeros), ctrl.u_max)
+
+
 def designs_for(g: dict, u_max=None):
     """The controllers compared in the report."""
+    printed_k1 = g["printed_k1"]
     return {
-        "printed K1": LinearController(g["printed_k1"], u_max),
+        "printed K1": LinearController(printed_k1, u_max),
         "printed K1 + printed K2": PolynomialController(
-            (g["printed_k1"], jnp.asarray(paper.K2, g["printed_k1"].dtype)), u_max
+            (printed_k1, jnp.asarray(paper.K2, printed_k1.dtype)), u_max
         ),
-        "printed K1 + our K2": PolynomialController(
-            (g["printed_k1"], g["k2_ours"]), u_max
+        "printed K1 + our K2": PolynomialController((printed_k1, g["k2_ours"]), u_max),
+        "printed K1 + K2 of the paper-experiment model": PolynomialController(
+            (printed_k1, g["k2_experiment"]), u_max
         ),
         "paper-structure model: K1 + K2": PolynomialController(g["paper_gains"], u_max),
         "degree-3 model: K1": LinearController(g["k1_cubic"], u_max),
@@ -211,7 +262,7 @@ def designs_for(g: dict, u_max=None):
     }
 
 
-def roa_finding(roa: dict, k2: dict | None = None) -> str:
+def roa_finding(roa: dict) -> str:
     """What the higher-order gains buy, in words, from the measured fractions."""
     f = {r["design"]: 100 * r["fraction"] for r in roa["rows"]}
     text = ["Converged fractions of the grid: "]
@@ -227,11 +278,10 @@ def roa_finding(roa: dict, k2: dict | None = None) -> str:
             "what remains). "
         )
     paper_design = "paper-structure model: K1 + K2"
-    if paper_design in f and k2 is not None:
+    if paper_design in f and "printed K1" in f:
         text.append(
-            f"The design on the paper-structure model reaches {f[paper_design]:.1f} "
-            f"%: its B0 is nearly rank one (condition number "
-            f"{k2['B0_condition_number']:.3g}, ERRATA note 7), so its gains are "
-            "huge and destabilise the plant. "
+            f"K1 + K2 designed on the paper's structure reaches {f[paper_design]:.1f}"
+            f" % (the printed K1 alone {f['printed K1']:.1f} %): that structure has no "
+            "cubic terms, so K2 has nothing of the springs to cancel. "
         )
     return "".join(text).strip()

@@ -7,7 +7,9 @@ gains) and passed to the rollouts of `jaxcmsd._rollout`.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._kron import kron_power
 
@@ -16,6 +18,9 @@ def _saturate(u, u_max):
     if u_max is None:
         return u
     u_max = jnp.asarray(u_max, u.dtype)
+    u_max = eqx.error_if(
+        u_max, ~jnp.all(u_max >= 0), "u_max must be >= 0 (NaN is not allowed)"
+    )
     return jnp.clip(u, -u_max, u_max)
 
 
@@ -27,6 +32,8 @@ def _check_u_max(u_max, m: int):
         raise ValueError(
             f"u_max must be a scalar or of shape ({m},), got {u_max.shape}"
         )
+    if not isinstance(u_max, jax.core.Tracer) and not np.all(np.asarray(u_max) >= 0):
+        raise ValueError(f"u_max must be >= 0 (and not NaN), got {u_max}")
     return u_max
 
 

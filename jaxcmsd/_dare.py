@@ -36,7 +36,8 @@ closed loop is stable, ``rho(A - B K) < 1`` (Gelfand's formula by repeated squar
 no eigensolver). That last test is what "stabilising" means, so a solution of the
 DARE that is not the stabilising one is never returned as a success.
 
-**Gradients** are implicit (`jax.custom_vjp`), not through the loop: at the solution,
+**Gradients** are implicit (`jax.custom_vjp`: reverse mode only, so `jax.jacfwd` and
+forward-over-reverse Hessians are not available), not through the loop: at the solution,
 by the envelope theorem (the gradient of the Riccati map in ``K`` vanishes at the
 optimal ``K``), the differential satisfies the Stein equation
 
@@ -69,8 +70,8 @@ _MESSAGES = (
     "solve_dare: S is not finite",
     "solve_dare: Q must be symmetric",
     "solve_dare: R must be symmetric positive definite",
-    "solve_dare: no stabilising solution (is (A, B) stabilizable and (A, Q) "
-    "detectable?)",
+    "solve_dare: no stabilising solution found (is (A, B) stabilizable and (A, Q) "
+    "detectable? the doubling needs both)",
     "solve_dare: the doubling iteration did not converge in max_steps steps (a "
     "closed-loop eigenvalue on or too near the unit circle, or (A, B) not "
     "stabilizable?); raise max_steps or pass return_status=True",
@@ -218,7 +219,10 @@ def _forward(a, b, q, r, s, max_steps):
 
     k = _gain(a, b, r, s, x)
     ac = a - b @ k
-    stable = spectral_radius(ac) < 1
+    # A margin of a few rounding units: a mode on the unit circle that Q does not see
+    # is left there by the doubling, and Gelfand's estimate of it is 1 +- 1 ulp.
+    eps = jnp.finfo(dtype).eps
+    stable = spectral_radius(ac) < 1 - 64 * eps
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(k))
     code = jnp.select(
         [~inputs_ok, diverged | ~finite, ~converged, ~stable],
@@ -346,8 +350,10 @@ def solve_dare(
 
     - `A`: state matrix, shape `(n, n)`.
     - `B`: input matrix, shape `(n, m)`.
-    - `Q`: state weight, symmetric `(n, n)` (positive semi-definite for the
-      existence theory; an indefinite `Q` works when a stabilising solution exists).
+    - `Q`: state weight, symmetric positive semi-definite `(n, n)`; (A, Q) must be
+      detectable (the doubling never leaves the null space of an undetectable
+      unstable mode, so such a problem is reported as having no stabilising
+      solution even where one exists, e.g. A = 2, B = 1, Q = 0).
     - `R`: input weight, symmetric positive definite `(m, m)`.
     - `S`: cross weight ``x^T S u`` (twice it, in the cost), shape `(n, m)`; `None`
       (default) for zero.
@@ -361,7 +367,8 @@ def solve_dare(
     `(X, ok)` with `ok` a boolean scalar: `False` when an input is not finite, `Q`
     is not symmetric, `R` is not symmetric positive definite, the doubling did not
     converge within `max_steps`, or no stabilising solution was found (not
-    stabilisable / not detectable). Where `ok` is `False`, `X` is the zero matrix:
+    stabilisable / not detectable, or a closed-loop eigenvalue within 64 rounding
+    units of the unit circle). Where `ok` is `False`, `X` is the zero matrix:
     a finite placeholder, never NaN, so that a vmapped sweep carries on (its
     gradient is zero). With `throw=False` and `return_status=False` a failure is
     therefore silent.
@@ -371,8 +378,8 @@ def solve_dare(
     `eqx.EquinoxRuntimeError` (a `JaxRuntimeError` under `jax.jit`) with one of
     the messages "solve_dare: A is not finite" (likewise B, Q, R, S), "solve_dare:
     Q must be symmetric", "solve_dare: R must be symmetric positive definite",
-    "solve_dare: no stabilising solution (is (A, B) stabilizable and (A, Q)
-    detectable?)", "solve_dare: the doubling iteration did not converge in
+    "solve_dare: no stabilising solution found (is (A, B) stabilizable and (A, Q)
+    detectable? ...)", "solve_dare: the doubling iteration did not converge in
     max_steps steps ...".
 
     Symmetry is tested to ``sqrt(eps)`` relative, and only the symmetric parts of

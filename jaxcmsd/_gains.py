@@ -32,7 +32,7 @@ attraction.)
 import jax.numpy as jnp
 
 from ._kron import kron_gain_lift
-from ._linalg import cho_solve, cholesky
+from ._linalg import solve_upper_t
 from ._model import PolynomialModel
 
 
@@ -46,9 +46,29 @@ def _check_k1(model: PolynomialModel, k1):
 
 
 def _input_pinv(b0):
-    """``B_0^+ = (B_0^T B_0)^-1 B_0^T`` for a full-column-rank `b0` `(n, m)` (NaN if
-    rank deficient, so a caller can flag it)."""
-    return cho_solve(cholesky(b0.T @ b0), b0.T)
+    """``B_0^+ = R^-1 Q^T`` from a thin QR of a full-column-rank `b0` `(n, m)`.
+
+    The QR is classical Gram-Schmidt with one reorthogonalisation (CGS2), in plain
+    JAX (no LAPACK, safe under vmap): unlike the normal equations
+    ``(B_0^T B_0)^-1 B_0^T`` it does not square the condition number of ``B_0``.
+    A rank-deficient `b0` gives non-finite gains; a nearly rank-deficient one gives
+    finite but huge gains, as the least-squares problem of eq. (20) then does.
+    """
+    n, m = b0.shape
+    qs, r = [], jnp.zeros((m, m), b0.dtype)
+    for j in range(m):
+        v = b0[:, j]
+        for _ in range(2):  # "twice is enough" (Giraud et al. 2005)
+            for i, qi in enumerate(qs):
+                c = qi @ v
+                r = r.at[i, j].add(c)
+                v = v - c * qi
+        norm = jnp.sqrt(v @ v)
+        r = r.at[j, j].set(norm)
+        qs.append(v / norm)
+    q = jnp.stack(qs, axis=1)
+    # R is upper triangular: R^-1 Q^T = (R^T)^-T Q^T, a back substitution with R^T.
+    return solve_upper_t(r.T, q.T)
 
 
 def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
@@ -64,7 +84,8 @@ def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
 
     **Returns:** a tuple of `degree` arrays, ``K_p`` of shape `(m, n^p)`, in the dtype
     of the model. jit-, vmap- and grad-able (differentiable in `model` and `K1`).
-    ``B_0`` must have full column rank; otherwise the gains are NaN.
+    ``B_0`` must have full column rank (otherwise the gains are not finite); when
+    it is nearly rank deficient the gains are as large as ``B_0^+`` is.
 
     **Raises:** `ValueError` for a `degree` < 1 or a `K1` of the wrong shape.
     """

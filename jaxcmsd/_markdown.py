@@ -176,10 +176,17 @@ def _control_section(report) -> str:
                 ["paper (printed)", _matrix(k1["paper"])],
                 ["dlqr on Table III (k = 3000)", _matrix(k1["from_table3_matrices"])],
                 [
-                    "dlqr on our paper-structure model",
-                    _matrix(k1["from_our_paper_structure_model"]),
+                    "dlqr on our paper-structure model, paper's experiment",
+                    _matrix(k1["from_our_paper_experiment_model"]),
                 ],
-                ["dlqr on our degree-3 model", _matrix(k1["from_our_degree3_model"])],
+                [
+                    "dlqr on our paper-structure model, multisine",
+                    _matrix(k1["from_our_multisine_paper_structure_model"]),
+                ],
+                [
+                    "dlqr on our degree-3 model, multisine",
+                    _matrix(k1["from_our_degree3_model"]),
+                ],
             ],
         ),
         "\nMax |K1 (Table III) - K1 (paper)| = "

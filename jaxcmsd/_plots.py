@@ -100,6 +100,7 @@ def plot_control_signals(ts, runs: dict, path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t (s)")
+    axes[-1].set_xlim(0, min(10.0, ts[-1]))  # the transient; the rest is ~0
     fig.suptitle("Figure 4: control signals on the true plant (Table III convention)")
     fig.tight_layout()
     return _save(fig, path, plt)
@@ -119,12 +120,13 @@ def plot_closed_loop_states(ts, runs: dict, path) -> Path:
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t (s)")
+    axes[-1].set_xlim(0, min(10.0, ts[-1]))
     fig.suptitle("Figure 5: closed-loop x1, x2 on the true plant")
     fig.tight_layout()
     return _save(fig, path, plt)
 
 
-def plot_region_of_attraction(grid, maps: dict, path) -> Path:
+def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float) -> Path:
     """Converged (filled) initial displacements (x1, x2) per design."""
     plt = _pyplot()
     k = len(maps)
@@ -138,6 +140,8 @@ def plot_region_of_attraction(grid, maps: dict, path) -> Path:
         ax.set_title(f"{name}\n{100 * ok.mean():.1f} % converge", fontsize=8)
         ax.set_xlabel(r"$x_1(0)$ (m)")
     axes[0].set_ylabel(r"$x_2(0)$ (m)")
-    fig.suptitle("Region of attraction on the true plant (30 s, max |x| < 1e-3)")
+    fig.suptitle(
+        f"Region of attraction on the true plant ({horizon_s:g} s, max |x| < 1e-3)"
+    )
     fig.tight_layout()
     return _save(fig, path, plt)

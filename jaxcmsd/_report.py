@@ -159,9 +159,9 @@ def reproduce(
     # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
     from . import _control_studies as cs
 
-    cubic = stages.run(
-        "degree-3 identification on the Table III plant (for K3)",
-        cs.degree3_model,
+    ms_models = stages.run(
+        "multisine identification on the Table III plant: paper structure, degree 3",
+        cs.multisine_models,
         n,
         dtype,
     )
@@ -169,13 +169,18 @@ def reproduce(
         "design: dlqr K1 (eq. (18)), Kronecker gains K2, K3 (eq. (20))",
         cs.gains,
         idents[cs.CONVENTION].model,
-        cubic,
+        ms_models,
         dtype,
     )
     designs = cs.designs_for(gains)
     loop_designs = {
         k: designs[k]
-        for k in ("printed K1", "printed K1 + printed K2", "printed K1 + our K2")
+        for k in (
+            "printed K1",
+            "printed K1 + printed K2",
+            "printed K1 + our K2",
+            "printed K1 + K2 of the paper-experiment model",
+        )
     }
     closed_loop, loop_runs = stages.run(
         "the paper's closed loop on the true plant",
@@ -204,7 +209,7 @@ def reproduce(
         config.control_steps,
         dtype,
     )
-    roa["finding"] = cs.roa_finding(roa, gains["k2_json"])
+    roa["finding"] = cs.roa_finding(roa)
 
     # 4. Figures.
     from ._plots import (
@@ -242,10 +247,16 @@ def reproduce(
             )
 
         loop_ts = np.arange(config.control_steps + 1) * paper.TE
-        plot_control_signals(loop_ts, loop_runs, out / "fig4_control.png")
-        plot_closed_loop_states(loop_ts, loop_runs, out / "fig5_closed_loop.png")
+        # Failed runs (they escape: |u| ~ 1e10) would flatten the others' curves;
+        # they are in the report's table.
+        shown = {k: r for k, r in loop_runs.items() if int(r.status) == 0}
+        plot_control_signals(loop_ts, shown, out / "fig4_control.png")
+        plot_closed_loop_states(loop_ts, shown, out / "fig5_closed_loop.png")
         plot_region_of_attraction(
-            roa_grid, roa_maps, out / "fig_region_of_attraction.png"
+            roa_grid,
+            roa_maps,
+            out / "fig_region_of_attraction.png",
+            horizon_s=config.control_steps * paper.TE,
         )
 
     stages.run("figures", figures)

@@ -77,6 +77,21 @@ def _check_x0(x0, n: int):
     return x0
 
 
+def _check_controller(controller, x0, m: int):
+    """Trace-time check that `controller` maps a state to an input of shape (m,)."""
+    try:
+        out = jax.eval_shape(controller, x0)
+    except Exception as e:  # a shape error inside the controller
+        raise ValueError(
+            f"the controller cannot be evaluated on a state of shape {x0.shape}: {e}"
+        ) from e
+    if getattr(out, "shape", None) != (m,):
+        raise ValueError(
+            f"the controller must return an input of shape ({m},) for a state of "
+            f"shape {x0.shape}; it returns {getattr(out, 'shape', type(out))}"
+        )
+
+
 def _check_steps(n_steps):
     if not isinstance(n_steps, int) or n_steps < 1:
         raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
@@ -114,13 +129,19 @@ def rollout_model(
     x0 = _check_finite(x0.astype(dtype), "x0")
     q, r = _weights(Q, R, model.n, model.m, dtype)
 
+    _check_controller(controller, x0, model.m)
+
     def body(carry, _):
         x, code, cost = carry
+        u = jnp.asarray(controller(x), dtype)
+        code = jnp.where(
+            (code == st.SUCCESS) & ~jnp.all(jnp.isfinite(u)), st.NONFINITE, code
+        )
         alive = code == st.SUCCESS
-        u = jnp.where(alive, controller(x), 0.0).astype(dtype)
+        u = jnp.where(alive, u, 0.0)
         y = model.step(x, u)
         new = jnp.where(
-            jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(u)),
+            jnp.all(jnp.isfinite(y)),
             jnp.where(jnp.max(jnp.abs(y)) > escape_radius, st.ESCAPED, st.SUCCESS),
             st.NONFINITE,
         )
@@ -182,6 +203,7 @@ def rollout_plant(
     dt = dt.astype(dtype)
     dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
     q, r = _weights(Q, R, 4, 2, dtype)
+    _check_controller(controller, x0, 2)
     states, us, code = zoh_scan(
         params,
         x0,

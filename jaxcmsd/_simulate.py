@@ -272,8 +272,13 @@ def zoh_scan(
 
     def interval(carry, xs_k):
         x, code = carry
-        alive = code == st.SUCCESS
         u_k = jnp.asarray(input_fn(x, xs_k), x.dtype)
+        # A non-finite input (e.g. from a feedback law) fails the run here, before it
+        # reaches the solver, where it would only exhaust max_steps.
+        code = jnp.where(
+            (code == st.SUCCESS) & ~jnp.all(jnp.isfinite(u_k)), st.NONFINITE, code
+        )
+        alive = code == st.SUCCESS
         u_k = jnp.where(alive, u_k, 0.0)
         # A member that has already failed integrates the zero state (one cheap step),
         # so that under vmap it does not hold the batch's while-loop hostage.
@@ -291,8 +296,7 @@ def zoh_scan(
             **solve_kwargs,
         )
         y1 = sol.ys[-1]
-        code = jnp.where(alive, _classify(sol.result, y1), code)
-        code = jnp.where(jnp.all(jnp.isfinite(u_k)), code, st.NONFINITE)
+        code = jnp.where(alive, _classify(sol.result, y1), code).astype(jnp.int32)
         x = jnp.where(code == st.SUCCESS, y1, x)
         return (x, code), (x, u_k)
 

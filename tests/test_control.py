@@ -113,10 +113,18 @@ def test_model_rollout_matches_a_numpy_loop_and_flags_divergence():
     controller = jc.PolynomialController(jc.kronecker_gains(model, k1, 2), u_max=5.0)
     x0 = np.array([0.3, 0.0, -0.2, 0.1])
     out = jc.rollout_model(model, controller, x0, 50, tol=1e9)
+    a = [np.asarray(m) for m in model.A]
+    b = [np.asarray(m) for m in model.B]
+    gains = [np.asarray(k) for k in controller.gains]
     xs, us = [x0], []
     for _ in range(50):
-        u = np.clip(np.asarray(controller(xs[-1])), -5, 5)
-        xs.append(np.asarray(model.step(xs[-1], u)))
+        x = xs[-1]
+        # Eq. (12) and eq. (1)-(3) written out with NumPy's kron.
+        u = -sum(k @ kron_power_numpy(x, j) for j, k in enumerate(gains, 1))
+        u = np.clip(u, -5, 5)
+        y = sum(m @ kron_power_numpy(x, i) for i, m in enumerate(a, 1))
+        y = y + sum(m @ np.kron(u, kron_power_numpy(x, i)) for i, m in enumerate(b))
+        xs.append(y)
         us.append(u)
     xs, us = np.array(xs), np.array(us)
     np.testing.assert_allclose(out.states, xs, rtol=1e-12, atol=1e-14)
@@ -257,3 +265,126 @@ def test_polynomial_closed_loop_batch_equals_vmapped_rollout_model():
     np.testing.assert_allclose(u, jc.PolynomialController(gains)(x))
     with pytest.raises(ValueError, match="x0s must have shape"):
         loop.rollout_batch(np.zeros((3, 5)), 10)
+
+
+def test_rollout_model_gradient_matches_finite_differences():
+    model = _random_model(12, degree_a=2, degree_b=1, scale=0.02, diag=0.8)
+    x0 = jnp.array([0.3, 0.0, -0.2, 0.1])
+    k1 = jnp.asarray(0.1 * np.random.default_rng(13).normal(size=(2, 4)))
+
+    def cost(k):
+        gains = jc.kronecker_gains(model, k, 2)
+        return jc.rollout_model(model, jc.PolynomialController(gains), x0, 40).cost
+
+    g = jax.grad(cost)(k1)
+    eps = 1e-6
+    for idx in [(0, 0), (1, 3)]:
+        e = jnp.zeros_like(k1).at[idx].set(eps)
+        fd = (cost(k1 + e) - cost(k1 - e)) / (2 * eps)
+        np.testing.assert_allclose(g[idx], fd, rtol=1e-6)
+
+
+def test_nonfinite_controller_output_is_flagged_not_propagated():
+    model = _random_model(14, degree_a=1, degree_b=0, diag=0.5)
+    params = jc.CMSDParams.paper("table3")
+
+    def nan_after_half_a_metre(x):
+        return jnp.where(jnp.abs(x[0]) < 0.5, -0.1 * x[:2], jnp.nan)
+
+    x0 = jnp.array([0.9, 0.0, 0.0, 0.0])
+    for out in (
+        jc.rollout_model(model, nan_after_half_a_metre, x0, 20),
+        jc.rollout_plant(params, nan_after_half_a_metre, x0, 20, 0.01),
+    ):
+        assert jc.status_name(out.status) == "nonfinite"
+        for leaf in (out.states, out.inputs, out.cost):
+            assert np.all(np.isfinite(np.asarray(leaf)))
+
+
+def test_controller_shape_and_u_max_are_checked():
+    params = jc.CMSDParams.paper("table3")
+    with pytest.raises(ValueError, match=r"must return an input of shape \(2,\)"):
+        jc.rollout_plant(
+            params, jc.LinearController(np.zeros((3, 4))), np.zeros(4), 5, 0.01
+        )
+    with pytest.raises(ValueError, match="cannot be evaluated"):
+        jc.rollout_plant(
+            params, jc.LinearController(np.zeros((2, 5))), np.zeros(4), 5, 0.01
+        )
+    with pytest.raises(ValueError, match="u_max must be >= 0"):
+        jc.LinearController(np.zeros((2, 4)), u_max=-1.0)
+
+
+def test_pseudo_inverse_keeps_accuracy_on_an_ill_conditioned_b0():
+    from jaxcmsd._gains import _input_pinv
+
+    rng = np.random.default_rng(15)
+    u, _, vt = np.linalg.svd(rng.normal(size=(4, 2)), full_matrices=False)
+    b0 = u @ np.diag([1.0, 1e-6]) @ vt  # condition number 1e6
+    ref = np.linalg.pinv(b0)
+    err = np.abs(np.asarray(_input_pinv(jnp.asarray(b0))) - ref).max()
+    # Normal equations would lose cond^2 eps ~ 1e-4 relative; QR loses cond eps.
+    assert err / np.abs(ref).max() < 1e-9
+
+
+def test_printed_k1_region_of_attraction_matches_the_independent_check():
+    # ERRATA / issue: the printed K1 alone stabilises about 96 % of [-4, 4]^2 (Table
+    # III convention, converged = max |x| < 1e-3 at t = 30 s).
+    from jaxcmsd import _control_studies as cs
+
+    summary, _ = cs.region_of_attraction(
+        {"printed K1": jc.LinearController(paper.K1)}, 21, 4.0, 3000, jnp.float64
+    )
+    assert 0.93 <= summary["rows"][0]["fraction"] <= 0.99
+
+
+@pytest.fixture(scope="module")
+def designs():
+    from jaxcmsd import _control_studies as cs
+
+    data = jc.paper_experiment(convention="table3")
+    experiment_model, _ = jc.identify(data, jc.Structure.paper())
+    g = cs.gains(experiment_model, cs.multisine_models(3000, jnp.float64), jnp.float64)
+    return cs, g
+
+
+def test_printed_k1_with_our_k2_stabilises_the_true_plant(designs):
+    cs, g = designs
+    runs = cs.paper_loop(cs.designs_for(g), 3000, jnp.float64)[0]["runs"]
+    ours = runs["printed K1 + our K2"]
+    assert ours["status"] == "success"
+    assert abs(ours["cost"] - 55.08) < 0.05 and ours["final_max_abs_x"] < 1e-10
+    # The K2 of the model identified on the paper's (not persistently exciting)
+    # experiment is huge and does not stabilise it: the report's illustration.
+    assert runs["printed K1 + K2 of the paper-experiment model"]["status"] == "escaped"
+    assert g["k2_json"]["range_of_B0_residual"] < 1e-12
+    assert g["k2_json"]["from_paper_experiment"]["B0_condition_number"] > 1e5
+    assert g["k2_json"]["multisine_model"]["B0_condition_number"] < 1e3
+
+
+def test_vmapped_control_programs_contain_no_lapack_call():
+    import re
+
+    params = jc.CMSDParams.paper("table3")
+    model = _random_model(16, degree_a=2, degree_b=1)
+    loop = jc.PolynomialClosedLoop.from_design(
+        model, jc.kronecker_gains(model, np.zeros((2, 4)), 2)
+    )
+    programs = [
+        (
+            jax.vmap(
+                lambda x0: (
+                    jc.rollout_plant(
+                        params, jc.LinearController(paper.K1), x0, 3, 0.01
+                    ).cost
+                )
+            ),
+            jnp.zeros((2, 4)),
+        ),
+        (jax.vmap(lambda k: jc.kronecker_gains(model, k, 3)[2]), jnp.ones((2, 2, 4))),
+        (lambda x: loop.rollout_batch(x, 3).cost, jnp.zeros((5, 4))),
+    ]
+    for fn, arg in programs:
+        text = jax.jit(fn).lower(arg).compile().as_text()
+        calls = set(re.findall(r'custom_call_target="([^"]+)"', text))
+        assert not any("lapack" in c for c in calls), calls

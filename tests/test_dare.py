@@ -545,14 +545,51 @@ def _not_stabilisable(args):
     return a, b, q, r
 
 
+def _nonfinite(index):
+    def make(args):
+        args = [np.array(v, dtype=float) for v in args]
+        args[index].flat[1] = np.inf if index % 2 else np.nan
+        if index in (2, 3):  # keep Q and R symmetric so finiteness is what fails
+            args[index].flat[args[index].shape[0]] = args[index].flat[1]
+        return tuple(args)
+
+    return make
+
+
+def _asymmetric_r(args):
+    a, b, q, r = args
+    return a, b, q, np.array([[1.0, 0.5], [0.0, 1.0]])
+
+
+def _undetectable_unit_circle(args):
+    # A mode at exactly 1 that Q does not weight: the doubling leaves it on the unit
+    # circle, so the result is a solution of the DARE but not a stabilising one.
+    _, _, _, r = args
+    a = np.diag([1.0, 0.5, 0.3, -0.2])
+    b = np.ones((4, 2)) * [[1.0, 0.0]]
+    q = np.diag([0.0, 1.0, 1.0, 1.0])
+    return a, b, q, r[:2, :2]
+
+
 BAD = [
     (_not_spd_r, "R must be symmetric positive definite"),
     (_nonfinite_a, "A is not finite"),
-    (_not_stabilisable, r"no stabilising solution \(is \(A, B\) stabilizable"),
+    (_not_stabilisable, r"no stabilising solution found \(is \(A, B\) stabilizable"),
+]
+MORE_BAD = [
+    (_nonfinite(1), "B is not finite"),
+    (_nonfinite(2), "Q is not finite"),
+    (_nonfinite(3), "R is not finite"),
+    (_asymmetric_r, "R must be symmetric positive definite"),
+    (_undetectable_unit_circle, "no stabilising solution found"),
 ]
 
 
-@pytest.mark.parametrize("make, match", BAD, ids=["R", "A", "stabilisable"])
+@pytest.mark.parametrize(
+    "make, match",
+    BAD + MORE_BAD,
+    ids=["R", "A", "stabilisable", "B-inf", "Q-nan", "R-inf", "R-asym", "unit-circle"],
+)
 def test_bad_values_raise_or_are_flagged(make, match):
     args = make(GOOD)
     with pytest.raises(RUNTIME_ERRORS, match="solve_dare: " + match):
