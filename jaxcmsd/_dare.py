@@ -58,7 +58,14 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from ._linalg import cho_solve, cholesky, solve, solve_lower, spectral_radius
+from ._linalg import (
+    cho_solve,
+    cholesky,
+    matmul as mm,
+    solve,
+    solve_lower,
+    spectral_radius,
+)
 
 # Failure codes; index 0 is success. The order is the order of precedence.
 _MESSAGES = (
@@ -123,11 +130,11 @@ def _sda(a, g, h, max_steps):
 
     def body(carry):
         k, a, g, h, delta, _ = carry
-        v = solve(eye + g @ h, jnp.concatenate([a, g], axis=-1))
+        v = solve(eye + mm(g, h), jnp.concatenate([a, g], axis=-1))
         v1, v2 = v[:, :n], v[:, n:]
-        h_new = _sym(h + a.T @ h @ v1)
-        g_new = _sym(g + a @ v2 @ a.T)
-        a_new = a @ v1
+        h_new = _sym(h + mm(mm(a.T, h), v1))
+        g_new = _sym(g + mm(mm(a, v2), a.T))
+        a_new = mm(a, v1)
         scale = _size(h_new)
         change = _size(h_new - h)
         new_delta = jnp.where(scale > 0, change / jnp.where(scale > 0, scale, 1), 0)
@@ -154,12 +161,12 @@ def _stein(f, c, max_steps):
 
     def body(carry):
         k, f, y, _ = carry
-        inc = f @ y @ f.T
+        inc = mm(mm(f, y), f.T)
         y = y + inc
         scale = _size(y)
         rel = jnp.where(scale > 0, _size(inc) / jnp.where(scale > 0, scale, 1), 0)
         rel = jnp.where(jnp.isfinite(rel), rel, 0)  # stop; the caller masks it
-        return k + 1, f @ f, _sym(y), rel
+        return k + 1, mm(f, f), _sym(y), rel
 
     init = (jnp.zeros((), jnp.int32), f, c, jnp.asarray(jnp.inf, c.dtype))
     return lax.while_loop(cond, body, init)[2]
@@ -167,7 +174,8 @@ def _stein(f, c, max_steps):
 
 def _gain(a, b, r, s, x):
     """``K = (R + B^T X B)^-1 (B^T X A + S^T)``, eq. (18) with the cross term."""
-    return solve(r + b.T @ x @ b, b.T @ x @ a + s.T)
+    bx = mm(b.T, x)
+    return solve(r + mm(bx, b), mm(bx, a) + s.T)
 
 
 def _forward(a, b, q, r, s, max_steps):

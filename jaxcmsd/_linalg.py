@@ -25,13 +25,28 @@ from jaxtyping import Array, Float, Int
 # Loops over at most this many columns are unrolled: for the 4 x 4 and 4 x 2 problems
 # of the controller design, straight-line code lets XLA fuse a batched solve into a
 # few kernels (measured: a vmapped DARE over 1024 problems runs 1.4x faster). Longer
-# loops (the 19- and 44-parameter RLS solves) stay rolled, which is faster there.
-_UNROLL_UP_TO = 8
+# loops (the 19- and 44-parameter RLS solves) stay rolled, which is faster there and
+# keeps compile times short.
+_UNROLL_UP_TO = 4
+# Products with a contraction of at most this many terms are written as fused sums.
+_FUSED_MATMUL_UP_TO = 8
 
 
 def _columns(n: int, body, init):
     """``lax.fori_loop(0, n, body, init)``, unrolled for small static `n`."""
     return lax.fori_loop(0, n, body, init, unroll=n <= _UNROLL_UP_TO)
+
+
+def matmul(a, b):
+    """``a @ b``; for a contraction of at most `_FUSED_MATMUL_UP_TO` terms, a sum
+    of outer products, which XLA fuses into one elementwise kernel. Under `vmap`
+    XLA:CPU runs tiny batched dots poorly (measured: 60 squarings of 1024 4 x 4
+    matrices take 10.7 ms as dots, 1.9 ms as fused sums)."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    k = a.shape[-1]
+    if k > _FUSED_MATMUL_UP_TO or a.ndim < 2 or b.ndim < 2:
+        return a @ b
+    return sum(a[..., :, i, None] * b[..., None, i, :] for i in range(k))
 
 
 def cholesky(a: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
@@ -234,7 +249,7 @@ def spectral_radius(
         # p_j = a^(2^j) / scale; |a^(2^j)|^(2^-j) accumulates 2^-j log c_j.
         log_rho = log_rho + jnp.where(c > 0, jnp.log(safe), -jnp.inf) * 0.5**j
         p = p / safe[..., None, None]
-        return p @ p, log_rho
+        return matmul(p, p), log_rho
 
     zero = jnp.zeros(a.shape[:-2], a.dtype)
     _, log_rho = lax.fori_loop(0, squarings, step, (a, zero))

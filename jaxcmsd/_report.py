@@ -18,7 +18,16 @@ from ._plant import CMSDParams
 
 @dataclasses.dataclass(frozen=True)
 class ReproduceConfig:
-    """What `jaxcmsd reproduce` runs. `quick` shrinks every stage for smoke tests."""
+    """What `jaxcmsd reproduce` runs. `quick` shrinks every stage for smoke tests.
+
+    `precision` must be float64. In float32 the paper's own identification cannot
+    run: its regressor has rank 13 of 19, so the information matrix
+    ``P0^-1 + Psi^T Psi`` has eigenvalues from 1e-6 (the prior, in the six unmeasured
+    directions) to ~1e3, a condition number ~1e9 beyond single precision, and RLS
+    reports it not positive definite (measured). The library itself runs in float32
+    wherever the problem allows it (simulation, identification on persistently
+    exciting data, control; see the tests).
+    """
 
     quick: bool = False
     precision: str = "float64"
@@ -30,9 +39,10 @@ class ReproduceConfig:
     control_steps: int = 3000
 
     def __post_init__(self):
-        if self.precision not in ("float32", "float64"):
+        if self.precision != "float64":
             raise ValueError(
-                f"precision must be 'float32' or 'float64', got {self.precision!r}"
+                f"precision must be 'float64' (see ReproduceConfig), got "
+                f"{self.precision!r}"
             )
         if self.quick:
             object.__setattr__(self, "n_samples", min(self.n_samples, 500))

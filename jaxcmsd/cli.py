@@ -25,18 +25,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--quick", action="store_true", help="small sizes, for smoke tests"
     )
-    _add_precision(rep)
     return parser
-
-
-def _add_precision(parser):
-    parser.add_argument(
-        "--precision",
-        choices=("float64", "float32"),
-        default="float64",
-        help="floating precision of the run (default float64, the precision the "
-        "paper's tables need; the library itself keeps whatever its caller uses)",
-    )
 
 
 def _reproduce(args) -> int:
@@ -47,7 +36,7 @@ def _reproduce(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise _UserError(f"--out {out}: exists and is not a folder")
-    reproduce(out, ReproduceConfig(quick=args.quick, precision=args.precision))
+    reproduce(out, ReproduceConfig(quick=args.quick))
     return 0
 
 
@@ -58,7 +47,9 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         # A scoped switch for this command only: the library never flips precision.
-        with jax.enable_x64(args.precision == "float64"):
+        # `reproduce` is float64 only: in float32 the paper's own experiment cannot
+        # be identified (see `ReproduceConfig`).
+        with jax.enable_x64(True):
             return {"reproduce": _reproduce}[args.command](args)
     except _UserError as e:
         print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
