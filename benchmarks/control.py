@@ -37,6 +37,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
+from _scipy_cmsd import cmsd_rhs  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import jaxcmsd as jc  # noqa: E402
@@ -215,13 +216,7 @@ def _scipy_loop(params, k, x0, n_steps, dt):
     p = params
 
     def rhs(t, y, u):
-        x1, v1, x2, v2 = y
-        d = x1 - x2
-        a1 = (
-            -p.delta1 * v1 - p.k1 * x1 + p.mu1 * x1**3 - p.k2 * d + p.mu2 * d**3 + u[0]
-        ) / p.m1
-        a2 = (-p.delta2 * v2 + p.k2 * d - p.mu2 * d**3 + u[1]) / p.m2
-        return [v1, a1, v2, a2]
+        return cmsd_rhs(p, y, u)
 
     x = np.asarray(x0, float)
     for _ in range(n_steps):

@@ -23,6 +23,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
+from _scipy_cmsd import cmsd_rhs  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import jaxcmsd as jc  # noqa: E402
@@ -32,13 +33,7 @@ RTOL, ATOL = 1e-10, 1e-12
 
 def scipy_zoh(p, x0, u, dt):
     def rhs(t, y, uk):
-        x1, v1, x2, v2 = y
-        d = x1 - x2
-        a1 = (
-            -p.delta1 * v1 - p.k1 * x1 + p.mu1 * x1**3 - p.k2 * d + p.mu2 * d**3 + uk[0]
-        ) / p.m1
-        a2 = (-p.delta2 * v2 + p.k2 * d - p.mu2 * d**3 + uk[1]) / p.m2
-        return [v1, a1, v2, a2]
+        return cmsd_rhs(p, y, uk)
 
     xs = [np.asarray(x0)]
     for k in range(u.shape[0]):

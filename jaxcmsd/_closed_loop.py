@@ -25,6 +25,7 @@ from . import _status as st
 from ._gains import closed_loop_coefficients
 from ._kron import monomials, unique_to_kron
 from ._model import PolynomialModel
+from ._rollout import _weights
 
 
 class BatchRollout(eqx.Module):
@@ -140,13 +141,7 @@ class PolynomialClosedLoop(eqx.Module):
             raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
         dtype = jnp.result_type(float, x0s, self.state_coefficients)
         m = self.input_coefficients.shape[0]
-        q = jnp.eye(n, dtype=dtype) if Q is None else jnp.asarray(Q, dtype)
-        r = 0.01 * jnp.eye(m, dtype=dtype) if R is None else jnp.asarray(R, dtype)
-        if q.shape != (n, n) or r.shape != (m, m):
-            raise ValueError(
-                f"Q must have shape ({n}, {n}) and R ({m}, {m}); got {q.shape} and "
-                f"{r.shape}"
-            )
+        q, r = _weights(Q, R, n, m, dtype)
         loop = jax.tree.map(lambda a: jnp.asarray(a, dtype), self)
         batch = x0s.shape[0]
         chunk = int(min(chunk_size, batch))
