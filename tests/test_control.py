@@ -388,3 +388,24 @@ def test_vmapped_control_programs_contain_no_lapack_call():
         text = jax.jit(fn).lower(arg).compile().as_text()
         calls = set(re.findall(r'custom_call_target="([^"]+)"', text))
         assert not any("lapack" in c for c in calls), calls
+
+
+def test_rollout_batch_gradient_equals_vmapped_rollout_model_gradient():
+    model = _random_model(17, degree_a=2, degree_b=1, scale=0.02, diag=0.8)
+    x0s = jnp.asarray(np.random.default_rng(18).uniform(-0.3, 0.3, size=(5, N)))
+    k1 = jnp.asarray(0.1 * np.random.default_rng(19).normal(size=(M, N)))
+
+    def fused(k):
+        gains = jc.kronecker_gains(model, k, 2)
+        loop = jc.PolynomialClosedLoop.from_design(model, gains)
+        return jnp.sum(loop.rollout_batch(x0s, 30, chunk_size=2).cost)
+
+    def generic(k):
+        ctrl = jc.PolynomialController(jc.kronecker_gains(model, k, 2))
+        run = jax.vmap(lambda x0: jc.rollout_model(model, ctrl, x0, 30).cost)
+        return jnp.sum(run(x0s))
+
+    np.testing.assert_allclose(fused(k1), generic(k1), rtol=1e-12)
+    np.testing.assert_allclose(
+        jax.grad(fused)(k1), jax.grad(generic)(k1), rtol=1e-9, atol=1e-10
+    )
