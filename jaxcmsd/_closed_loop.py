@@ -25,7 +25,7 @@ from . import _status as st
 from ._gains import closed_loop_coefficients
 from ._kron import monomials, unique_to_kron
 from ._model import PolynomialModel
-from ._rollout import _weights
+from ._rollout import _check_steps, _weights
 
 
 class BatchRollout(eqx.Module):
@@ -137,8 +137,7 @@ class PolynomialClosedLoop(eqx.Module):
         n = self.n
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
-        if not isinstance(n_steps, int) or n_steps < 1:
-            raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
+        _check_steps(n_steps)
         dtype = jnp.result_type(float, x0s, self.state_coefficients)
         m = self.input_coefficients.shape[0]
         q, r = _weights(Q, R, n, m, dtype)

@@ -18,9 +18,6 @@ def _saturate(u, u_max):
     if u_max is None:
         return u
     u_max = jnp.asarray(u_max, u.dtype)
-    u_max = eqx.error_if(
-        u_max, ~jnp.all(u_max >= 0), "u_max must be >= 0 (NaN is not allowed)"
-    )
     return jnp.clip(u, -u_max, u_max)
 
 
@@ -32,7 +29,12 @@ def _check_u_max(u_max, m: int):
         raise ValueError(
             f"u_max must be a scalar or of shape ({m},), got {u_max.shape}"
         )
-    if not isinstance(u_max, jax.core.Tracer) and not np.all(np.asarray(u_max) >= 0):
+    if isinstance(u_max, jax.core.Tracer):
+        # Checked once here, not at every evaluation inside a rollout's loop.
+        return eqx.error_if(
+            u_max, ~jnp.all(u_max >= 0), "u_max must be >= 0 (NaN is not allowed)"
+        )
+    if not np.all(np.asarray(u_max) >= 0):
         raise ValueError(f"u_max must be >= 0 (and not NaN), got {u_max}")
     return u_max
 

@@ -22,19 +22,8 @@ import jax.numpy as jnp
 from jax import lax
 from jaxtyping import Array, Float, Int
 
-# Loops over at most this many columns are unrolled: for the 4 x 4 and 4 x 2 problems
-# of the controller design, straight-line code lets XLA fuse a batched solve into a
-# few kernels (measured: a vmapped DARE over 1024 problems runs 1.4x faster). Longer
-# loops (the 19- and 44-parameter RLS solves) stay rolled, which is faster there and
-# keeps compile times short.
-_UNROLL_UP_TO = 4
 # Products with a contraction of at most this many terms are written as fused sums.
 _FUSED_MATMUL_UP_TO = 8
-
-
-def _columns(n: int, body, init):
-    """``lax.fori_loop(0, n, body, init)``, unrolled for small static `n`."""
-    return lax.fori_loop(0, n, body, init, unroll=n <= _UNROLL_UP_TO)
 
 
 def matmul(a, b):
@@ -70,7 +59,7 @@ def cholesky(a: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
         )
         return low.at[..., :, j].set(col)
 
-    return _columns(n, column, jnp.zeros_like(a))
+    return lax.fori_loop(0, n, column, jnp.zeros_like(a))
 
 
 def solve_lower(
@@ -84,7 +73,7 @@ def solve_lower(
         r = b[..., i, :] - jnp.einsum("...j,...jk->...k", low[..., i, :], x)
         return x.at[..., i, :].set(r / low[..., i, i, None])
 
-    return _columns(n, row, jnp.zeros_like(b))
+    return lax.fori_loop(0, n, row, jnp.zeros_like(b))
 
 
 def solve_upper_t(
@@ -99,7 +88,7 @@ def solve_upper_t(
         r = b[..., i, :] - jnp.einsum("...j,...jk->...k", low[..., :, i], x)
         return x.at[..., i, :].set(r / low[..., i, i, None])
 
-    return _columns(n, row, jnp.zeros_like(b))
+    return lax.fori_loop(0, n, row, jnp.zeros_like(b))
 
 
 def cho_solve(
@@ -163,7 +152,7 @@ def lu_factor(
         lu = jnp.where((below[:, None]) & (idx == k)[None, :], mult[..., :, None], lu)
         return lu, perm
 
-    return _columns(n, column, (a, perm0))
+    return lax.fori_loop(0, n, column, (a, perm0))
 
 
 def lu_solve(
@@ -188,8 +177,8 @@ def lu_solve(
         r = y[..., i, :] - jnp.einsum("...j,...jk->...k", up, x)
         return x.at[..., i, :].set(r / lu[..., i, i, None])
 
-    y = _columns(n, forward, jnp.zeros_like(b))
-    return _columns(n, backward, jnp.zeros_like(b))
+    y = lax.fori_loop(0, n, forward, jnp.zeros_like(b))
+    return lax.fori_loop(0, n, backward, jnp.zeros_like(b))
 
 
 def solve(

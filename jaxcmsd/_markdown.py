@@ -252,8 +252,7 @@ def _control_section(report) -> str:
         )
     )
     out.append(f"\nIndependent check: {roa['independent_check']}.\n")
-    if "finding" in roa:
-        out.append(f"\n{roa['finding']}\n")
+    out.append(f"\n{roa['finding']}\n")
     return "".join(out)
 
 

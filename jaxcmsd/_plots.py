@@ -20,6 +20,16 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path, plt) -> Path:
+    """Write `fig` as a PNG atomically and close it."""
+    try:
+        return _atomic_write(
+            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
+        )
+    finally:
+        plt.close(fig)
+
+
 _LABELS = (r"$x_1$ (m)", r"$\Omega_1$ (m/s)", r"$x_2$ (m)", r"$\Omega_2$ (m/s)")
 
 
@@ -41,12 +51,7 @@ def plot_open_loop(datasets: dict, path) -> Path:
         "CMSD open loop, paper excitation u1 = sin(k pi Te)/3, u2 = sin(k pi Te)/5"
     )
     fig.tight_layout()
-    try:
-        return _atomic_write(
-            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
-        )
-    finally:
-        plt.close(fig)
+    return _save(fig, path, plt)
 
 
 def plot_identification(ts, real, models: dict, state: int, path, title: str) -> Path:
@@ -69,61 +74,59 @@ def plot_identification(ts, real, models: dict, state: int, path, title: str) ->
         ax.legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
     fig.tight_layout()
-    try:
-        return _atomic_write(
-            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
-        )
-    finally:
-        plt.close(fig)
-
-
-def _save(fig, path, plt) -> Path:
-    try:
-        return _atomic_write(
-            Path(path), lambda f: fig.savefig(f, format="png", dpi=110)
-        )
-    finally:
-        plt.close(fig)
-
-
-def plot_control_signals(ts, runs: dict, path) -> Path:
-    """Figure 4: the control signals u1, u2 of closed loops (name -> `Rollout`)."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
-    ts = np.asarray(ts)
-    for name, out in runs.items():
-        inputs = np.asarray(out.inputs)
-        for i, ax in enumerate(axes):
-            ax.step(ts[:-1], inputs[:, i], where="post", lw=1.1, label=name)
-    for i, ax in enumerate(axes):
-        ax.set_ylabel(f"$u_{i + 1}$ (N)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel("t (s)")
-    axes[-1].set_xlim(0, min(10.0, ts[-1]))  # the transient; the rest is ~0
-    fig.suptitle("Figure 4: control signals on the true plant (Table III convention)")
-    fig.tight_layout()
     return _save(fig, path, plt)
 
 
-def plot_closed_loop_states(ts, runs: dict, path) -> Path:
-    """Figure 5: closed-loop x1 and x2 on the true plant."""
+def _two_panel_transient(ts, runs: dict, draw, ylabels, title, path) -> Path:
+    """Two stacked panels over the first 10 s (the transient; the rest is ~0):
+    `draw(ax, ts, run, panel, name)` plots one run on one panel."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
     ts = np.asarray(ts)
     for name, out in runs.items():
-        states = np.asarray(out.states)
-        for ax, i in zip(axes, (0, 2)):
-            ax.plot(ts, states[:, i], lw=1.1, label=name)
-    for ax, i in zip(axes, (0, 2)):
-        ax.set_ylabel(_LABELS[i])
+        for panel, ax in enumerate(axes):
+            draw(ax, ts, out, panel, name)
+    for ax, label in zip(axes, ylabels):
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t (s)")
     axes[-1].set_xlim(0, min(10.0, ts[-1]))
-    fig.suptitle("Figure 5: closed-loop x1, x2 on the true plant")
+    fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path, plt)
+
+
+def plot_control_signals(ts, runs: dict, path) -> Path:
+    """Figure 4: the control signals u1, u2 of closed loops (name -> `Rollout`)."""
+
+    def draw(ax, ts, out, i, name):
+        ax.step(ts[:-1], np.asarray(out.inputs)[:, i], where="post", lw=1.1, label=name)
+
+    return _two_panel_transient(
+        ts,
+        runs,
+        draw,
+        ("$u_1$ (N)", "$u_2$ (N)"),
+        "Figure 4: control signals on the true plant (Table III convention)",
+        path,
+    )
+
+
+def plot_closed_loop_states(ts, runs: dict, path) -> Path:
+    """Figure 5: closed-loop x1 and x2 on the true plant."""
+
+    def draw(ax, ts, out, panel, name):
+        ax.plot(ts, np.asarray(out.states)[:, 2 * panel], lw=1.1, label=name)
+
+    return _two_panel_transient(
+        ts,
+        runs,
+        draw,
+        (_LABELS[0], _LABELS[2]),
+        "Figure 5: closed-loop x1, x2 on the true plant",
+        path,
+    )
 
 
 def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float) -> Path:

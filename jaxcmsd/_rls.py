@@ -166,9 +166,16 @@ class RecursiveLeastSquares(eqx.Module):
                 f"update needs psi (B, {p}) and y (B, {q}); got {psi.shape} and "
                 f"{y.shape}"
             )
-        w = self._weights(psi.shape[0], r.dtype)
+        return self._absorb(state, psi.shape[0], *self._stats(psi, y))
+
+    def _stats(self, psi, y):
+        """``Psi^T W [Psi, Y]`` of a block `(..., B, p)`, `(..., B, q)`: its weighted
+        Gram matrix and cross term in one product (the data are read once)."""
+        p = psi.shape[-1]
+        w = self._weights(psi.shape[-2], psi.dtype)
         weighted = psi if w is None else psi * w[:, None]
-        return self._absorb(state, psi.shape[0], weighted.T @ psi, weighted.T @ y)
+        both = jnp.swapaxes(weighted, -1, -2) @ jnp.concatenate([psi, y], axis=-1)
+        return both[..., :p], both[..., p:]
 
     def _weights(self, b: int, dtype):
         """Forgetting weights ``lam^(b-1-j)`` of a block (oldest first); None for 1."""
@@ -371,32 +378,20 @@ def rls(
     return RLSResult(theta, P, theta_at, ok, checkpoints)
 
 
-def _block_stats(est, psi, y):
-    """``Psi^T W [Psi, Y]`` of a block: its weighted Gram matrix and cross term in
-    one product (the data are read once)."""
-    p = psi.shape[-1]
-    w = est._weights(psi.shape[-2], psi.dtype)
-    weighted = psi if w is None else psi * w[:, None]
-    both = jnp.swapaxes(weighted, -1, -2) @ jnp.concatenate([psi, y], axis=-1)
-    return both[..., :p], both[..., p:]
-
-
 def _run_segment(est, state, psi, y, block):
     length = psi.shape[0]
     if block is None or block >= length:
-        gram, cross = _block_stats(est, psi, y)
-        return est._absorb(state, length, gram, cross)
+        return est.update(state, psi, y)
     n_blocks, rest = divmod(length, int(block))
     head = n_blocks * block
     psi_b = psi[:head].reshape(n_blocks, block, -1)
     y_b = y[:head].reshape(n_blocks, block, -1)
     # The statistics of all blocks in one batched product: the flops leave the
     # sequential loop, which keeps only the p x p recursion.
-    grams, crosses = _block_stats(est, psi_b, y_b)
+    grams, crosses = est._stats(psi_b, y_b)
     state, _ = lax.scan(
         lambda s, gc: (est._absorb(s, block, *gc), None), state, (grams, crosses)
     )
     if rest:
-        gram, cross = _block_stats(est, psi[head:], y[head:])
-        state = est._absorb(state, rest, gram, cross)
+        state = est.update(state, psi[head:], y[head:])
     return state

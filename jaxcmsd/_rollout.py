@@ -16,7 +16,14 @@ from jax import lax
 from . import _status as st
 from ._model import PolynomialModel
 from ._plant import CMSDParams
-from ._simulate import _check_finite, _float_dtype, _solver_setup, zoh_scan
+from ._simulate import (
+    _check_finite,
+    _checked_dt,
+    _checked_state,
+    _float_dtype,
+    _solver_setup,
+    zoh_scan,
+)
 
 
 class Rollout(eqx.Module):
@@ -198,10 +205,8 @@ def rollout_plant(
     solver, solve_kwargs = _solver_setup(
         dtype, solver, rtol, atol, stepsize_controller, adjoint, escape_radius
     )
-    params = jax.tree.map(jnp.asarray, params).check().astype(dtype)
-    x0 = _check_finite(x0.astype(dtype), "x0")
-    dt = dt.astype(dtype)
-    dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+    params, x0 = _checked_state(jax.tree.map(jnp.asarray, params), x0, dtype)
+    dt = _checked_dt(dt, dtype)
     q, r = _weights(Q, R, 4, 2, dtype)
     _check_controller(controller, x0, 2)
     states, us, code = zoh_scan(

@@ -49,6 +49,17 @@ def _check_finite(x, name):
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{name} must be finite")
 
 
+def _checked_state(params, x0, dtype):
+    """Parameters and initial state in `dtype`, with their run-time checks."""
+    return params.check().astype(dtype), _check_finite(x0.astype(dtype), "x0")
+
+
+def _checked_dt(dt, dtype):
+    """The sample time in `dtype`, checked positive at run time."""
+    dt = dt.astype(dtype)
+    return eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+
+
 def _classify(result, y):
     """Map a diffrax result and the final state to a jaxcmsd status code."""
     ok = result == diffrax.RESULTS.successful
@@ -210,8 +221,7 @@ def _simulate_plant(
     solver, solve_kwargs = _solver_setup(
         dtype, solver, rtol, atol, stepsize_controller, adjoint, escape_radius
     )
-    params = params.check().astype(dtype)
-    x0 = _check_finite(x0.astype(dtype), "x0")
+    params, x0 = _checked_state(params, x0, dtype)
 
     if continuous:
         states, code = _simulate_continuous(
@@ -219,8 +229,7 @@ def _simulate_plant(
         )
     else:
         u = _check_finite(u.astype(dtype), "u")
-        dt = dt.astype(dtype)
-        dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+        dt = _checked_dt(dt, dtype)
         states, _, code = zoh_scan(
             params,
             x0,

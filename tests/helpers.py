@@ -29,21 +29,26 @@ def params_dict(params):
     }
 
 
+def _dop853_interval(p, x, u, dt, rtol, atol):
+    """One sample interval with the input `u` held, by SciPy DOP853."""
+    sol = solve_ivp(
+        lambda t, y: cmsd_rhs_numpy(p, y, u),
+        (0.0, dt),
+        x,
+        method="DOP853",
+        rtol=rtol,
+        atol=atol,
+    )
+    return sol.y[:, -1]
+
+
 def scipy_zoh(params, x0, u, dt, rtol=1e-11, atol=1e-13):
     """ZOH simulation with SciPy DOP853, one solve_ivp per sample interval."""
     p = params_dict(params)
     u = np.asarray(u, dtype=np.float64)
     xs = [np.asarray(x0, dtype=np.float64)]
     for k in range(u.shape[0]):
-        sol = solve_ivp(
-            lambda t, y: cmsd_rhs_numpy(p, y, u[k]),
-            (0.0, dt),
-            xs[-1],
-            method="DOP853",
-            rtol=rtol,
-            atol=atol,
-        )
-        xs.append(sol.y[:, -1])
+        xs.append(_dop853_interval(p, xs[-1], u[k], dt, rtol, atol))
     return np.array(xs)
 
 
@@ -67,17 +72,8 @@ def scipy_closed_loop(params, gain_fn, x0, n_steps, dt, rtol=1e-11, atol=1e-13):
     p = params_dict(params)
     xs, us = [np.asarray(x0, dtype=np.float64)], []
     for _ in range(n_steps):
-        u = np.asarray(gain_fn(xs[-1]), dtype=np.float64)
-        sol = solve_ivp(
-            lambda t, y: cmsd_rhs_numpy(p, y, u),
-            (0.0, dt),
-            xs[-1],
-            method="DOP853",
-            rtol=rtol,
-            atol=atol,
-        )
-        xs.append(sol.y[:, -1])
-        us.append(u)
+        us.append(np.asarray(gain_fn(xs[-1]), dtype=np.float64))
+        xs.append(_dop853_interval(p, xs[-1], us[-1], dt, rtol, atol))
     return np.array(xs), np.array(us)
 
 

@@ -236,7 +236,7 @@ def test_rollout_bad_arguments():
 
 
 def test_polynomial_closed_loop_batch_equals_vmapped_rollout_model():
-    model = _random_model(9, degree_a=2, degree_b=1, scale=0.05, diag=0.9)
+    model = _random_model(9, degree_a=2, degree_b=1, scale=0.02, diag=0.8)
     k1 = 0.05 * np.random.default_rng(10).normal(size=(M, N))
     gains = jc.kronecker_gains(model, k1, 2)
     loop = jc.PolynomialClosedLoop.from_design(model, gains)
@@ -246,16 +246,25 @@ def test_polynomial_closed_loop_batch_equals_vmapped_rollout_model():
     x0s[2] = [1e4, 0, 0, 0]  # escapes
     q, r = np.diag([1.0, 2.0, 3.0, 4.0]), np.array([[0.1, 0.02], [0.02, 0.2]])
     fast = jax.jit(
-        lambda x: loop.rollout_batch(x, 80, Q=q, R=r, tol=0.05, chunk_size=3)
+        lambda x: loop.rollout_batch(x, 80, Q=q, R=r, tol=0.006, chunk_size=3)
     )(x0s)
     ref = jax.vmap(
         lambda x0: jc.rollout_model(
-            model, jc.PolynomialController(gains), x0, 80, Q=q, R=r, tol=0.05
+            model, jc.PolynomialController(gains), x0, 80, Q=q, R=r, tol=0.006
         )
     )(jnp.asarray(x0s))
     np.testing.assert_array_equal(fast.status, ref.status)
     assert jc.status_name(int(fast.status[2])) == "escaped"
-    assert {"success", "not_converged"} & set(jc.status_name(fast.status))
+    # Converged, not converged (final max |x| 7.1e-3 > tol) and escaped all occur.
+    assert list(jc.status_name(fast.status)) == [
+        "success",
+        "not_converged",
+        "escaped",
+        "success",
+        "success",
+        "success",
+        "success",
+    ]
     np.testing.assert_allclose(fast.final_states, ref.states[:, -1], rtol=1e-10)
     np.testing.assert_allclose(fast.cost, ref.cost, rtol=1e-10)
     # One step, unbatched, is the same map.

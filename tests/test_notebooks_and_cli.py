@@ -52,7 +52,11 @@ def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
     assert printed["status"] == "success"
     assert abs(printed["max_abs_u"][0] - 5.83) < 0.01
     rows = {r["design"]: r for r in report["region_of_attraction"]["rows"]}
-    assert len(rows) >= 3 and all(0 <= r["fraction"] <= 1 for r in rows.values())
+    assert len(rows) >= 3
+    n_grid = report["region_of_attraction"]["grid"]["n"] ** 2
+    assert all(sum(r["counts"].values()) == n_grid for r in rows.values())
+    # Quick mode (7 x 7 grid, 10 s): the printed K1 still settles most of it.
+    assert rows["printed K1"]["fraction"] >= 0.5
     assert set(report["table3"]) == {"printed", "table3"}
     md = (tmp_path / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and "rank 13 of 19" in md
