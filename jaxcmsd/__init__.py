@@ -13,6 +13,7 @@ from ._controllers import (
     PolynomialController as PolynomialController,
 )
 from ._dare import solve_dare as solve_dare
+from ._design import LQRDesign as LQRDesign
 from ._diagnostics import (
     CollinearGroup as CollinearGroup,
     RegressorDiagnostics as RegressorDiagnostics,
@@ -46,6 +47,12 @@ from ._kron import (
 )
 from ._lqr import dlqr as dlqr, lqr_gain as lqr_gain
 from ._metrics import mse as mse, vaf as vaf
+from ._objectives import (
+    ClosedLoopObjective as ClosedLoopObjective,
+    mean_over_runs as mean_over_runs,
+    quadratic_cost as quadratic_cost,
+    settling_cost as settling_cost,
+)
 from ._model import PolynomialModel as PolynomialModel
 from ._plant import (
     CMSDParams as CMSDParams,
@@ -64,6 +71,12 @@ from ._rollout import (
     rollout_model as rollout_model,
     rollout_plant as rollout_plant,
 )
+from ._scenarios import (
+    Scenarios as Scenarios,
+    initial_state_grid as initial_state_grid,
+    sample_initial_states as sample_initial_states,
+    sample_params as sample_params,
+)
 from ._signals import (
     multisine as multisine,
     multisine_frequencies as multisine_frequencies,
@@ -80,5 +93,20 @@ from ._status import (
     status_name as status_name,
 )
 from ._structure import Structure as Structure
+from ._sweep import (
+    SweepResult as SweepResult,
+    closed_loop_runs as closed_loop_runs,
+    summarise as summarise,
+    sweep as sweep,
+)
+from ._tuning import (
+    TuningHistory as TuningHistory,
+    TuningResult as TuningResult,
+    tune_qr as tune_qr,
+)
+from ._weights import (
+    CholeskyWeights as CholeskyWeights,
+    DiagonalWeights as DiagonalWeights,
+)
 
 __version__ = "0.1.0"

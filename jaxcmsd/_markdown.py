@@ -256,6 +256,36 @@ def _control_section(report) -> str:
     return "".join(out)
 
 
+def _tuning_section(report: dict) -> str:
+    setup = report["tuning_setup"]
+    out = [
+        f"Design {setup['design']}. Baseline {setup['baseline']}; tuned: "
+        f"{setup['parametrisation']}, {setup['optimizer']}, {setup['iterations']} "
+        f"iterations, {setup['n_train']} training and {setup['n_test']} held-out "
+        f"initial states {setup['initial_states']}, |u| <= {setup['u_max']}, "
+        f"{setup['horizon_s']} s, {setup['convention']} plant, {setup['seeds']} "
+        f"seeds. {setup['values']}; {setup['selection']}.\n\n",
+        _table(
+            ["objective", "K1 alone", "baseline K1 + K2", "tuned K1 + K2",
+             "improvement (mean +- sd over seeds)", "range"],
+            [
+                [
+                    r["objective"],
+                    _g(r["baseline_k1"], 5),
+                    _g(r["baseline"], 5),
+                    _g(r["tuned"], 5),
+                    f"{r['improvement_pct']:.2f} +- {r['spread_pct']:.2f} %",
+                    f"{r['improvement_pct_range'][0]:.2f} .. "
+                    f"{r['improvement_pct_range'][1]:.2f} %",
+                ]
+                for r in report["tuning"]
+            ],
+        ),  # fmt: skip
+        f"\n{setup['finding']}\n",
+    ]
+    return "".join(out)
+
+
 def report_markdown(report: dict) -> str:
     """Render `report` (as written to `report.json`) as Markdown."""
     t = report["timings"]
@@ -295,6 +325,9 @@ def report_markdown(report: dict) -> str:
     if "K1" in report:
         parts.append("\n## Control: K1, K2, closed loops (eq. (18), (20), (23))\n")
         parts.append(_control_section(report))
+    if "tuning" in report:
+        parts.append("\n## Tuning Q, R by gradient descent (held-out)\n")
+        parts.append(_tuning_section(report))
     parts.append("\n## Figures\n")
     for name, f in report["figures"].items():
         parts.append(f"![{name}]({f})\n")

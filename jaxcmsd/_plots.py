@@ -148,3 +148,41 @@ def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float) -> Path:
     )
     fig.tight_layout()
     return _save(fig, path, plt)
+
+
+def plot_tuning_history(histories: dict, path) -> Path:
+    """The objective along each tuning run (name -> `TuningHistory`): training and
+    held-out values per iteration, relative to the start (the paper's Q, R)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(histories), figsize=(4 * len(histories), 3.6))
+    axes = np.atleast_1d(axes)
+    for ax, (name, h) in zip(axes, histories.items()):
+        it = np.arange(len(h.loss))
+        ax.plot(it, h.loss / h.loss[0], label="training")
+        if np.all(np.isfinite(h.test_loss)):
+            ax.plot(it, h.test_loss / h.test_loss[0], label="held-out")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("Adam iteration")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("objective / objective with the paper's Q, R")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Tuning Q, R by gradient descent on the true plant")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def plot_tuning_trajectories(ts, runs: dict, path) -> Path:
+    """x1 and x2 of one held-out initial state under the paper's and the tuned
+    weights (name -> `Rollout`)."""
+
+    def draw(ax, ts, out, panel, name):
+        ax.plot(ts, np.asarray(out.states)[:, 2 * panel], lw=1.1, label=name)
+
+    return _two_panel_transient(
+        ts,
+        runs,
+        draw,
+        (_LABELS[0], _LABELS[2]),
+        "Settling objective: paper vs tuned Q, R (held-out initial state)",
+        path,
+    )

@@ -37,6 +37,11 @@ class ReproduceConfig:
     roa_grid: int = 41
     roa_extent: float = 6.0
     control_steps: int = 3000
+    tuning_train: int = 32
+    tuning_test: int = 128
+    tuning_iterations: int = 12
+    tuning_seeds: int = 5
+    tuning_learning_rate: float = 0.1
 
     def __post_init__(self):
         if self.precision != "float64":
@@ -49,6 +54,17 @@ class ReproduceConfig:
             object.__setattr__(self, "n_realisations", min(self.n_realisations, 8))
             object.__setattr__(self, "roa_grid", min(self.roa_grid, 7))
             object.__setattr__(self, "control_steps", min(self.control_steps, 1000))
+            object.__setattr__(self, "tuning_train", min(self.tuning_train, 8))
+            object.__setattr__(self, "tuning_test", min(self.tuning_test, 16))
+            object.__setattr__(self, "tuning_iterations", min(self.tuning_iterations, 2))
+            object.__setattr__(self, "tuning_seeds", min(self.tuning_seeds, 2))
+        for name in ("tuning_train", "tuning_test", "tuning_seeds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.tuning_iterations < 0:
+            raise ValueError(
+                f"tuning_iterations must be >= 0, got {self.tuning_iterations}"
+            )
 
 
 class _Stages:
@@ -100,7 +116,8 @@ def reproduce(
 
     Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
     ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
-    ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``, ``report.json`` and
+    ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``,
+    ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``, ``report.json`` and
     ``report.md``.
     """
     stream = sys.stdout if stream is None else stream
@@ -221,13 +238,33 @@ def reproduce(
     )
     roa["finding"] = cs.roa_finding(roa)
 
-    # 4. Figures.
+    # 4. Tuning Q, R by gradient descent against the paper's weights.
+    from . import _tuning_study as tst
+
+    tuning, tuning_setup, tuning_figs = stages.run(
+        f"tuning Q, R by Adam on the true plant (3 objectives x "
+        f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
+        f"{config.tuning_test} held-out states, {config.tuning_iterations} steps)",
+        tst.tuning_comparison,
+        ms_models["paper_structure"],
+        n_train=config.tuning_train,
+        n_test=config.tuning_test,
+        iterations=config.tuning_iterations,
+        seeds=config.tuning_seeds,
+        learning_rate=config.tuning_learning_rate,
+        dtype=dtype,
+        seed=config.seed,
+    )
+
+    # 5. Figures.
     from ._plots import (
         plot_closed_loop_states,
         plot_control_signals,
         plot_identification,
         plot_open_loop,
         plot_region_of_attraction,
+        plot_tuning_history,
+        plot_tuning_trajectories,
     )
 
     paper_ident = idents["printed"]
@@ -268,6 +305,14 @@ def reproduce(
             out / "fig_region_of_attraction.png",
             horizon_s=config.control_steps * paper.TE,
         )
+        plot_tuning_history(tuning_figs["histories"], out / "fig_tuning_history.png")
+        traj = tuning_figs["trajectories"]
+        n_traj = next(iter(traj.values())).inputs.shape[1]
+        plot_tuning_trajectories(
+            np.arange(n_traj + 1) * paper.TE,
+            {k: jax.tree.map(lambda a: a[0], r) for k, r in traj.items()},
+            out / "fig_tuning_trajectories.png",
+        )
 
     stages.run("figures", figures)
     stages.timings["total"] = round(time.perf_counter() - start, 3)
@@ -282,6 +327,8 @@ def reproduce(
         "K2": gains["k2_json"],
         "closed_loop": closed_loop,
         "region_of_attraction": roa,
+        "tuning": tuning,
+        "tuning_setup": {**tuning_setup, "finding": tst.tuning_finding(tuning)},
         "figures": {
             "open_loop": "fig_open_loop.png",
             "fig2_x1": "fig2_x1.png",
@@ -289,6 +336,8 @@ def reproduce(
             "fig4_control": "fig4_control.png",
             "fig5_closed_loop": "fig5_closed_loop.png",
             "region_of_attraction": "fig_region_of_attraction.png",
+            "tuning_history": "fig_tuning_history.png",
+            "tuning_trajectories": "fig_tuning_trajectories.png",
         },
         "timings": stages.timings,
         "versions": _versions(),

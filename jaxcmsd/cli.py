@@ -25,6 +25,17 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--quick", action="store_true", help="small sizes, for smoke tests"
     )
+    tune = rep.add_argument_group(
+        "tuning comparison", "sizes of the Q/R tuning stage (defaults keep it short)"
+    )
+    for flag, kind, help_ in (
+        ("--tuning-train", int, "training initial states per seed (default 32)"),
+        ("--tuning-test", int, "held-out initial states per seed (default 128)"),
+        ("--tuning-iterations", int, "Adam steps per run (default 12)"),
+        ("--tuning-seeds", int, "seeds per objective (default 5)"),
+        ("--tuning-learning-rate", float, "Adam learning rate (default 0.1)"),
+    ):
+        tune.add_argument(flag, type=kind, default=None, help=help_)
     return parser
 
 
@@ -36,7 +47,22 @@ def _reproduce(args) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise _UserError(f"--out {out}: exists and is not a folder")
-    reproduce(out, ReproduceConfig(quick=args.quick))
+    sizes = {
+        name: getattr(args, name)
+        for name in (
+            "tuning_train",
+            "tuning_test",
+            "tuning_iterations",
+            "tuning_seeds",
+            "tuning_learning_rate",
+        )
+        if getattr(args, name) is not None
+    }
+    try:
+        config = ReproduceConfig(quick=args.quick, **sizes)
+    except ValueError as e:
+        raise _UserError(str(e)) from e
+    reproduce(out, config)
     return 0
 
 

@@ -1,0 +1,68 @@
+"""The paper's controller design as one differentiable map ``(Q, R) -> controller``:
+``K_1 = dlqr(A_1, B_0, Q, R)`` (eq. (14)-(19)), then ``K_2 .. K_r`` by the corrected
+eq. (20) from ``K_1``, then ``U = sat(-sum_j K_j X^[j])`` (eq. (12)).
+
+Gradients flow from a closed-loop objective back to ``Q`` and ``R`` through the gains
+of eq. (20), eq. (18) and the implicit gradient of the DARE (`jaxcmsd.solve_dare`).
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._controllers import PolynomialController, _check_u_max
+from ._gains import kronecker_gains
+from ._lqr import lqr_gain
+from ._model import PolynomialModel
+from ._weights import CholeskyWeights, DiagonalWeights
+
+
+class LQRDesign(eqx.Module):
+    """The design rule of the paper, on an identified model.
+
+    **Fields:**
+
+    - `model`: the [`jaxcmsd.PolynomialModel`][] the gains are computed on.
+    - `degree`: ``r``, the highest power of the feedback: `1` is the DLQR law of
+      eq. (15), `2` the paper's ``K_1 + K_2`` (eq. (23)). Static.
+    - `u_max`: input saturation of the controller (`None`, a scalar or `(m,)`).
+
+    Call it with `Q` `(n, n)` and `R` `(m, m)` (or use `from_weights`) to get a
+    [`jaxcmsd.PolynomialController`][].
+    """
+
+    model: PolynomialModel
+    degree: int = eqx.field(static=True)
+    u_max: jnp.ndarray | None
+
+    def __init__(self, model: PolynomialModel, degree: int = 1, u_max=None):
+        if not isinstance(model, PolynomialModel):
+            raise ValueError(f"model must be a PolynomialModel, got {type(model)}")
+        if not isinstance(degree, int) or degree < 1:
+            raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
+        self.model = model
+        self.degree = degree
+        self.u_max = _check_u_max(u_max, model.m)
+
+    def gains(self, Q, R):
+        """``((K_1, ..., K_r), ok)``: the gains for weights `Q`, `R`, and whether the
+        DARE was solved (where it was not, every gain is zero; nothing raises, so a
+        tuning run or a sweep over weights can flag it)."""
+        a1, b0 = self.model.A[0], self.model.B[0]
+        dtype = b0.dtype
+        k1, ok = lqr_gain(
+            a1, b0, jnp.asarray(Q, dtype), jnp.asarray(R, dtype),
+            throw=False, return_status=True,
+        )  # fmt: skip
+        gains = kronecker_gains(self.model, k1, self.degree)
+        return tuple(jnp.where(ok, k, 0) for k in gains), ok
+
+    def __call__(self, Q, R) -> PolynomialController:
+        """The controller ``U = sat(-sum_j K_j X^[j])`` for `Q` `(n, n)`, `R`
+        `(m, m)`."""
+        gains, _ = self.gains(Q, R)
+        return PolynomialController(gains, self.u_max)
+
+    def from_weights(self, weights: DiagonalWeights | CholeskyWeights):
+        """`(controller, ok)` for parametrised weights."""
+        gains, ok = self.gains(*weights.matrices())
+        return PolynomialController(gains, self.u_max), ok

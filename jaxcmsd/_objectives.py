@@ -1,0 +1,137 @@
+"""Closed-loop objectives: scalar functions of a batch of closed-loop runs that stay
+finite, with finite gradients, when some runs fail.
+
+An objective is any callable ``objective(runs) -> scalar`` where `runs` is a batched
+[`jaxcmsd.Rollout`][] (states `(B, N+1, n)`, inputs `(B, N, m)`, status `(B,)`):
+`jaxcmsd.tune_qr` minimises it. `ClosedLoopObjective` is the built-in family:
+
+    J = mean_b  j_b,     j_b = sum_{k<N} t_k^p X_k^T Q X_k + U_k^T R U_k
+                               + w sum_{k<N} sum_i max(|u_ki| - u_lim, 0)^2
+
+with ``t_k = k dt``: ``p = 0`` is the quadratic cost of eq. (17) (`quadratic_cost`),
+``p = 1`` a settling-time proxy that weights late errors more (`settling_cost`);
+the last term penalises inputs beyond a limit (saturation itself belongs to the
+controller, `u_max`).
+
+**Failed runs.** A run that escaped, whose solver failed or that turned non-finite
+contributes the constant `failure_penalty` instead of ``j_b``. Its states are held at
+the last good sample (finite), and the penalty is selected by `jnp.where` *after*
+``j_b`` is computed from those finite states, so the run's cotangent is exactly zero
+and no ``0 * inf`` can reach the gradient. (The naive mean of per-run costs of a
+diverging run is ``inf`` or NaN, and so is its gradient.) Runs that stayed bounded but
+did not reach the tolerance (`not_converged`) count with their cost.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from . import _status as st
+
+
+def failed(status):
+    """Which runs failed (escaped, solver failed, non-finite), from `status` `(B,)`."""
+    return (
+        (status == st.ESCAPED)
+        | (status == st.SOLVER_FAILED)
+        | (status == st.NONFINITE)
+    )
+
+
+def mean_over_runs(values, status, failure_penalty):
+    """``mean_b (failure_penalty if run b failed else values[b])``.
+
+    The building block for user objectives: `values` `(B,)` per-run values computed
+    from the (finite, held) trajectories, `status` `(B,)`. NaN-free in value and
+    gradient as long as `values` is finite for every run."""
+    bad = failed(status)
+    safe = jnp.where(bad, 0.0, values)  # a failed run's cotangent is exactly 0
+    return jnp.mean(jnp.where(bad, jnp.asarray(failure_penalty, safe.dtype), safe))
+
+
+class ClosedLoopObjective(eqx.Module):
+    """``mean_b j_b`` of the module docstring.
+
+    **Fields:**
+
+    - `Q` `(n, n)`, `R` `(m, m)`: weights of the stage cost.
+    - `dt`: sample time (for ``t_k = k dt``).
+    - `time_power`: ``p``; `0.0` quadratic cost, `1.0` settling-time proxy.
+    - `input_limit`, `input_weight`: the input penalty (`input_weight = 0` off).
+    - `failure_penalty`: the value of a failed run (default `1e4`; choose it above any
+      cost a run that does not fail can have).
+
+    All fields are arrays, so objectives that differ only in their values share one
+    compiled program.
+    """
+
+    Q: jnp.ndarray
+    R: jnp.ndarray
+    dt: jnp.ndarray
+    time_power: jnp.ndarray
+    input_limit: jnp.ndarray
+    input_weight: jnp.ndarray
+    failure_penalty: jnp.ndarray
+
+    def __init__(
+        self,
+        Q,
+        R,
+        dt,
+        time_power=0.0,
+        input_limit=jnp.inf,
+        input_weight=0.0,
+        failure_penalty=1e4,
+    ):
+        self.Q, self.R = jnp.asarray(Q), jnp.asarray(R)
+        for name, a in (("Q", self.Q), ("R", self.R)):
+            if a.ndim != 2 or a.shape[0] != a.shape[1]:
+                raise ValueError(f"{name} must be square, got shape {a.shape}")
+        self.dt = jnp.asarray(dt)
+        self.time_power = jnp.asarray(time_power)
+        self.input_limit = jnp.asarray(input_limit)
+        self.input_weight = jnp.asarray(input_weight)
+        self.failure_penalty = jnp.asarray(failure_penalty)
+        for name in ("dt", "time_power", "input_weight", "failure_penalty"):
+            if getattr(self, name).shape != ():
+                raise ValueError(f"{name} must be a scalar")
+
+    def per_run(self, runs):
+        """``j_b`` for every run, shape `(B,)` (not yet replaced for failed runs)."""
+        x, u = runs.states[..., :-1, :], runs.inputs
+        n, m = x.shape[-1], u.shape[-1]
+        if self.Q.shape != (n, n) or self.R.shape != (m, m):
+            raise ValueError(
+                f"the objective's Q {self.Q.shape} and R {self.R.shape} do not fit "
+                f"states of size {n} and inputs of size {m}"
+            )
+        dtype = x.dtype
+        t = jnp.arange(x.shape[-2], dtype=dtype) * self.dt.astype(dtype)
+        # t^0 = 1 also at t = 0 (jnp.power(0, 0) = 1).
+        w = jnp.power(t, self.time_power.astype(dtype))
+        xq = jnp.einsum("...ki,ij,...kj->...k", x, self.Q.astype(dtype), x)
+        ur = jnp.einsum("...ki,ij,...kj->...k", u, self.R.astype(dtype), u)
+        excess = jnp.maximum(jnp.abs(u) - self.input_limit.astype(dtype), 0.0)
+        over = jnp.sum(excess**2, axis=(-2, -1))
+        return jnp.sum(w * xq + ur, axis=-1) + self.input_weight.astype(dtype) * over
+
+    def __call__(self, runs):
+        """The objective, a scalar."""
+        return mean_over_runs(self.per_run(runs), runs.status, self.failure_penalty)
+
+
+def quadratic_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
+    """``mean_b sum_k X_k^T Q X_k + U_k^T R U_k`` (eq. (17) without the 1/2; default
+    ``Q = I4``, ``R = 0.01 I2`` as in the paper); `kwargs` as `ClosedLoopObjective`."""
+    return ClosedLoopObjective(*_defaults(Q, R), dt, time_power=0.0, **kwargs)
+
+
+def settling_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
+    """``mean_b sum_k t_k X_k^T Q X_k + U_k^T R U_k``: a settling-time proxy (errors
+    that persist cost more the later they occur)."""
+    return ClosedLoopObjective(*_defaults(Q, R), dt, time_power=1.0, **kwargs)
+
+
+def _defaults(Q, R):
+    Q = jnp.eye(4) if Q is None else Q
+    R = 0.01 * jnp.eye(2) if R is None else R
+    return Q, R

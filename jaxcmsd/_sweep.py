@@ -1,0 +1,264 @@
+"""Monte-Carlo closed-loop sweeps: one controller over a batch of `Scenarios` (initial
+states, and plants), vmapped, chunked for batches larger than memory and sharded over
+every available device.
+
+``closed_loop_runs`` returns the trajectories (what objectives and `tune_qr` need);
+``sweep`` returns per-run costs, objective values, statuses and final states only, so
+that ``10^5`` runs never hold their trajectories at once, and `summarise` turns that
+into success rates and cost quantiles.
+
+**Sharding.** With several devices (GPUs, or CPU devices from
+``XLA_FLAGS=--xla_force_host_platform_device_count=4``) `sweep` splits the scenarios
+over a one-axis `jax.sharding.Mesh` with `jax.shard_map`: each device runs its share in
+chunks, and the results are the unsharded ones (tested). Across machines the same
+code runs under `jax.distributed.initialize()`, after which `jax.devices()` lists the
+devices of every host; see the README.
+
+**Default integrator.** Sampled-data runs of the true plant use a fixed-step
+``diffrax.Tsit5`` with one step per sample interval unless told otherwise: at the
+paper's ``Te = 0.01 s`` its costs agree with the adaptive ``Dopri8`` (rtol 1e-10) of
+`jaxcmsd.rollout_plant` to ~1e-12 relative (tested), at about a tenth of the time and
+with a cheap reverse-mode gradient. Pass `solver`, `stepsize_controller`, `max_steps`
+to choose another.
+"""
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec as P
+
+from . import _status as st
+from ._objectives import failed
+from ._plant import CMSDParams
+from ._rollout import Rollout, _check_steps, rollout_model, rollout_plant
+from ._scenarios import Scenarios
+
+
+def _plant_options(solver, stepsize_controller, max_steps):
+    if solver is None and stepsize_controller is None and max_steps is None:
+        return dict(
+            solver=diffrax.Tsit5(),
+            stepsize_controller=diffrax.ConstantStepSize(),
+            max_steps=1,
+        )
+    out = dict(solver=solver, stepsize_controller=stepsize_controller)
+    if max_steps is not None:
+        out["max_steps"] = max_steps
+    return out
+
+
+def _check_scenarios(scenarios, dt):
+    if not isinstance(scenarios, Scenarios):
+        raise ValueError(
+            f"scenarios must be a jaxcmsd.Scenarios, got {type(scenarios).__name__}"
+        )
+    if isinstance(scenarios.plant, CMSDParams) and dt is None:
+        raise ValueError("dt (the sample time) is required to run the true plant")
+
+
+def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, options):
+    if isinstance(plant, CMSDParams):
+        return rollout_plant(plant, controller, x0, n_steps, dt, Q=Q, R=R, tol=tol,
+                             **options)  # fmt: skip
+    return rollout_model(plant, controller, x0, n_steps, Q=Q, R=R, tol=tol)
+
+
+def _vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options):
+    plant_axis = 0 if scenarios.per_scenario_plant else None
+    return jax.vmap(
+        lambda x0, plant: _one_run(controller, x0, plant, n_steps, dt, Q, R, tol,
+                                   options),  # fmt: skip
+        in_axes=(0, plant_axis),
+    )(scenarios.x0s, scenarios.plant)
+
+
+def closed_loop_runs(
+    controller,
+    scenarios: Scenarios,
+    n_steps: int,
+    *,
+    dt=None,
+    Q=None,
+    R=None,
+    tol: float = 1e-3,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
+) -> Rollout:
+    """The closed loop of `controller` in every scenario, vmapped.
+
+    **Arguments:**
+
+    - `controller`: ``X (n,) -> U (m,)``, e.g. a [`jaxcmsd.PolynomialController`][].
+    - `scenarios`: a [`jaxcmsd.Scenarios`][] of `B` runs.
+    - `n_steps`: the horizon N (samples); `dt`: sample time (true plant only).
+    - `Q`, `R`, `tol`: as [`jaxcmsd.rollout_plant`][].
+    - `solver`, `stepsize_controller`, `max_steps`: the plant's integrator (default:
+      fixed-step Tsit5, one step per sample; see the module docstring).
+
+    **Returns:** a batched [`jaxcmsd.Rollout`][]: states `(B, N+1, n)`, inputs
+    `(B, N, m)`, cost `(B,)`, status `(B,)`. Differentiable in the controller, the
+    initial states and the plants; failed runs are flagged, never raised.
+    """
+    _check_steps(n_steps)
+    _check_scenarios(scenarios, dt)
+    options = _plant_options(solver, stepsize_controller, max_steps)
+    dt = None if dt is None else jnp.asarray(dt)
+    return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
+
+
+_jit_runs = eqx.filter_jit(_vmapped_runs)
+
+
+class SweepResult(eqx.Module):
+    """Per-run results of a sweep.
+
+    **Fields:** `cost` `(B,)` (``sum_k X_k^T Q X_k + U_k^T R U_k``); `value` `(B,)`,
+    the objective's per-run value (`None` without an objective); `status` `(B,)`;
+    `final_states` `(B, n)`.
+    """
+
+    cost: jnp.ndarray
+    value: jnp.ndarray | None
+    status: jnp.ndarray
+    final_states: jnp.ndarray
+
+
+def _summaries(controller, objective, scenarios, n_steps, dt, Q, R, tol, options):
+    runs = _vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
+    value = None if objective is None else objective.per_run(runs)
+    return SweepResult(runs.cost, value, runs.status, runs.states[:, -1])
+
+
+@eqx.filter_jit
+def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
+           chunk_size, mesh):  # fmt: skip
+    batched = scenarios.per_scenario_plant
+
+    def local(controller, objective, x0s, plant, dt, Q, R):
+        def chunk(x0s, plant):
+            return _summaries(controller, objective, Scenarios(x0s, plant), n_steps,
+                              dt, Q, R, tol, options)  # fmt: skip
+
+        size = x0s.shape[0]
+        if size <= chunk_size:
+            return chunk(x0s, plant)
+        # Chunks of vmapped runs, one after the other: bounded memory, and an
+        # adaptive solver under vmap steps only as often as the chunk's hardest run.
+        n_chunks = -(-size // chunk_size)
+        x0s, plant = _pad(x0s, plant, batched, n_chunks * chunk_size - size)
+        split = lambda a: a.reshape(n_chunks, chunk_size, *a.shape[1:])  # noqa: E731
+        if batched:
+            out = jax.lax.map(lambda xp: chunk(*xp), jax.tree.map(split, (x0s, plant)))
+        else:
+            out = jax.lax.map(lambda x: chunk(x, plant), split(x0s))
+        return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:size], out)
+
+    x0s, plant = scenarios.x0s, scenarios.plant
+    if mesh is None:
+        return local(controller, objective, x0s, plant, dt, Q, R)
+    size = x0s.shape[0]
+    x0s, plant = _pad(x0s, plant, batched, (-size) % mesh.devices.size)
+    spec = P(mesh.axis_names[0])
+    out = jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(P(), P(), spec, spec if batched else P(), P(), P(), P()),
+        out_specs=spec,
+        check_vma=False,
+    )(controller, objective, x0s, plant, dt, Q, R)
+    return jax.tree.map(lambda a: a[:size], out)
+
+
+def _pad(x0s, plant, batched: bool, pad: int):
+    """The last scenario repeated `pad` times (a valid run, cut off afterwards)."""
+    if pad == 0:
+        return x0s, plant
+    grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
+    return grow(x0s), jax.tree.map(grow, plant) if batched else plant
+
+
+def sweep(
+    controller,
+    scenarios: Scenarios,
+    n_steps: int,
+    *,
+    dt=None,
+    objective=None,
+    Q=None,
+    R=None,
+    tol: float = 1e-3,
+    chunk_size: int = 256,
+    devices=None,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
+) -> SweepResult:
+    """Run `controller` in every scenario; keep per-run summaries only.
+
+    **Arguments:** `controller`, `scenarios`, `n_steps`, `dt`, `Q`, `R`, `tol` and the
+    integrator as `closed_loop_runs`;
+
+    - `objective`: optional, an objective with a `per_run` method (e.g.
+      [`jaxcmsd.ClosedLoopObjective`][]), whose per-run values are returned as
+      `value`.
+    - `chunk_size`: runs vmapped at once (per device); the chunks run in sequence.
+    - `devices`: the devices to shard over: `None` (default) means all of
+      `jax.devices()`, a sequence of devices, or `1` for no sharding.
+
+    **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
+    """
+    _check_steps(n_steps)
+    _check_scenarios(scenarios, dt)
+    if not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+    if objective is not None and not hasattr(objective, "per_run"):
+        raise ValueError(
+            "objective must have a per_run(runs) -> (B,) method (e.g. a "
+            "ClosedLoopObjective)"
+        )
+    if devices is None:
+        devices = jax.devices()
+    mesh = None
+    if devices != 1 and len(devices) > 1:
+        mesh = Mesh(np.asarray(devices), ("scenarios",))
+    options = _plant_options(solver, stepsize_controller, max_steps)
+    dt = None if dt is None else jnp.asarray(dt)
+    return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
+                  chunk_size, mesh)  # fmt: skip
+
+
+def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:
+    """Summary statistics of a sweep, as plain Python numbers.
+
+    **Returns:** a dict with `n`, `success_rate` (converged within `tol`),
+    `failure_rate` (escaped, solver failed or non-finite), `counts` per status name,
+    and for the runs that did not fail: `cost_mean` and `cost_quantiles`
+    (``{q: value}``), and the same for `value` when the sweep had an objective.
+    """
+    status = np.asarray(result.status)
+    bad = np.asarray(failed(status))
+    out = {
+        "n": int(status.size),
+        "success_rate": float(np.mean(status == st.SUCCESS)),
+        "failure_rate": float(np.mean(bad)),
+        "counts": {
+            str(st.status_name(int(c))): int(np.sum(status == c))
+            for c in np.unique(status)
+        },
+    }
+    for name in ("cost", "value"):
+        v = getattr(result, name)
+        if v is None:
+            continue
+        v = np.asarray(v)[~bad]
+        if v.size == 0:
+            out[f"{name}_mean"], out[f"{name}_quantiles"] = None, None
+            continue
+        out[f"{name}_mean"] = float(v.mean())
+        out[f"{name}_quantiles"] = {
+            str(q): float(x) for q, x in zip(quantiles, np.quantile(v, quantiles))
+        }
+    return out

@@ -1,0 +1,285 @@
+"""Gradient-based tuning of the LQR weights ``Q``, ``R`` (eq. (17)) against a
+closed-loop objective on the true plant.
+
+The paper chooses ``Q = I4``, ``R = 0.01 I2`` by hand (ERRATA note 5). `tune_qr`
+instead minimises what the user asks of the closed loop: the objective of the closed
+loop designed from ``(Q, R)`` by `jaxcmsd.LQRDesign` (DLQR ``K_1``, eq. (18)-(19), and
+the Kronecker gains of eq. (20)), averaged over a training set of scenarios, by any
+optax optimizer. The gradient is exact: through the sampled-data rollout (diffrax,
+reverse mode), eq. (20), eq. (18) and the implicit gradient of the DARE.
+"""
+
+import dataclasses
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ._design import LQRDesign
+from ._objectives import failed
+from ._progress import ProgressBar
+from ._rollout import _check_steps
+from ._scenarios import Scenarios
+from ._sweep import _check_scenarios, _plant_options, _vmapped_runs
+from ._weights import CholeskyWeights, DiagonalWeights
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningHistory:
+    """One row per visited iterate ``i = 0 .. I`` (NumPy arrays).
+
+    **Fields:** `loss` `(I+1,)` training objective; `test_loss` `(I+1,)` held-out
+    objective (NaN without a held-out set); `n_failed` and `test_n_failed` `(I+1,)`
+    failed runs; `Q` `(I+1, n, n)`, `R` `(I+1, m, m)`, `K` `(I+1, m, n)` (``K_1``);
+    `accepted` `(I+1,)`: whether the design was solvable and the gradient finite
+    (an iterate where it was not is never taken as the best and is not stepped from).
+    """
+
+    loss: np.ndarray
+    test_loss: np.ndarray
+    n_failed: np.ndarray
+    test_n_failed: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    K: np.ndarray
+    accepted: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class TuningResult:
+    """What `tune_qr` found.
+
+    **Fields:** `weights` the best iterate (lowest held-out objective, or training
+    objective without a held-out set); `Q`, `R`, `gains` (``K_1 .. K_r``) and
+    `controller` of that iterate; `best_iteration`; `best_loss` its monitored
+    objective; `final_weights` the last iterate; `history` a `TuningHistory`;
+    `stopped_early` whether `patience` ended the run.
+    """
+
+    weights: DiagonalWeights | CholeskyWeights
+    Q: np.ndarray
+    R: np.ndarray
+    gains: tuple
+    controller: object
+    best_iteration: int
+    best_loss: float
+    final_weights: DiagonalWeights | CholeskyWeights
+    history: TuningHistory
+    stopped_early: bool
+
+
+def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
+    controller, ok = design.from_weights(weights)
+    runs = _vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    loss = objective(runs)
+    if jnp.shape(loss) != ():
+        raise ValueError(
+            f"the objective must return a scalar, got shape {jnp.shape(loss)}"
+        )
+    q, r = weights.matrices()
+    aux = dict(
+        ok=ok,
+        n_failed=jnp.sum(failed(runs.status)),
+        Q=q,
+        R=r,
+        K=controller.gains[0],
+    )
+    return loss, aux
+
+
+@eqx.filter_jit
+def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, options):
+    (loss, aux), grads = eqx.filter_value_and_grad(_evaluate, has_aux=True)(
+        weights, design, objective, scenarios, n_steps, dt, tol, options
+    )
+    finite = jnp.isfinite(loss) & jnp.all(
+        jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+    )
+    aux["accepted"] = aux["ok"] & finite
+    # A rejected iterate is not stepped from: its update is zero.
+    grads = jax.tree.map(lambda g: jnp.where(aux["accepted"], g, 0), grads)
+    return loss, aux, grads
+
+
+@eqx.filter_jit
+def _value(weights, design, objective, scenarios, n_steps, dt, tol, options):
+    return _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options)
+
+
+@eqx.filter_jit
+def _update(optimizer, grads, opt_state, weights):
+    updates, opt_state = optimizer.update(grads, opt_state, weights)
+    return optax.apply_updates(weights, updates), opt_state
+
+
+def _shard(scenarios: Scenarios, devices, name: str) -> Scenarios:
+    """`scenarios` split over `devices` along the batch axis (GSPMD then partitions
+    the vmapped runs; the objective's mean is an all-reduce)."""
+    if devices is None:
+        devices = jax.devices()
+    if devices == 1 or len(devices) == 1:
+        return scenarios
+    if scenarios.size % len(devices):
+        raise ValueError(
+            f"{name} has {scenarios.size} scenarios, not a multiple of the "
+            f"{len(devices)} devices to shard over; pass devices=1 or a multiple"
+        )
+    mesh = Mesh(np.asarray(devices), ("scenarios",))
+    batch = NamedSharding(mesh, P("scenarios"))
+    x0s = jax.device_put(scenarios.x0s, batch)
+    plant = scenarios.plant
+    if scenarios.per_scenario_plant:
+        plant = jax.device_put(plant, batch)
+    return Scenarios(x0s, plant)
+
+
+def tune_qr(
+    design: LQRDesign,
+    objective,
+    weights: DiagonalWeights | CholeskyWeights,
+    optimizer: optax.GradientTransformation,
+    train: Scenarios,
+    test: Scenarios | None = None,
+    *,
+    n_steps: int,
+    dt=None,
+    iterations: int = 60,
+    patience: int | None = None,
+    min_delta: float = 0.0,
+    progress: bool = True,
+    devices=None,
+    tol: float = 1e-3,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
+) -> TuningResult:
+    """Tune ``Q``, ``R`` by gradient descent on a closed-loop objective.
+
+    **Arguments:**
+
+    - `design`: a [`jaxcmsd.LQRDesign`][] (model, degree of the feedback, `u_max`):
+      how ``(Q, R)`` becomes a controller.
+    - `objective`: ``runs -> scalar`` for a batched [`jaxcmsd.Rollout`][], e.g.
+      [`jaxcmsd.settling_cost`][]; any JAX-differentiable function of the states,
+      inputs and statuses (use [`jaxcmsd.mean_over_runs`][] to average safely).
+    - `weights`: the starting [`jaxcmsd.DiagonalWeights`][] or
+      [`jaxcmsd.CholeskyWeights`][] (e.g. `DiagonalWeights.paper()`).
+    - `optimizer`: any optax `GradientTransformation`, e.g. `optax.adam(0.05)`.
+    - `train`, `test`: [`jaxcmsd.Scenarios`][]: initial states and plants to train
+      on, and held-out ones to select the best iterate and stop early on.
+    - `n_steps`, `dt`: horizon (samples) and sample time.
+    - `iterations`: optimizer steps; `patience`: stop after this many iterates
+      without an improvement of the monitored objective by more than `min_delta`
+      (default `None`: never).
+    - `progress`: show a progress bar (`False`: silent).
+    - `devices`: shard each set of scenarios over these devices (`None`: all of
+      `jax.devices()`; `1`: no sharding). The set sizes must divide evenly.
+    - `tol`, `solver`, `stepsize_controller`, `max_steps`: as
+      [`jaxcmsd.closed_loop_runs`][].
+
+    **Returns:** a `TuningResult` (best iterate, history).
+
+    **Raises:** `ValueError` for arguments of the wrong kind or shape.
+    """
+    if not isinstance(design, LQRDesign):
+        raise ValueError(f"design must be a jaxcmsd.LQRDesign, got {type(design)}")
+    if not isinstance(weights, (DiagonalWeights, CholeskyWeights)):
+        raise ValueError(
+            "weights must be a DiagonalWeights or CholeskyWeights, got "
+            f"{type(weights).__name__}"
+        )
+    n, m = design.model.n, design.model.m
+    q0, r0 = weights.matrices()
+    if q0.shape != (n, n) or r0.shape != (m, m):
+        raise ValueError(
+            f"weights give Q {q0.shape} and R {r0.shape}; the model needs ({n}, {n}) "
+            f"and ({m}, {m})"
+        )
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError("optimizer must be an optax.GradientTransformation")
+    if not callable(objective):
+        raise ValueError("objective must be callable: runs -> scalar")
+    _check_steps(n_steps)
+    if not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
+    if patience is not None and (not isinstance(patience, int) or patience < 1):
+        raise ValueError(f"patience must be a positive int or None, got {patience!r}")
+    _check_scenarios(train, dt)
+    if test is not None:
+        _check_scenarios(test, dt)
+    options = _plant_options(solver, stepsize_controller, max_steps)
+    dt = None if dt is None else jnp.asarray(dt)
+    train = _shard(train, devices, "train")
+    test = None if test is None else _shard(test, devices, "test")
+    statics = (n_steps, dt, tol, options)
+
+    opt_state = optimizer.init(eqx.filter(weights, eqx.is_array))
+    rows = []
+    best = (np.inf, 0, weights)
+    since_best, stopped_early = 0, False
+    bar = ProgressBar(iterations, progress)
+    for i in range(iterations + 1):
+        loss, aux, grads = _value_and_grad(weights, design, objective, train, *statics)
+        row = {k: np.asarray(v) for k, v in aux.items()}
+        row["loss"] = float(loss)
+        if test is not None:
+            test_loss, test_aux = _value(weights, design, objective, test, *statics)
+            row["test_loss"] = float(test_loss)
+            row["test_n_failed"] = int(test_aux["n_failed"])
+            accepted = bool(row["accepted"]) and bool(test_aux["ok"])
+            monitored = row["test_loss"]
+        else:
+            row["test_loss"], row["test_n_failed"] = np.nan, 0
+            accepted, monitored = bool(row["accepted"]), row["loss"]
+        rows.append(row)
+        if accepted and monitored < best[0] - min_delta:
+            best, since_best = (monitored, i, weights), 0
+        else:
+            since_best += 1
+        if patience is not None and since_best >= patience:
+            stopped_early = True
+            break
+        if i == iterations:
+            break
+        weights, opt_state = _update(optimizer, grads, opt_state, weights)
+        fields = {"loss": row["loss"]}
+        if test is not None:
+            fields["test"] = row["test_loss"]
+        bar.update(i + 1, **fields)
+    bar.close()
+
+    history = TuningHistory(
+        loss=np.array([r["loss"] for r in rows]),
+        test_loss=np.array([r["test_loss"] for r in rows]),
+        n_failed=np.array([int(r["n_failed"]) for r in rows]),
+        test_n_failed=np.array([r["test_n_failed"] for r in rows]),
+        Q=np.stack([r["Q"] for r in rows]),
+        R=np.stack([r["R"] for r in rows]),
+        K=np.stack([r["K"] for r in rows]),
+        accepted=np.array([bool(r["accepted"]) for r in rows]),
+    )
+    if not history.accepted.any():
+        warnings.warn(
+            "tune_qr: no iterate was accepted (the DARE was not solvable or the "
+            "objective or its gradient was not finite); the result is the start",
+            stacklevel=2,
+        )
+    best_loss, best_i, best_w = best
+    controller, _ = design.from_weights(best_w)
+    q, r = best_w.matrices()
+    return TuningResult(
+        weights=best_w,
+        Q=np.asarray(q),
+        R=np.asarray(r),
+        gains=tuple(np.asarray(k) for k in controller.gains),
+        controller=controller,
+        best_iteration=best_i,
+        best_loss=float(best_loss),
+        final_weights=weights,
+        history=history,
+        stopped_early=stopped_early,
+    )
