@@ -18,6 +18,7 @@ from ._rollout import rollout_plant
 from ._signals import multisine
 from ._structure import Structure
 from ._studies import _multisine_design
+from ._sweep import _plant_options
 
 #: The weights that reproduce the printed K1 (ERRATA note 5): only Q/R = 100 matters.
 Q_PAPER = np.eye(4)
@@ -190,10 +191,13 @@ def region_of_attraction(
 
     @jax.jit
     def statuses(ctrl):
-        run = lambda x0: rollout_plant(params, ctrl, x0, n_steps, paper.TE).status  # noqa: E731
-        # Chunks of vmapped runs, in sequence: an adaptive solver under vmap steps as
-        # often as its hardest member needs, so small chunks of neighbouring initial
-        # states waste less than one batch of all (measured 2.6x faster here).
+        # The integrator of sweeps and tuning (fixed-step Tsit5, one step per sample;
+        # equal to the adaptive Dopri8 to ~1e-13 at Te = 0.01, tested), ~5x faster.
+        options = _plant_options(None, None, None)
+
+        def run(x0):
+            return rollout_plant(params, ctrl, x0, n_steps, paper.TE, **options).status
+
         return jax.lax.map(run, x0s, batch_size=512)
 
     maps, rows = {}, []
@@ -220,6 +224,7 @@ def region_of_attraction(
         "grid": {"n": n_grid, "extent": extent, "x1": "rows", "x2": "columns"},
         "horizon_s": n_steps * paper.TE,
         "converged": "max |x_i| <= 1e-3 at the end of the horizon",
+        "integrator": "diffrax Tsit5, one fixed step per sample (Te = 0.01 s)",
         "independent_check": (
             "printed K1 alone, 41x41 grid, 30 s: about 96 % of [-4, 4]^2 and 56 % of "
             "[-8, 8]^2 converge"

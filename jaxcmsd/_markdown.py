@@ -266,8 +266,14 @@ def _tuning_section(report: dict) -> str:
         f"{setup['horizon_s']} s, {setup['convention']} plant, {setup['seeds']} "
         f"seeds. {setup['values']}; {setup['selection']}.\n\n",
         _table(
-            ["objective", "K1 alone", "baseline K1 + K2", "tuned K1 + K2",
-             "improvement (mean +- sd over seeds)", "range"],
+            [
+                "objective",
+                "K1 alone",
+                "baseline K1 + K2",
+                "tuned K1 + K2",
+                "improvement (mean +- sd over seeds)",
+                "range",
+            ],
             [
                 [
                     r["objective"],

@@ -31,9 +31,7 @@ from . import _status as st
 def failed(status):
     """Which runs failed (escaped, solver failed, non-finite), from `status` `(B,)`."""
     return (
-        (status == st.ESCAPED)
-        | (status == st.SOLVER_FAILED)
-        | (status == st.NONFINITE)
+        (status == st.ESCAPED) | (status == st.SOLVER_FAILED) | (status == st.NONFINITE)
     )
 
 

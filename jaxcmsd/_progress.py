@@ -16,7 +16,9 @@ class ProgressBar:
         self.total, self.enabled, self.width = total, enabled, width
         self.stream = sys.stderr if stream is None else stream
         isatty = getattr(self.stream, "isatty", lambda: False)()
-        self.inplace = isatty or "ipykernel" in sys.modules
+        # A notebook's stderr is ipykernel's OutStream, which honours "\r".
+        kernel = type(self.stream).__module__.startswith("ipykernel")
+        self.inplace = isatty or kernel
         self.every = max(1, total // 10)
         self.start = time.perf_counter()
 

@@ -39,7 +39,7 @@ class ReproduceConfig:
     control_steps: int = 3000
     tuning_train: int = 32
     tuning_test: int = 128
-    tuning_iterations: int = 12
+    tuning_iterations: int = 8
     tuning_seeds: int = 5
     tuning_learning_rate: float = 0.1
 
@@ -56,7 +56,9 @@ class ReproduceConfig:
             object.__setattr__(self, "control_steps", min(self.control_steps, 1000))
             object.__setattr__(self, "tuning_train", min(self.tuning_train, 8))
             object.__setattr__(self, "tuning_test", min(self.tuning_test, 16))
-            object.__setattr__(self, "tuning_iterations", min(self.tuning_iterations, 2))
+            object.__setattr__(
+                self, "tuning_iterations", min(self.tuning_iterations, 2)
+            )
             object.__setattr__(self, "tuning_seeds", min(self.tuning_seeds, 2))
         for name in ("tuning_train", "tuning_test", "tuning_seeds"):
             if getattr(self, name) < 1:

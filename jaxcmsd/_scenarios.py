@@ -146,4 +146,3 @@ def sample_params(
         else:
             out[f] = jnp.broadcast_to(value, (n,))
     return CMSDParams(**out)
-

@@ -68,8 +68,9 @@ def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, options):
 def _vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options):
     plant_axis = 0 if scenarios.per_scenario_plant else None
     return jax.vmap(
-        lambda x0, plant: _one_run(controller, x0, plant, n_steps, dt, Q, R, tol,
-                                   options),  # fmt: skip
+        lambda x0, plant: _one_run(
+            controller, x0, plant, n_steps, dt, Q, R, tol, options
+        ),  # fmt: skip
         in_axes=(0, plant_axis),
     )(scenarios.x0s, scenarios.plant)
 

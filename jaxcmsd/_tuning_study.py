@@ -15,7 +15,6 @@ diagonal weights, Adam. Each seed draws new training and held-out sets.
 """
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 

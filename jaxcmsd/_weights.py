@@ -56,9 +56,7 @@ class DiagonalWeights(eqx.Module):
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "DiagonalWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
-        return cls(
-            jnp.zeros(n, dtype), jnp.full(m, jnp.log(0.01), dtype)
-        )
+        return cls(jnp.zeros(n, dtype), jnp.full(m, jnp.log(0.01), dtype))
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
@@ -99,9 +97,7 @@ class CholeskyWeights(eqx.Module):
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "CholeskyWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
-        return cls(
-            jnp.zeros((n, n), dtype), jnp.diag(jnp.full(m, jnp.log(0.1), dtype))
-        )
+        return cls(jnp.zeros((n, n), dtype), jnp.diag(jnp.full(m, jnp.log(0.1), dtype)))
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""

@@ -96,19 +96,20 @@ def _settling_loss(design, scenarios):
 
 
 @pytest.mark.parametrize("kind", ["diagonal", "cholesky"])
-def test_gradient_through_dare_gains_and_plant_matches_finite_differences(
-    design, kind
-):
+def test_gradient_through_dare_gains_and_plant_matches_finite_differences(design, kind):
     scenarios = jc.Scenarios(X0S, PLANT)
     loss = _settling_loss(design, scenarios)
     if kind == "diagonal":
-        w = jc.DiagonalWeights(jnp.array([0.1, -0.2, 0.3, 0.0]), jnp.log(jnp.array([0.01, 0.02])))
+        w = jc.DiagonalWeights(
+            jnp.array([0.1, -0.2, 0.3, 0.0]), jnp.log(jnp.array([0.01, 0.02]))
+        )
     else:
         rng = np.random.default_rng(3)
+        lower = 0.05 * np.tril(rng.normal(size=(2, 2)), -1)
         w = jc.CholeskyWeights(
             jnp.asarray(0.2 * rng.normal(size=(4, 4))),
-            jnp.asarray(np.diag(np.log([0.1, 0.12])) + 0.05 * np.tril(rng.normal(size=(2, 2)), -1)),
-        )  # fmt: skip
+            jnp.asarray(np.diag(np.log([0.1, 0.12])) + lower),
+        )
     g = jax.grad(loss)(w)
     leaves, treedef = jax.tree.flatten(w)
     g_leaves = jax.tree.leaves(g)
@@ -117,6 +118,7 @@ def test_gradient_through_dare_gains_and_plant_matches_finite_differences(
     checked = 0
     for li, leaf in enumerate(leaves):
         for idx in [(0,), (1,)] if leaf.ndim == 1 else [(1, 0), (0, 0), (1, 1)]:
+
             def shifted(s):
                 new = list(leaves)
                 new[li] = leaf.at[idx].add(s)
@@ -205,7 +207,9 @@ def test_objective_matches_a_numpy_sum():
     # Run 1 escaped: the penalty; run 2 did not converge but counts with its value.
     np.testing.assert_allclose(obj(runs), (ref[0] + 123.0 + ref[2]) / 3, rtol=1e-12)
     quad = jc.quadratic_cost(0.1)(runs)
-    ref_q = np.einsum("bki,bki->b", x, x) + 0.01 * np.einsum("bki,bki->b", inputs, inputs)
+    ref_q = np.einsum("bki,bki->b", x, x) + 0.01 * np.einsum(
+        "bki,bki->b", inputs, inputs
+    )
     np.testing.assert_allclose(quad, (ref_q[0] + 1e4 + ref_q[2]) / 3, rtol=1e-12)
     with pytest.raises(ValueError, match="do not fit"):
         jc.quadratic_cost(0.1, Q=np.eye(3))(runs)
@@ -242,7 +246,9 @@ def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, smal
     np.testing.assert_allclose(res.Q, h.Q[i])
     # The best controller's held-out value is the one recorded.
     runs = jc.closed_loop_runs(res.controller, test, N_STEPS, dt=paper.TE)
-    np.testing.assert_allclose(jc.settling_cost(paper.TE)(runs), res.best_loss, rtol=1e-10)
+    np.testing.assert_allclose(
+        jc.settling_cost(paper.TE)(runs), res.best_loss, rtol=1e-10
+    )
     # Progress bar: in a log stream (not a tty), one line per tenth of the run.
     from jaxcmsd._progress import ProgressBar
 
@@ -312,3 +318,29 @@ def test_sample_params_and_grids():
     assert g.shape == (9, 4) and float(g[0, 0]) == -2.0 and float(g[-1, 2]) == 2.0
     s = jc.sample_initial_states(jax.random.key(0), 500)
     assert float(jnp.abs(s).max()) <= 2.0 and float(jnp.abs(s[:, 0]).max()) > 1.9
+
+
+def test_tuning_step_in_float32_keeps_the_dtype(model):
+    f32 = jnp.float32
+    model32 = jc.PolynomialModel(
+        [a.astype(f32) for a in model.A], [b.astype(f32) for b in model.B]
+    )
+    design32 = jc.LQRDesign(model32, degree=2, u_max=5.0)
+    scenarios = jc.Scenarios(X0S.astype(f32), PLANT.astype(f32))
+    w = jc.DiagonalWeights.paper(dtype=f32)
+
+    def loss(w):
+        ctrl, _ = design32.from_weights(w)
+        runs = jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=jnp.float32(paper.TE))
+        assert runs.states.dtype == f32
+        return jc.settling_cost(paper.TE)(runs)
+
+    value, grad = jax.jit(jax.value_and_grad(loss))(w)
+    assert value.dtype == f32 and grad.log_q.dtype == f32
+    ref_value, ref_grad = jax.value_and_grad(
+        _settling_loss(
+            jc.LQRDesign(model, degree=2, u_max=5.0), jc.Scenarios(X0S, PLANT)
+        )
+    )(jc.DiagonalWeights.paper())
+    np.testing.assert_allclose(value, ref_value, rtol=1e-4)
+    np.testing.assert_allclose(grad.log_q, ref_grad.log_q, rtol=2e-2, atol=1e-2)

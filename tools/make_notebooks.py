@@ -35,6 +35,8 @@ def main():
             "language": "python",
         }
         nb.cells = list(cells_of(src.read_text()))
+        for i, cell in enumerate(nb.cells):
+            cell.id = f"{src.stem}-{i:02d}"  # stable ids: regenerating changes nothing
         out = Path("notebooks") / f"{src.stem}.ipynb"
         nbformat.write(nb, out)
         print("wrote", out)
