@@ -47,13 +47,13 @@ from ._kron import (
 )
 from ._lqr import dlqr as dlqr, lqr_gain as lqr_gain
 from ._metrics import mse as mse, vaf as vaf
+from ._model import PolynomialModel as PolynomialModel
 from ._objectives import (
     ClosedLoopObjective as ClosedLoopObjective,
     mean_over_runs as mean_over_runs,
     quadratic_cost as quadratic_cost,
     settling_cost as settling_cost,
 )
-from ._model import PolynomialModel as PolynomialModel
 from ._plant import (
     CMSDParams as CMSDParams,
     cmsd_vector_field as cmsd_vector_field,
@@ -70,6 +70,16 @@ from ._rollout import (
     Rollout as Rollout,
     rollout_model as rollout_model,
     rollout_plant as rollout_plant,
+)
+from ._saved import (
+    SavedHeader as SavedHeader,
+    load_dataset as load_dataset,
+    load_gains as load_gains,
+    load_model as load_model,
+    read_header as read_header,
+    save_dataset as save_dataset,
+    save_gains as save_gains,
+    save_model as save_model,
 )
 from ._scenarios import (
     Scenarios as Scenarios,

@@ -8,6 +8,8 @@ the final name.
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -51,16 +53,38 @@ def save_npz(path, arrays: dict, meta: dict | None = None) -> Path:
 def load_npz(path) -> tuple[dict, dict]:
     """Read a file written by `save_npz`: returns `(arrays, header)`.
 
-    **Raises:** `ValueError` if the file is not a jaxcmsd archive or is unreadable.
+    **Arguments:** `path`, the file.
+
+    **Returns:** `(arrays, header)`: the arrays (name -> NumPy array) and the header,
+    a dict with `version` and `meta`.
+
+    **Raises:** `ValueError`, with a message starting with `path`, if the file is
+    missing, unreadable (not an archive, truncated, corrupt, or holding pickled
+    objects), has no jaxcmsd header, or has a malformed one.
     """
+    if Path(path).is_dir():
+        raise ValueError(f"{path}: a folder, not a file")
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such file")
     try:
-        with np.load(path, allow_pickle=False) as f:
+        f = np.load(path, allow_pickle=False)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError("a single .npy array, not an .npz archive")
+        with f:
             arrays = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
         raise ValueError(f"{path}: not a readable .npz file ({e})") from None
     if FORMAT_KEY not in arrays:
         raise ValueError(f"{path}: not a jaxcmsd file (no {FORMAT_KEY} header)")
-    header = json.loads(str(arrays.pop(FORMAT_KEY)))
+    raw = arrays.pop(FORMAT_KEY)
+    try:
+        if raw.shape != () or raw.dtype.kind != "U":
+            raise ValueError(f"a {raw.dtype} array of shape {raw.shape}")
+        header = json.loads(str(raw))
+        if not isinstance(header, dict) or not {"version", "meta"} <= set(header):
+            raise ValueError("not an object with 'version' and 'meta'")
+    except ValueError as e:
+        raise ValueError(f"{path}: malformed {FORMAT_KEY} header ({e})") from None
     return arrays, header
 
 

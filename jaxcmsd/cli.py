@@ -1,11 +1,33 @@
-"""The `jaxcmsd` command line."""
+"""The `jaxcmsd` command line.
+
+``jaxcmsd reproduce`` runs the paper's study end to end; the pipeline subcommands
+(implemented in `jaxcmsd._commands`) each do one step, from files to files:
+
+    jaxcmsd simulate --paper --out data.npz
+    jaxcmsd identify --data data.npz --out model.npz --report fit.json
+    jaxcmsd design --model model.npz --out gains.npz
+    jaxcmsd sweep --gains gains.npz --grid 21 --extent 2 --out sweep.json
+    jaxcmsd tune --model model.npz --out tuned.json --gains-out tuned_gains.npz
+"""
 
 import argparse
 import sys
 
+from ._commands import COMMANDS, _UserError
 
-class _UserError(Exception):
-    """A mistake in the command line or its inputs: one line, non-zero exit."""
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors can be one line,
+    ``jaxcmsd <command>: error: ...`` (exit code 2), like the command's own errors."""
+
+    def __init__(self, *args, one_line_errors: bool = False, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.one_line_errors = one_line_errors
+
+    def error(self, message):
+        if not self.one_line_errors:
+            super().error(message)
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -14,7 +36,9 @@ def _parser() -> argparse.ArgumentParser:
         description="Identify and control the coupled mass-spring-damper with "
         "Kronecker-power polynomial models (JAX).",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
     rep = sub.add_parser(
         "reproduce",
         help="reproduce the paper end to end into a folder",
@@ -31,12 +55,232 @@ def _parser() -> argparse.ArgumentParser:
     for flag, kind, help_ in (
         ("--tuning-train", int, "training initial states per seed (default 32)"),
         ("--tuning-test", int, "held-out initial states per seed (default 128)"),
-        ("--tuning-iterations", int, "Adam steps per run (default 12)"),
+        ("--tuning-iterations", int, "Adam steps per run (default 8)"),
         ("--tuning-seeds", int, "seeds per objective (default 5)"),
         ("--tuning-learning-rate", float, "Adam learning rate (default 0.1)"),
     ):
         tune.add_argument(flag, type=kind, default=None, help=help_)
+    _add_pipeline(sub)
     return parser
+
+
+# Options that several pipeline commands share, added by `_shared`.
+_SHARED = {
+    "--dt": dict(type=float, default=0.01, help="sample time Te in s (default 0.01)"),
+    "--convention": dict(
+        choices=("printed", "table3"),
+        default="printed",
+        help="mass convention of the true plant (ERRATA note 4): 'printed' (m2 = 2, "
+        "default) or 'table3' (m2 = 0.5, reproduces Table III)",
+    ),
+    "--steps": dict(type=int, default=1000, help="horizon in samples (default 1000)"),
+    "--u-max": dict(
+        type=float,
+        default=None,
+        help="saturate each input to [-U_MAX, U_MAX] (default: no saturation)",
+    ),
+    "--extent": dict(
+        type=float,
+        default=2.0,
+        help="initial displacements x1, x2 in [-EXTENT, EXTENT] m (default 2)",
+    ),
+}
+
+
+def _shared(parser, *flags: str) -> None:
+    for flag in flags:
+        parser.add_argument(flag, **_SHARED[flag])
+
+
+def _command(sub, name: str, help_: str, description: str) -> _Parser:
+    return sub.add_parser(
+        name,
+        help=help_,
+        description=description,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        one_line_errors=True,
+    )
+
+
+def _add_pipeline(sub) -> None:
+    p = _command(
+        sub,
+        "simulate",
+        "simulate the plant on an input and save the dataset",
+        "Simulate the CMSD of eq. (21) (diffrax, zero-order hold) from X0 on an input\n"
+        "sequence and save the dataset (states (N+1, 4), inputs (N, 2), dt).\n\n"
+        "The input is either the paper's (--paper: u1 = sin(k pi Te)/3,\n"
+        "u2 = sin(k pi Te)/5) or a file (--inputs):\n"
+        "  .csv  two columns u1,u2, one row per sample; an optional header line\n"
+        "        (e.g. 'u1,u2') and lines starting with '#' are skipped\n"
+        "  .npz  an array named 'inputs' of shape (N, 2), or a saved dataset\n"
+        "        (whose inputs are used)\n\n"
+        "example: jaxcmsd simulate --paper --samples 3000 --out data.npz",
+    )
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--inputs", metavar="FILE", help="input file (.csv or .npz)")
+    source.add_argument("--paper", action="store_true", help="the paper's input")
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="number of samples N of the paper's input (default 3000; --paper only)",
+    )
+    _shared(p, "--dt")
+    p.add_argument(
+        "--x0",
+        default="0.7,0,0.1,0",
+        help="initial state x1,Omega1,x2,Omega2 (default the paper's 0.7,0,0.1,0; "
+        "write --x0=-0.5,0,0,0 when the first value is negative)",
+    )
+    _shared(p, "--convention")
+    p.add_argument(
+        "--out", required=True, metavar="FILE", help="dataset to write (.npz)"
+    )
+
+    p = _command(
+        sub,
+        "identify",
+        "identify a polynomial model from a dataset by RLS",
+        "Estimate a Kronecker polynomial model (eq. (1)-(3)) from a saved dataset\n"
+        "by recursive least squares (eq. (7)), save it, and print its one-step and\n"
+        "free-run VAF and MSE per state (eq. (9)-(10)).\n\n"
+        "structures:\n"
+        "  paper                      eq. (22): A1, A2 on 5 columns, B0, B1\n"
+        "                             (19 parameters per state)\n"
+        "  unique:DEGREE:INPUT_DEGREE each distinct monomial once, A_1..A_DEGREE\n"
+        "                             and B_0..B_INPUT_DEGREE (e.g. unique:3:1)\n\n"
+        "example: jaxcmsd identify --data data.npz --out model.npz --report fit.json",
+    )
+    p.add_argument("--data", required=True, metavar="FILE", help="saved dataset (.npz)")
+    p.add_argument(
+        "--structure", default="paper", help="model structure (default 'paper')"
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="model to write (.npz)")
+    p.add_argument(
+        "--report", metavar="FILE", default=None, help="also write the fit as JSON"
+    )
+
+    p = _command(
+        sub,
+        "design",
+        "design the polynomial feedback gains for a model",
+        "The paper's controller design on a saved model: K1 = dlqr(A1, B0, Q, R)\n"
+        "(eq. (14)-(19)) with diagonal Q and R, then K2..K_DEGREE by the corrected\n"
+        "eq. (20), for the law U = -sum_j K_j X^[j] (eq. (12)). Saves the gains and\n"
+        "prints K1 and the spectral radius of A1 - B0 K1.\n\n"
+        "example: jaxcmsd design --model model.npz --q-diag 1,1,1,1 "
+        "--r-diag 0.01,0.01 --out gains.npz",
+    )
+    p.add_argument("--model", required=True, metavar="FILE", help="saved model (.npz)")
+    p.add_argument(
+        "--q-diag",
+        default=None,
+        metavar="Q1,...,Qn",
+        help="diagonal of Q, >= 0 (default 1 for every state)",
+    )
+    p.add_argument(
+        "--r-diag",
+        default=None,
+        metavar="R1,...,Rm",
+        help="diagonal of R, > 0 (default 0.01 for every input)",
+    )
+    p.add_argument(
+        "--degree",
+        type=int,
+        default=2,
+        help="highest power r of the feedback: 1 is DLQR, 2 the paper's K1 + K2 "
+        "(default 2)",
+    )
+    p.add_argument("--out", required=True, metavar="FILE", help="gains to write (.npz)")
+
+    p = _command(
+        sub,
+        "sweep",
+        "run saved gains in closed loop from many initial states",
+        "Run the controller U = sat(-sum_j K_j X^[j]) of saved gains in closed loop\n"
+        "with the true plant (eq. (21)) from initial displacements (x1, 0, x2, 0)\n"
+        "on a grid or drawn at random, and write the per-run status, cost\n"
+        "(sum_k X_k^T X_k + 0.01 U_k^T U_k) and final state with a summary (success\n"
+        "and failure rates, counts per status, cost quantiles) as JSON. A run\n"
+        "succeeds when it ends within 1e-3 of the origin.\n\n"
+        "example: jaxcmsd sweep --gains gains.npz --grid 21 --extent 2 "
+        "--out sweep.json",
+    )
+    p.add_argument("--gains", required=True, metavar="FILE", help="saved gains (.npz)")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument(
+        "--grid",
+        type=int,
+        metavar="N",
+        help="an N x N grid over [-EXTENT, EXTENT]^2 (x1 along rows)",
+    )
+    where.add_argument(
+        "--random",
+        type=int,
+        metavar="N",
+        help="N initial states drawn uniformly (jax.random.key(SEED))",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of --random (default 0)")
+    _shared(p, "--extent", "--steps", "--dt", "--u-max", "--convention")
+    p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
+
+    p = _command(
+        sub,
+        "tune",
+        "tune the LQR weights Q, R against a closed-loop objective",
+        "Tune diagonal Q and R (from the paper's Q = I4, R = 0.01 I2) by Adam on a\n"
+        "closed-loop objective of the true plant (jaxcmsd.tune_qr), through the\n"
+        "paper's design on a saved model. The training and held-out initial states\n"
+        "(x1, 0, x2, 0) are drawn uniformly with keys\n"
+        "jax.random.split(jax.random.key(SEED)); the iterate with the lowest\n"
+        "held-out objective is kept. Writes the baseline (paper weights) and tuned\n"
+        "held-out objective, Q, R, the gains and the history as JSON. With several\n"
+        "devices the sets are sharded over them: --train and --test must then be\n"
+        "multiples of the number of devices.\n\n"
+        "objectives (stage cost X^T X + 0.01 U^T U; a failed run costs 1e4):\n"
+        "  quadratic  sum_k of the stage cost (eq. (17))\n"
+        "  settling   sum_k k Te times the stage cost (late errors cost more)\n\n"
+        "example: jaxcmsd tune --model model.npz --out tuned.json "
+        "--gains-out tuned_gains.npz",
+    )
+    p.add_argument("--model", required=True, metavar="FILE", help="saved model (.npz)")
+    p.add_argument(
+        "--objective",
+        choices=("quadratic", "settling"),
+        default="settling",
+        help="closed-loop objective (default settling)",
+    )
+    p.add_argument(
+        "--degree",
+        type=int,
+        default=2,
+        help="highest power of the feedback (default 2: K1 + K2)",
+    )
+    p.add_argument(
+        "--train", type=int, default=32, help="training initial states (default 32)"
+    )
+    p.add_argument(
+        "--test", type=int, default=128, help="held-out initial states (default 128)"
+    )
+    p.add_argument("--iterations", type=int, default=20, help="Adam steps (default 20)")
+    p.add_argument(
+        "--learning-rate",
+        type=float,
+        default=0.1,
+        help="Adam learning rate on log Q, log R (default 0.1)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of the initial states (default 0)"
+    )
+    _shared(p, "--extent", "--steps", "--dt", "--u-max", "--convention")
+    p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
+    p.add_argument(
+        "--gains-out",
+        default=None,
+        metavar="FILE",
+        help="also save the tuned gains (.npz, for jaxcmsd sweep)",
+    )
 
 
 def _reproduce(args) -> int:
@@ -76,7 +320,7 @@ def main(argv=None) -> int:
         # `reproduce` is float64 only: in float32 the paper's own experiment cannot
         # be identified (see `ReproduceConfig`).
         with jax.enable_x64(True):
-            return {"reproduce": _reproduce}[args.command](args)
+            return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
     except _UserError as e:
         print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
         return 2

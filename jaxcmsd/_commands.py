@@ -1,0 +1,589 @@
+"""The command line's pipeline subcommands: `simulate`, `identify`, `design`, `sweep`
+and `tune`, each from files to files.
+
+The files are the saved results of `jaxcmsd._saved` (a dataset, a model, gains), so
+that one command's output is the next one's input:
+
+    simulate -> data.npz -> identify -> model.npz -> design -> gains.npz -> sweep
+                                        model.npz -> tune -> tuned.json (+ gains.npz)
+
+Each saved result records in its header the command and the options that produced
+it. Every mistake in the arguments or the input files raises `_UserError`, which the
+command line turns into one line on stderr and exit code 2; the checks come before
+any computation, so a mistake costs no compile time.
+
+The parsers (options, defaults, help) are in `jaxcmsd.cli`.
+"""
+
+import csv
+import zipfile
+import zlib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import _status as st
+from ._controllers import PolynomialController
+from ._design import LQRDesign
+from ._experiments import Dataset
+from ._identify import evaluate_model, identify
+from ._io import FORMAT_KEY, save_json
+from ._objectives import quadratic_cost, settling_cost
+from ._plant import _FIELDS, CMSDParams
+from ._saved import (
+    load_dataset,
+    load_gains,
+    load_model,
+    read_header,
+    save_dataset,
+    save_gains,
+    save_model,
+)
+from ._scenarios import Scenarios, initial_state_grid, sample_initial_states
+from ._signals import paper_input
+from ._simulate import simulate_plant
+from ._structure import Structure
+from ._sweep import summarise, sweep
+from ._tuning import tune_qr
+from ._weights import DiagonalWeights
+
+_STATE_NAMES = ("x1", "Omega1", "x2", "Omega2")
+
+
+class _UserError(Exception):
+    """A mistake in the command line or its inputs: one line, non-zero exit."""
+
+
+# --- Checking arguments ------------------------------------------------------------
+
+
+def _floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
+    """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
+    try:
+        values = np.array([float(v) for v in text.split(",")], np.float64)
+    except ValueError:
+        raise _UserError(
+            f"{flag} {text}: expected comma-separated numbers, e.g. 1,0.5"
+        ) from None
+    if size is not None and values.size != size:
+        raise _UserError(f"{flag} {text}: expected {size} numbers, got {values.size}")
+    if not np.all(np.isfinite(values)):
+        raise _UserError(f"{flag} {text}: the numbers must be finite")
+    return values
+
+
+def _positive(value, flag: str):
+    if not np.isfinite(value) or value <= 0:
+        raise _UserError(f"{flag} {value}: must be a finite number > 0")
+    return value
+
+
+def _at_least(value: int, low: int, flag: str) -> int:
+    if value < low:
+        raise _UserError(f"{flag} {value}: must be >= {low}")
+    return value
+
+
+def _u_max(value):
+    if value is not None and (not np.isfinite(value) or value < 0):
+        raise _UserError(f"--u-max {value}: must be a finite number >= 0")
+    return value
+
+
+def _out(path, flag: str = "--out") -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise _UserError(f"{flag} {path}: is a folder; give a file name")
+    return path
+
+
+def _load(loader, path, flag: str):
+    """`loader(path)` with its errors (missing, foreign, tampered, wrong kind, other
+    version, malformed) as one-line user errors naming the option."""
+    try:
+        return loader(path)
+    except (OSError, ValueError) as e:
+        raise _UserError(f"{flag} {e}") from None
+
+
+def _save(saver, path, flag: str, *args, **kwargs) -> None:
+    try:
+        saver(path, *args, **kwargs)
+    except OSError as e:
+        raise _UserError(f"{flag} {path}: cannot write ({e.strerror or e})") from None
+
+
+def _plant(convention: str) -> CMSDParams:
+    return CMSDParams.paper(convention)  # argparse has checked the choice
+
+
+def _params_json(params: CMSDParams) -> dict:
+    return {f: float(getattr(params, f)) for f in _FIELDS}
+
+
+def _require_cmsd(n: int, m: int, flag: str, path) -> None:
+    if (n, m) != (4, 2):
+        raise _UserError(
+            f"{flag} {path}: has n={n} states and m={m} inputs; the CMSD plant has "
+            "n=4 and m=2"
+        )
+
+
+def _jsonable(x):
+    """Arrays as nested lists, NumPy scalars as Python numbers, non-finite as null."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return _jsonable(np.asarray(x).tolist())
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, (int, np.integer)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    return x
+
+
+def _row(values) -> str:
+    return "".join(f"{v:>12.6g}" for v in np.asarray(values).tolist())
+
+
+# --- simulate --------------------------------------------------------------------
+
+
+def _read_csv_inputs(path: Path) -> np.ndarray:
+    rows = []
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            lines = list(enumerate(csv.reader(f), start=1))
+    except UnicodeDecodeError:
+        raise _UserError(f"--inputs {path}: not a UTF-8 text (CSV) file") from None
+    for number, cells in lines:
+        cells = [c.strip() for c in cells]
+        if not any(cells) or cells[0].startswith("#"):
+            continue
+        try:
+            values = [float(c) for c in cells]
+        except ValueError:
+            if not rows and len(cells) == 2:
+                continue  # a header line, e.g. "u1,u2"
+            raise _UserError(
+                f"--inputs {path} line {number}: expected two numbers (u1,u2), got "
+                f"{','.join(cells)!r}"
+            ) from None
+        if len(values) != 2:
+            raise _UserError(
+                f"--inputs {path} line {number}: expected 2 columns (u1,u2), got "
+                f"{len(values)}"
+            )
+        rows.append(values)
+    if not rows:
+        raise _UserError(f"--inputs {path}: no input rows")
+    return np.asarray(rows, np.float64)
+
+
+def _read_npz_inputs(path: Path) -> np.ndarray:
+    try:
+        f = np.load(path, allow_pickle=False)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError("a single .npy array, not an .npz archive")
+        with f:
+            names = list(f.files)
+            if FORMAT_KEY in names:
+                inputs = None
+            elif "inputs" in names:
+                inputs = f["inputs"]
+            else:
+                raise _UserError(
+                    f"--inputs {path}: no array named 'inputs' (it holds {names})"
+                )
+    except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as e:
+        raise _UserError(f"--inputs {path}: not a readable .npz file ({e})") from None
+    if inputs is None:  # a saved dataset: its checksum is verified
+        inputs = _load(load_dataset, path, "--inputs").inputs
+    inputs = np.asarray(inputs)
+    if inputs.dtype.kind not in "fiu":
+        raise _UserError(
+            f"--inputs {path}: 'inputs' must be numeric, not {inputs.dtype}"
+        )
+    return inputs.astype(np.float64)
+
+
+def _read_inputs(path) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise _UserError(f"--inputs {path}: no such file")
+    if path.suffix.lower() == ".csv":
+        u = _read_csv_inputs(path)
+    elif path.suffix.lower() == ".npz":
+        u = _read_npz_inputs(path)
+    else:
+        raise _UserError(f"--inputs {path}: expected a .csv or .npz file")
+    if u.ndim != 2 or u.shape[1] != 2 or u.shape[0] < 1:
+        raise _UserError(
+            f"--inputs {path}: inputs must have shape (N, 2), got {u.shape}"
+        )
+    if not np.all(np.isfinite(u)):
+        raise _UserError(f"--inputs {path}: the inputs must be finite")
+    return u
+
+
+def simulate_command(args) -> int:
+    """`jaxcmsd simulate`: run the plant of eq. (21) on an input, save the dataset."""
+    out = _out(args.out)
+    dt = _positive(args.dt, "--dt")
+    x0 = _floats(args.x0, "--x0", 4)
+    params = _plant(args.convention)
+    if args.paper:
+        n = _at_least(3000 if args.samples is None else args.samples, 1, "--samples")
+        u = np.asarray(paper_input(n, dt, jnp.float64))
+        source = "paper"
+    else:
+        if args.samples is not None:
+            raise _UserError("--samples: only with --paper (the input file sets N)")
+        u = _read_inputs(args.inputs)
+        source = str(args.inputs)
+    states, status = simulate_plant(params, jnp.asarray(x0), u, dt, return_status=True)
+    if int(status) == st.ESCAPED:
+        raise _UserError(
+            "the plant's run failed (escaped): the masses ran away past the "
+            "softening springs' range (|x1| ~ 1.55 m); use a smaller input or --x0"
+        )
+    if int(status) != st.SUCCESS:
+        raise _UserError(f"the plant's run failed ({st.status_name(int(status))})")
+    data = Dataset(states, u, dt)
+    config = {
+        "command": "simulate",
+        "inputs": source,
+        "n_samples": int(u.shape[0]),
+        "dt": dt,
+        "x0": x0.tolist(),
+        "convention": args.convention,
+        "params": _params_json(params),
+    }
+    _save(save_dataset, out, "--out", data, config)
+    print(
+        f"simulated {u.shape[0]} samples (dt = {dt} s, {args.convention} plant) "
+        f"-> {out}"
+    )
+    return 0
+
+
+# --- identify --------------------------------------------------------------------
+
+
+def _structure(spec: str, n: int, m: int) -> Structure:
+    if spec == "paper":
+        if (n, m) != (4, 2):
+            raise _UserError(
+                f"--structure paper: needs n=4 states and m=2 inputs, the data have "
+                f"n={n} and m={m}"
+            )
+        return Structure.paper()
+    parts = spec.split(":")
+    try:
+        if parts[0] != "unique" or len(parts) != 3:
+            raise ValueError
+        degree, input_degree = int(parts[1]), int(parts[2])
+    except ValueError:
+        raise _UserError(
+            f"--structure {spec!r}: expected 'paper' or 'unique:DEGREE:INPUT_DEGREE' "
+            "(e.g. unique:3:1)"
+        ) from None
+    if degree < 1 or input_degree < 0:
+        raise _UserError(
+            f"--structure {spec!r}: need DEGREE >= 1 and INPUT_DEGREE >= 0"
+        )
+    return Structure.unique(n, m, degree, input_degree)
+
+
+def identify_command(args) -> int:
+    """`jaxcmsd identify`: RLS (eq. (7)) on a saved dataset, save the model."""
+    out = _out(args.out)
+    report = None if args.report is None else _out(args.report, "--report")
+    data = _load(load_dataset, args.data, "--data")
+    n, m = data.states.shape[1], data.inputs.shape[1]
+    structure = _structure(args.structure, n, m)
+    for name in ("states", "inputs"):
+        if not np.all(np.isfinite(np.asarray(getattr(data, name)))):
+            raise _UserError(f"--data {args.data}: its {name} are not all finite")
+    model, result = identify(data, structure, throw=False)
+    if not bool(result.ok):
+        raise _UserError(
+            f"--data {args.data}: RLS failed (the regressors are too ill-conditioned "
+            f"for structure {args.structure!r}; try a lower degree)"
+        )
+    fit = evaluate_model(model, data)
+    data_header = read_header(args.data)
+    config = {
+        "command": "identify",
+        "data": str(args.data),
+        "data_sha256": data_header.sha256,
+        "data_config": data_header.config,
+        "structure": args.structure,
+        "n_params": structure.n_params,
+    }
+    _save(save_model, out, "--out", model, config)
+    names = _STATE_NAMES if n == 4 else tuple(f"x{i + 1}" for i in range(n))
+    status = st.status_name(int(fit.free_run_status))
+    print(
+        f"identified {structure.n_params} parameters per state ({args.structure}) "
+        f"from {data.n_samples} samples -> {out}"
+    )
+    print(f"{'':16}" + "".join(f"{s:>12}" for s in names))
+    print(f"{'one-step VAF %':16}" + _row(fit.one_step_vaf))
+    print(f"{'one-step MSE':16}" + _row(fit.one_step_mse))
+    print(f"{'free-run VAF %':16}" + _row(fit.free_run_vaf))
+    print(f"{'free-run MSE':16}" + _row(fit.free_run_mse))
+    if status != "success":
+        print(f"the free run did not finish: {status} (metrics on the held states)")
+    if report is not None:
+        body = {
+            "config": config,
+            "model": str(out),
+            "states": list(names),
+            "one_step": {"mse": fit.one_step_mse, "vaf": fit.one_step_vaf},
+            "free_run": {
+                "mse": fit.free_run_mse,
+                "vaf": fit.free_run_vaf,
+                "status": status,
+            },
+        }
+        _save(save_json, report, "--report", _jsonable(body))
+    return 0
+
+
+# --- design ----------------------------------------------------------------------
+
+
+def design_command(args) -> int:
+    """`jaxcmsd design`: the paper's design (DLQR K1, eq. (18); K2.. by eq. (20))."""
+    out = _out(args.out)
+    degree = _at_least(args.degree, 1, "--degree")
+    model = _load(load_model, args.model, "--model")
+    n, m = model.n, model.m
+    q = np.ones(n) if args.q_diag is None else _floats(args.q_diag, "--q-diag", n)
+    r = np.full(m, 0.01) if args.r_diag is None else _floats(args.r_diag, "--r-diag", m)
+    if np.any(q < 0):
+        raise _UserError(f"--q-diag {args.q_diag}: the weights must be >= 0")
+    if np.any(r <= 0):
+        raise _UserError(f"--r-diag {args.r_diag}: the weights must be > 0")
+    dtype = model.B[0].dtype
+    Q, R = jnp.diag(jnp.asarray(q, dtype)), jnp.diag(jnp.asarray(r, dtype))
+    gains, ok = LQRDesign(model, degree).gains(Q, R)
+    if not bool(ok):
+        raise _UserError(
+            f"--model {args.model}: the DARE of (A1, B0) has no stabilising solution "
+            "for these weights (is (A1, B0) stabilisable?)"
+        )
+    if not all(np.all(np.isfinite(np.asarray(k))) for k in gains):
+        raise _UserError(
+            f"--model {args.model}: the higher gains are not finite (B0 does not have "
+            "full column rank); use --degree 1"
+        )
+    model_header = read_header(args.model)
+    config = {
+        "command": "design",
+        "model": str(args.model),
+        "model_sha256": model_header.sha256,
+        "q_diag": q.tolist(),
+        "r_diag": r.tolist(),
+        "degree": degree,
+    }
+    _save(save_gains, out, "--out", gains, config)
+    closed = np.asarray(model.A[0] - model.B[0] @ gains[0])
+    radius = float(np.max(np.abs(np.linalg.eigvals(closed))))
+    print(f"designed K1..K{degree} -> {out}")
+    print(f"spectral radius of A1 - B0 K1: {radius:.6g}")
+    # Eq. (20) applies the pseudo-inverse of B0: a large condition number means
+    # large higher gains (the paper's own input gives a nearly rank-deficient B0).
+    print(f"condition number of B0: {np.linalg.cond(np.asarray(model.B[0])):.3g}")
+    print("K1 =")
+    for row in np.asarray(gains[0]):
+        print("  " + _row(row))
+    return 0
+
+
+# --- sweep -----------------------------------------------------------------------
+
+
+def _initial_states(args, dtype):
+    extent = _positive(args.extent, "--extent")
+    if args.grid is not None:
+        n = _at_least(args.grid, 1, "--grid")
+        return initial_state_grid(extent, n, dtype), {"grid": n, "extent": extent}
+    n = _at_least(args.random, 1, "--random")
+    key = jax.random.key(args.seed)
+    x0s = sample_initial_states(key, n, extent, dtype)
+    return x0s, {"random": n, "extent": extent, "seed": args.seed}
+
+
+def sweep_command(args) -> int:
+    """`jaxcmsd sweep`: saved gains in closed loop with the true plant, many x0."""
+    out = _out(args.out)
+    n_steps = _at_least(args.steps, 1, "--steps")
+    dt = _positive(args.dt, "--dt")
+    u_max = _u_max(args.u_max)
+    gains = _load(load_gains, args.gains, "--gains")
+    m, n = gains[0].shape
+    _require_cmsd(n, m, "--gains", args.gains)
+    x0s, where = _initial_states(args, gains[0].dtype)
+    params = _plant(args.convention)
+    controller = PolynomialController(gains, u_max)
+    result = sweep(controller, Scenarios(x0s, params), n_steps, dt=dt)
+    summary = summarise(result)
+    config = {
+        "command": "sweep",
+        "gains": str(args.gains),
+        "gains_sha256": read_header(args.gains).sha256,
+        "convention": args.convention,
+        "params": _params_json(params),
+        "initial_states": where,
+        "n_steps": n_steps,
+        "dt": dt,
+        "u_max": u_max,
+    }
+    body = {
+        "config": config,
+        "summary": summary,
+        "runs": {
+            "x0": x0s,
+            "status": [str(s) for s in st.status_name(np.asarray(result.status))],
+            "cost": result.cost,
+            "final_state": result.final_states,
+        },
+    }
+    _save(save_json, out, "--out", _jsonable(body))
+    counts = ", ".join(f"{k} {v}" for k, v in summary["counts"].items())
+    print(f"{summary['n']} runs of {n_steps} steps: {counts} -> {out}")
+    print(
+        f"success rate {summary['success_rate']:.3g}, failure rate "
+        f"{summary['failure_rate']:.3g}"
+    )
+    if summary["cost_mean"] is not None:
+        print(
+            f"cost of the runs that did not fail: mean {summary['cost_mean']:.6g}, "
+            f"median {summary['cost_quantiles']['0.5']:.6g}"
+        )
+    return 0
+
+
+# --- tune ------------------------------------------------------------------------
+
+_OBJECTIVES = {"quadratic": quadratic_cost, "settling": settling_cost}
+
+
+def tune_command(args) -> int:
+    """`jaxcmsd tune`: gradient tuning of diagonal Q, R (`jaxcmsd.tune_qr`)."""
+    out = _out(args.out)
+    gains_out = None if args.gains_out is None else _out(args.gains_out, "--gains-out")
+    degree = _at_least(args.degree, 1, "--degree")
+    n_train = _at_least(args.train, 1, "--train")
+    n_test = _at_least(args.test, 1, "--test")
+    iterations = _at_least(args.iterations, 0, "--iterations")
+    lr = _positive(args.learning_rate, "--learning-rate")
+    n_steps = _at_least(args.steps, 1, "--steps")
+    dt = _positive(args.dt, "--dt")
+    extent = _positive(args.extent, "--extent")
+    u_max = _u_max(args.u_max)
+    # tune_qr shards each set of initial states over every device.
+    devices = len(jax.devices())
+    for flag, size in (("--train", n_train), ("--test", n_test)):
+        if size % devices:
+            raise _UserError(
+                f"{flag} {size}: must be a multiple of the {devices} devices"
+            )
+    model = _load(load_model, args.model, "--model")
+    _require_cmsd(model.n, model.m, "--model", args.model)
+    dtype = model.B[0].dtype
+    params = _plant(args.convention)
+    k_train, k_test = jax.random.split(jax.random.key(args.seed))
+    train = Scenarios(sample_initial_states(k_train, n_train, extent, dtype), params)
+    test = Scenarios(sample_initial_states(k_test, n_test, extent, dtype), params)
+    design = LQRDesign(model, degree, u_max)
+    objective = _OBJECTIVES[args.objective](dt)
+    start = DiagonalWeights.paper(dtype=dtype)
+    result = tune_qr(
+        design,
+        objective,
+        start,
+        optax.adam(lr),
+        train,
+        test,
+        n_steps=n_steps,
+        dt=dt,
+        iterations=iterations,
+        progress=True,
+    )
+    h = result.history
+    config = {
+        "command": "tune",
+        "model": str(args.model),
+        "model_sha256": read_header(args.model).sha256,
+        "objective": args.objective,
+        "degree": degree,
+        "train": n_train,
+        "test": n_test,
+        "extent": extent,
+        "seed": args.seed,
+        "iterations": iterations,
+        "learning_rate": lr,
+        "n_steps": n_steps,
+        "dt": dt,
+        "u_max": u_max,
+        "convention": args.convention,
+        "params": _params_json(params),
+    }
+    q0, r0 = start.matrices()
+    body = {
+        "config": config,
+        "baseline": {
+            "Q": q0,
+            "R": r0,
+            "test_loss": h.test_loss[0],
+            "test_n_failed": h.test_n_failed[0],
+        },
+        "tuned": {
+            "Q": result.Q,
+            "R": result.R,
+            "test_loss": result.best_loss,
+            "best_iteration": result.best_iteration,
+            "test_n_failed": h.test_n_failed[result.best_iteration],
+            "gains": list(result.gains),
+        },
+        "stopped_early": result.stopped_early,
+        "history": {
+            "loss": h.loss,
+            "test_loss": h.test_loss,
+            "n_failed": h.n_failed,
+            "test_n_failed": h.test_n_failed,
+            "accepted": h.accepted,
+            "q_diag": np.diagonal(h.Q, axis1=1, axis2=2),
+            "r_diag": np.diagonal(h.R, axis1=1, axis2=2),
+        },
+    }
+    if gains_out is not None:
+        _save(save_gains, gains_out, "--gains-out", result.gains, config)
+    _save(save_json, out, "--out", _jsonable(body))
+    print(
+        f"held-out {args.objective} objective: paper weights {h.test_loss[0]:.6g} "
+        f"-> tuned {result.best_loss:.6g} (iteration {result.best_iteration}) "
+        f"-> {out}"
+    )
+    print("tuned Q diagonal:" + _row(np.diagonal(result.Q)))
+    print("tuned R diagonal:" + _row(np.diagonal(result.R)))
+    return 0
+
+
+COMMANDS = {
+    "simulate": simulate_command,
+    "identify": identify_command,
+    "design": design_command,
+    "sweep": sweep_command,
+    "tune": tune_command,
+}

@@ -1,0 +1,335 @@
+"""Saved results: identified models, feedback gains and datasets as self-describing,
+checksummed files that the command line and scripts pass to one another.
+
+Each result is one compressed `.npz` archive (no pickle: it loads with
+``allow_pickle=False``) written atomically by `jaxcmsd._io.save_npz`. Its JSON header
+(the array ``__jaxcmsd__``) holds
+
+- `version`: the jaxcmsd version that wrote it;
+- `meta.kind`: `"model"`, `"gains"` or `"dataset"`;
+- `meta.config`: the caller's JSON description of what produced it;
+- `meta.arrays`: each array's dtype and shape;
+- `meta.sha256`: a SHA-256 over the arrays' names, dtypes, shapes and bytes, so that
+  a modified or corrupted file is refused rather than used.
+
+The header itself is not covered by the checksum: it is plain JSON, meant to be read
+(`read_header`), and every field in it is checked against the arrays when loading.
+Loading refuses a file written by another jaxcmsd version, since the layout of a
+result may change between versions. Round trips are bitwise exact and keep the dtype
+(float32 or float64).
+"""
+
+import dataclasses
+import hashlib
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._experiments import Dataset
+from ._io import load_npz, save_npz
+from ._model import PolynomialModel
+
+KINDS = ("model", "gains", "dataset")
+_WHAT = {"model": "a model", "gains": "gains", "dataset": "a dataset"}
+
+
+@dataclasses.dataclass(frozen=True)
+class SavedHeader:
+    """The header of a saved result, as `read_header` returns it.
+
+    **Fields:**
+
+    - `kind`: `"model"`, `"gains"` or `"dataset"`.
+    - `version`: the jaxcmsd version that wrote the file.
+    - `config`: the JSON-serialisable dict given when it was saved (`{}` if none).
+    - `arrays`: array name -> `(dtype, shape)`, e.g. ``{"A1": ("<f8", (4, 4))}``.
+    - `sha256`: the checksum of the arrays (hex).
+    """
+
+    kind: str
+    version: str
+    config: dict
+    arrays: dict
+    sha256: str
+
+
+def _digest(arrays: dict) -> str:
+    """SHA-256 over every array's name, dtype, shape and C-order bytes, by name."""
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        # The descriptor fixes the byte count that follows it: no ambiguity.
+        h.update(json.dumps([name, a.dtype.str, list(a.shape)]).encode() + b"\n")
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _save(path, kind: str, arrays: dict, config) -> None:
+    if config is None:
+        config = {}
+    if not isinstance(config, dict):
+        raise ValueError(f"config must be a dict or None, got {type(config).__name__}")
+    try:
+        json.dumps(config, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"config must be JSON-serialisable: {e}") from None
+    arrays = {name: np.asarray(a) for name, a in arrays.items()}
+    meta = {
+        "kind": kind,
+        "config": config,
+        "arrays": {
+            name: {"dtype": a.dtype.str, "shape": list(a.shape)}
+            for name, a in arrays.items()
+        },
+        "sha256": _digest(arrays),
+    }
+    save_npz(path, arrays, meta=meta)
+
+
+def _parse_header(path, header: dict) -> SavedHeader:
+    meta = header["meta"]
+    if not isinstance(meta, dict) or "kind" not in meta:
+        raise ValueError(
+            f"{path}: not a saved jaxcmsd result (its header has no kind; was it "
+            "written by save_npz?)"
+        )
+    try:
+        kind, config, listed, sha = (
+            meta[k] for k in ("kind", "config", "arrays", "sha256")
+        )
+        if kind not in KINDS:
+            raise ValueError(f"kind {kind!r} is not one of {KINDS}")
+        if not isinstance(config, dict) or not isinstance(sha, str):
+            raise ValueError("config must be an object and sha256 a string")
+        arrays = {
+            name: (np.dtype(d["dtype"]).str, tuple(int(s) for s in d["shape"]))
+            for name, d in listed.items()
+        }
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ValueError(f"{path}: malformed header ({e})") from None
+    return SavedHeader(kind, str(header["version"]), config, arrays, sha)
+
+
+def _read(path, *, kind: str | None) -> tuple[dict, SavedHeader]:
+    """Arrays and header of a saved result, checked against each other (and, for a
+    given `kind`, against this version of jaxcmsd and that kind)."""
+    from . import __version__
+
+    arrays, raw = load_npz(path)
+    if kind is not None and str(raw["version"]) != __version__:
+        raise ValueError(
+            f"{path}: written by jaxcmsd {raw['version']}, this is {__version__}; "
+            "re-create it with this version"
+        )
+    header = _parse_header(path, raw)
+    if kind is not None and header.kind != kind:
+        raise ValueError(f"{path}: holds {_WHAT[header.kind]}, not {_WHAT[kind]}")
+    held = {name: (a.dtype.str, a.shape) for name, a in arrays.items()}
+    if set(held) != set(header.arrays):
+        raise ValueError(
+            f"{path}: the header lists arrays {sorted(header.arrays)} but the file "
+            f"holds {sorted(held)}"
+        )
+    for name, (dtype, shape) in header.arrays.items():
+        if held[name] != (dtype, shape):
+            raise ValueError(
+                f"{path}: array {name!r} is {held[name][0]} {held[name][1]}, the "
+                f"header says {dtype} {shape}"
+            )
+    digest = _digest(arrays)
+    if digest != header.sha256:
+        raise ValueError(
+            f"{path}: checksum mismatch (the arrays hash to {digest[:12]}..., the "
+            f"header says {header.sha256[:12]}...): the file was modified or is "
+            "corrupt"
+        )
+    return arrays, header
+
+
+def _load(path, kind: str) -> dict:
+    arrays, _ = _read(path, kind=kind)
+    for name, a in arrays.items():
+        # JAX in 32-bit mode would silently truncate float64 to float32.
+        if jax.dtypes.canonicalize_dtype(a.dtype) != a.dtype:
+            raise ValueError(
+                f"{path}: array {name!r} is {a.dtype}, which JAX in 32-bit mode "
+                "cannot hold; enable 64-bit mode first "
+                "(jax.config.update('jax_enable_x64', True))"
+            )
+    return arrays
+
+
+def _numbered(arrays: dict, prefix: str, start: int) -> list:
+    """``arrays[prefix + str(i)]`` for ``i = start, start + 1, ...`` while present."""
+    out, i = [], start
+    while f"{prefix}{i}" in arrays:
+        out.append(arrays[f"{prefix}{i}"])
+        i += 1
+    return out
+
+
+def _check_names(path, arrays: dict, expected: set, what: str) -> None:
+    if set(arrays) != expected:
+        raise ValueError(
+            f"{path}: a saved {what} holds arrays {sorted(expected)}, this file "
+            f"holds {sorted(arrays)}"
+        )
+
+
+def read_header(path) -> SavedHeader:
+    """Read and check the header of a saved result without building it.
+
+    Any kind is accepted, and a file written by another jaxcmsd version is read too
+    (its `version` says which): use it to find what a file holds and what produced
+    it (`config`). The arrays are still checked against the header and its checksum.
+
+    **Arguments:** `path`, a file written by `save_model`, `save_gains` or
+    `save_dataset`.
+
+    **Returns:** a `SavedHeader`.
+
+    **Raises:** `ValueError` (the message starts with `path`) if the file is missing
+    or unreadable, is not a saved result, has a malformed header, or its arrays do
+    not match the header or the checksum.
+    """
+    return _read(path, kind=None)[1]
+
+
+def save_model(path, model: PolynomialModel, config: dict | None = None):
+    """Save a polynomial model, eq. (1)-(3), atomically.
+
+    **Arguments:**
+
+    - `path`: the file to write (conventionally `.npz`; folders are created).
+    - `model`: a [`jaxcmsd.PolynomialModel`][], ``A_i`` `(n, n^i)`, ``B_i``
+      `(n, m n^i)`, stored as arrays `A1 .. Ap`, `B0 .. Bq`.
+    - `config`: a JSON-serialisable dict describing what produced the model.
+
+    **Raises:** `ValueError` if `model` is not a `PolynomialModel` or `config` is not
+    JSON-serialisable; `OSError` if the file cannot be written.
+    """
+    if not isinstance(model, PolynomialModel):
+        raise ValueError(f"model must be a PolynomialModel, got {type(model).__name__}")
+    arrays = {f"A{i}": a for i, a in enumerate(model.A, start=1)}
+    arrays |= {f"B{i}": b for i, b in enumerate(model.B)}
+    _save(path, "model", arrays, config)
+
+
+def load_model(path) -> PolynomialModel:
+    """Load a model saved by `save_model` (bitwise, in its saved dtype).
+
+    **Arguments:** `path`.
+
+    **Returns:** the [`jaxcmsd.PolynomialModel`][]. Its header (`config`, `version`)
+    is available from `read_header(path)`.
+
+    **Raises:** `ValueError`, with a one-line message starting with `path`, if the
+    file is missing or unreadable, has no or a malformed header, was written by
+    another jaxcmsd version, is not a saved model, fails its checksum, holds
+    inconsistent shapes, or holds float64 arrays while JAX is in 32-bit mode.
+    """
+    arrays = _load(path, "model")
+    A = _numbered(arrays, "A", 1)
+    B = _numbered(arrays, "B", 0)
+    expected = {f"A{i}" for i in range(1, len(A) + 1)}
+    expected |= {f"B{i}" for i in range(len(B))}
+    _check_names(path, arrays, expected, "model")
+    try:
+        return PolynomialModel(A, B)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
+def _check_gains(gains) -> tuple:
+    if not isinstance(gains, (tuple, list)) or not gains:
+        raise ValueError(
+            "gains must be a non-empty tuple (K_1, ..., K_r) of arrays, got "
+            f"{type(gains).__name__}"
+        )
+    gains = tuple(np.asarray(k) for k in gains)
+    if gains[0].ndim != 2:
+        raise ValueError(f"K_1 must have shape (m, n), got {gains[0].shape}")
+    m, n = gains[0].shape
+    for j, k in enumerate(gains, start=1):
+        if k.shape != (m, n**j):
+            raise ValueError(f"K_{j} must have shape ({m}, {n**j}), got {k.shape}")
+    return gains
+
+
+def save_gains(path, gains, config: dict | None = None):
+    """Save the gains ``(K_1, ..., K_r)`` of the feedback of eq. (12), atomically.
+
+    **Arguments:**
+
+    - `path`: the file to write.
+    - `gains`: a tuple ``(K_1, ..., K_r)``, ``K_j`` of shape `(m, n^j)` (e.g.
+      `PolynomialController.gains`), stored as arrays `K1 .. Kr`.
+    - `config`: a JSON-serialisable dict describing what produced them.
+
+    **Raises:** `ValueError` for gains of the wrong shapes or a `config` that is not
+    JSON-serialisable; `OSError` if the file cannot be written.
+    """
+    gains = _check_gains(gains)
+    _save(path, "gains", {f"K{j}": k for j, k in enumerate(gains, 1)}, config)
+
+
+def load_gains(path) -> tuple:
+    """Load gains saved by `save_gains` (bitwise, in their saved dtype).
+
+    **Arguments:** `path`.
+
+    **Returns:** a tuple of JAX arrays ``(K_1, ..., K_r)``, ``K_j`` `(m, n^j)`, for
+    [`jaxcmsd.PolynomialController`][].
+
+    **Raises:** `ValueError` as `load_model`, for a file that is not saved gains.
+    """
+    arrays = _load(path, "gains")
+    gains = _numbered(arrays, "K", 1)
+    _check_names(path, arrays, {f"K{j}" for j in range(1, len(gains) + 1)}, "gains")
+    try:
+        gains = _check_gains(gains)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return tuple(jnp.asarray(k) for k in gains)
+
+
+_DATASET_ARRAYS = ("states", "inputs", "dt", "clean_states")
+
+
+def save_dataset(path, dataset: Dataset, config: dict | None = None):
+    """Save an experiment's dataset, atomically.
+
+    **Arguments:**
+
+    - `path`: the file to write.
+    - `dataset`: a [`jaxcmsd.Dataset`][]: `states` `(N+1, n)`, `inputs` `(N, m)`,
+      `dt` and `clean_states` `(N+1, n)`, stored under those names.
+    - `config`: a JSON-serialisable dict describing the experiment.
+
+    **Raises:** `ValueError` if `dataset` is not a `Dataset` or `config` is not
+    JSON-serialisable; `OSError` if the file cannot be written.
+    """
+    if not isinstance(dataset, Dataset):
+        raise ValueError(f"dataset must be a Dataset, got {type(dataset).__name__}")
+    _save(path, "dataset", {k: getattr(dataset, k) for k in _DATASET_ARRAYS}, config)
+
+
+def load_dataset(path) -> Dataset:
+    """Load a dataset saved by `save_dataset` (bitwise, in its saved dtype).
+
+    **Arguments:** `path`.
+
+    **Returns:** the [`jaxcmsd.Dataset`][].
+
+    **Raises:** `ValueError` as `load_model`, for a file that is not a saved dataset.
+    """
+    arrays = _load(path, "dataset")
+    _check_names(path, arrays, set(_DATASET_ARRAYS), "dataset")
+    if arrays["dt"].shape != ():
+        raise ValueError(f"{path}: dt must be a scalar, got {arrays['dt'].shape}")
+    try:
+        return Dataset(*(arrays[k] for k in _DATASET_ARRAYS))
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None

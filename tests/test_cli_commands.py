@@ -1,0 +1,364 @@
+"""The pipeline subcommands `simulate -> identify -> design -> sweep / tune`, run
+in-process at tiny sizes and checked against the library called directly; and every
+user error is one line on stderr with exit code 2."""
+
+import contextlib
+import io
+import json
+import re
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import jaxcmsd
+from jaxcmsd import cli
+from jaxcmsd._commands import COMMANDS
+from jaxcmsd._io import FORMAT_KEY
+
+N_SAMPLES = 500
+CONVENTION = "table3"
+STEPS = 100
+DT = 0.01
+
+
+def _run(line: str) -> tuple[str, str]:
+    """`jaxcmsd LINE` in-process (LINE split at spaces; the temporary paths have
+    none); returns (stdout, stderr), asserting success."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(line.split())
+    assert code == 0, err.getvalue()
+    return out.getvalue(), err.getvalue()
+
+
+def _multisine():
+    return np.asarray(
+        jaxcmsd.multisine(jax.random.key(0), N_SAMPLES, DT, amplitude=1.0)
+    )
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """One run of the whole pipeline; its files are shared by the tests below.
+
+    The paper's experiment is identified as in the paper; the controller chain runs
+    on a multisine experiment read from CSV, since the paper's input (u2 = 0.6 u1) is
+    not persistently exciting and its B0 is nearly rank deficient (ERRATA note 7)."""
+    d = tmp_path_factory.mktemp("chain")
+    names = ("paper.npz", "paper_model.npz", "fit.json", "inputs.csv", "data.npz")
+    names += ("model.npz", "gains.npz", "sweep.json", "tuned.json", "tuned_gains.npz")
+    f = {name.split(".")[0]: d / name for name in names}
+    f["dir"] = d
+    np.savetxt(f["inputs"], _multisine(), delimiter=",", fmt="%.17g",
+               header="u1,u2", comments="")  # fmt: skip
+    common = f"--convention {CONVENTION}"
+    sizes = f"--steps {STEPS} --extent 1 {common}"
+    out = {}
+    out["simulate"] = _run(
+        f"simulate --paper --samples {N_SAMPLES} {common} --out {f['paper']}"
+    )
+    out["identify"] = _run(
+        f"identify --data {f['paper']} --out {f['paper_model']} --report {f['fit']}"
+    )
+    _run(f"simulate --inputs {f['inputs']} {common} --out {f['data']}")
+    _run(f"identify --data {f['data']} --out {f['model']}")
+    out["design"] = _run(f"design --model {f['model']} --out {f['gains']}")
+    out["sweep"] = _run(
+        f"sweep --gains {f['gains']} --grid 3 {sizes} --out {f['sweep']}"
+    )
+    out["tune"] = _run(
+        f"tune --model {f['model']} --train 4 --test 4 --iterations 1 {sizes} "
+        f"--out {f['tuned']} --gains-out {f['tuned_gains']}"
+    )
+    return f, out
+
+
+def _plant():
+    return jaxcmsd.CMSDParams.paper(CONVENTION)
+
+
+def test_simulate_paper_is_the_paper_experiment(chain):
+    f, out = chain
+    data = jaxcmsd.load_dataset(f["paper"])
+    want = jaxcmsd.paper_experiment(convention=CONVENTION, n_samples=N_SAMPLES)
+    assert data.states.shape == (N_SAMPLES + 1, 4) and data.states.dtype == np.float64
+    np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(data.inputs, want.inputs)
+    assert float(data.dt) == DT
+    config = jaxcmsd.read_header(f["paper"]).config
+    assert config["command"] == "simulate" and config["convention"] == CONVENTION
+    assert config["params"]["m2"] == 0.5 and config["x0"] == list(jaxcmsd.PAPER_X0)
+    assert f"simulated {N_SAMPLES} samples" in out["simulate"][0]
+
+
+def test_simulate_from_csv_is_run_experiment(chain):
+    f, _ = chain
+    data = jaxcmsd.load_dataset(f["data"])
+    u = _multisine()
+    want = jaxcmsd.run_experiment(_plant(), np.asarray(jaxcmsd.PAPER_X0), u, DT)
+    np.testing.assert_array_equal(data.inputs, u)  # 17 digits: exact
+    np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
+    assert jaxcmsd.read_header(f["data"]).config["inputs"] == str(f["inputs"])
+
+
+def test_simulate_from_npz_inputs(chain, tmp_path):
+    f, _ = chain
+    want = jaxcmsd.load_dataset(f["data"])
+    np.savez(tmp_path / "u.npz", inputs=_multisine())
+    for source in (tmp_path / "u.npz", f["data"]):  # plain arrays; a saved dataset
+        target = tmp_path / f"from_{source.stem}.npz"
+        _run(f"simulate --inputs {source} --convention {CONVENTION} --out {target}")
+        got = jaxcmsd.load_dataset(target)
+        np.testing.assert_array_equal(got.inputs, want.inputs)
+        np.testing.assert_array_equal(got.states, want.states)
+
+
+def test_identify_is_rls_on_the_dataset(chain):
+    f, out = chain
+    data = jaxcmsd.load_dataset(f["paper"])
+    want, _ = jaxcmsd.identify(data, jaxcmsd.Structure.paper())
+    got = jaxcmsd.load_model(f["paper_model"])
+    assert len(got.A) == 2 and len(got.B) == 2
+    for g, w in zip(got.A + got.B, want.A + want.B):
+        np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-14)
+    fit = jaxcmsd.evaluate_model(want, data)
+    report = json.loads(f["fit"].read_text())
+    np.testing.assert_allclose(report["one_step"]["vaf"], fit.one_step_vaf)
+    np.testing.assert_allclose(report["free_run"]["mse"], fit.free_run_mse)
+    assert report["free_run"]["status"] == "success"
+    assert min(report["free_run"]["vaf"]) > 99.9
+    config = jaxcmsd.read_header(f["paper_model"]).config
+    assert config["structure"] == "paper" and config["n_params"] == 19
+    assert config["data_sha256"] == jaxcmsd.read_header(f["paper"]).sha256
+    stdout = out["identify"][0]
+    assert "one-step VAF" in stdout and "free-run MSE" in stdout
+
+
+def test_identify_unique_structure(chain, tmp_path):
+    f, _ = chain
+    _run(
+        f"identify --data {f['data']} --structure unique:2:1 --out {tmp_path / 'm.npz'}"
+    )
+    model = jaxcmsd.load_model(tmp_path / "m.npz")
+    structure = jaxcmsd.Structure.unique(4, 2, 2, 1)
+    want, _ = jaxcmsd.identify(jaxcmsd.load_dataset(f["data"]), structure)
+    assert len(model.A) == 2 and len(model.B) == 2
+    np.testing.assert_allclose(model.A[0], want.A[0], rtol=1e-12, atol=1e-14)
+
+
+def test_design_is_dlqr_then_kronecker_gains(chain, tmp_path):
+    f, out = chain
+    model = jaxcmsd.load_model(f["model"])
+    Q, R = np.eye(4), 0.01 * np.eye(2)
+    k1 = jaxcmsd.lqr_gain(model.A[0], model.B[0], Q, R)
+    gains = jaxcmsd.load_gains(f["gains"])
+    assert len(gains) == 2
+    np.testing.assert_allclose(gains[0], k1, rtol=1e-12)
+    k2 = jaxcmsd.kronecker_gains(model, k1, 2)[1]
+    np.testing.assert_allclose(gains[1], k2, rtol=1e-10, atol=1e-12)
+    radius = np.max(np.abs(np.linalg.eigvals(model.A[0] - model.B[0] @ k1)))
+    assert radius < 1 and f"{radius:.6g}" in out["design"][0]
+    # Other weights, degree 1.
+    _run(
+        f"design --model {f['model']} --q-diag 2,1,0.5,0 --r-diag 0.1,0.2 "
+        f"--degree 1 --out {tmp_path / 'g.npz'}"
+    )
+    (got,) = jaxcmsd.load_gains(tmp_path / "g.npz")
+    want = jaxcmsd.lqr_gain(
+        model.A[0], model.B[0], np.diag([2, 1, 0.5, 0]), np.diag([0.1, 0.2])
+    )
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert jaxcmsd.read_header(tmp_path / "g.npz").config["q_diag"] == [2, 1, 0.5, 0]
+
+
+def test_sweep_is_the_library_sweep(chain):
+    f, out = chain
+    report = json.loads(f["sweep"].read_text())
+    controller = jaxcmsd.PolynomialController(jaxcmsd.load_gains(f["gains"]))
+    x0s = jaxcmsd.initial_state_grid(1.0, 3)
+    result = jaxcmsd.sweep(controller, jaxcmsd.Scenarios(x0s, _plant()), STEPS, dt=DT)
+    want = jaxcmsd.summarise(result)
+    assert report["summary"]["counts"] == want["counts"]
+    assert report["summary"]["n"] == 9 == sum(want["counts"].values())
+    assert report["summary"]["success_rate"] == want["success_rate"]
+    runs = report["runs"]
+    np.testing.assert_array_equal(runs["x0"], x0s)
+    names, counts = np.unique(runs["status"], return_counts=True)
+    assert dict(zip(names.tolist(), counts.tolist())) == want["counts"]
+    np.testing.assert_allclose(runs["cost"], result.cost, rtol=1e-12)
+    np.testing.assert_allclose(runs["final_state"], result.final_states, atol=1e-12)
+    # The design on the multisine model holds every start within 1 m (none fails).
+    assert report["summary"]["failure_rate"] == 0
+    assert report["config"]["initial_states"] == {"grid": 3, "extent": 1.0}
+    assert "9 runs of 100 steps" in out["sweep"][0]
+
+
+def test_sweep_random_initial_states(chain, tmp_path):
+    f, _ = chain
+    _run(
+        f"sweep --gains {f['gains']} --random 9 --seed 3 --extent 1 "
+        f"--steps {STEPS} --u-max 5 --convention {CONVENTION} "
+        f"--out {tmp_path / 's.json'}"
+    )
+    report = json.loads((tmp_path / "s.json").read_text())
+    want = jaxcmsd.sample_initial_states(jax.random.key(3), 9, 1.0)
+    np.testing.assert_array_equal(report["runs"]["x0"], want)
+    assert report["config"]["u_max"] == 5.0
+    assert sum(report["summary"]["counts"].values()) == 9
+
+
+def test_tune_reports_baseline_and_tuned(chain):
+    f, out = chain
+    report = json.loads(f["tuned"].read_text())
+    model = jaxcmsd.load_model(f["model"])
+    # The baseline independently: the paper's weights on the held-out states.
+    _, k_test = jax.random.split(jax.random.key(0))
+    test = jaxcmsd.Scenarios(jaxcmsd.sample_initial_states(k_test, 4, 1.0), _plant())
+    controller = jaxcmsd.LQRDesign(model, 2)(np.eye(4), 0.01 * np.eye(2))
+    runs = jaxcmsd.closed_loop_runs(controller, test, STEPS, dt=DT)
+    baseline = float(jaxcmsd.settling_cost(DT)(runs))
+    assert report["baseline"]["test_loss"] == pytest.approx(baseline, rel=1e-9)
+    assert report["history"]["test_loss"][0] == report["baseline"]["test_loss"]
+    assert report["tuned"]["test_loss"] <= report["baseline"]["test_loss"]
+    assert len(report["history"]["loss"]) == 2  # iterates 0 and 1
+    best = report["tuned"]["best_iteration"]
+    assert report["tuned"]["test_loss"] == report["history"]["test_loss"][best]
+    np.testing.assert_allclose(np.diag(report["tuned"]["Q"]),
+                               report["history"]["q_diag"][best])  # fmt: skip
+    gains = jaxcmsd.load_gains(f["tuned_gains"])
+    assert len(gains) == 2
+    for g, w in zip(gains, report["tuned"]["gains"]):
+        np.testing.assert_array_equal(g, w)
+    assert jaxcmsd.read_header(f["tuned_gains"]).config["objective"] == "settling"
+    assert "held-out settling objective" in out["tune"][0]
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_help(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main([command, "--help"])
+    assert info.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: jaxcmsd {command}") and "--out" in text
+
+
+def test_help_from_the_console():
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxcmsd.cli", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0
+    for command in ("reproduce", "simulate", "identify", "design", "sweep", "tune"):
+        assert command in proc.stdout
+
+
+# --- User errors: one line, exit code 2, no traceback ---------------------------------
+
+
+def _make_bad_files(d):
+    """Inputs that are wrong in one way each (created once, in the chain's folder)."""
+    bad = d / "bad"
+    if bad.exists():
+        return bad
+    bad.mkdir()
+    (bad / "three_columns.csv").write_text("u1,u2\n0.1,0.2\n0.1,0.2,0.3\n")
+    (bad / "words.csv").write_text("u1,u2\n0.1,0.2\nhigh,low\n")
+    (bad / "empty.csv").write_text("u1,u2\n")
+    (bad / "u.txt").write_text("0.1,0.2\n")
+    np.savez(bad / "no_inputs.npz", u=np.zeros((5, 2)))
+    np.savez(bad / "wide_inputs.npz", inputs=np.zeros((5, 3)))
+    np.savez(bad / "foreign.npz", A1=np.zeros((4, 4)))
+    # Strong constant forces for N_SAMPLES samples: the masses run away.
+    np.savetxt(bad / "huge.csv", np.full((N_SAMPLES, 2), 50.0), delimiter=",")
+    jaxcmsd.save_gains(bad / "small_gains.npz", (np.ones((1, 2)), np.ones((1, 4))))
+    # An unstable A1 with no input: no stabilising DARE solution.
+    jaxcmsd.save_model(
+        bad / "uncontrollable.npz",
+        jaxcmsd.PolynomialModel([1.1 * np.eye(4)], [np.zeros((4, 2))]),
+    )
+    for name, source in (("tampered", "data.npz"), ("old", "gains.npz")):
+        with np.load(d / source, allow_pickle=False) as f:
+            arrays = {k: f[k] for k in f.files}
+        header = json.loads(str(arrays[FORMAT_KEY]))
+        if name == "tampered":
+            arrays["states"] = arrays["states"] * (1 + 1e-9)
+        else:
+            header["version"] = "0.0.0"
+        arrays[FORMAT_KEY] = np.asarray(json.dumps(header))
+        np.savez(bad / f"{name}.npz", **arrays)
+    return bad
+
+
+CASES = [
+    # simulate
+    ("simulate --paper --x0 1,2 --out {o}", "--x0 1,2: expected 4 numbers"),
+    ("simulate --paper --x0 a,b,c,d --out {o}", "comma-separated numbers"),
+    ("simulate --paper --dt 0 --out {o}", "--dt 0.0: must be a finite number > 0"),
+    ("simulate --paper --samples 0 --out {o}", "--samples 0: must be >= 1"),
+    ("simulate --paper --out {d}", "is a folder"),
+    ("simulate --out {o}", "one of the arguments --inputs --paper is required"),
+    ("simulate --paper --convention mine --out {o}", "invalid choice: 'mine'"),
+    ("simulate --inputs {b}/three_columns.csv --out {o}", "line 3: expected 2 columns"),
+    ("simulate --inputs {b}/words.csv --out {o}", "line 3: expected two numbers"),
+    ("simulate --inputs {b}/empty.csv --out {o}", "no input rows"),
+    ("simulate --inputs {b}/u.txt --out {o}", "expected a .csv or .npz file"),
+    ("simulate --inputs {b}/missing.csv --out {o}", "no such file"),
+    ("simulate --inputs {b}/no_inputs.npz --out {o}", "no array named 'inputs'"),
+    ("simulate --inputs {b}/wide_inputs.npz --out {o}", r"shape \(N, 2\), got"),
+    ("simulate --inputs {b}/tampered.npz --out {o}", "checksum mismatch"),
+    ("simulate --inputs {b}/huge.csv --samples 5 --out {o}", "only with --paper"),
+    ("simulate --inputs {b}/huge.csv --out {o}", r"the plant's run failed \(escaped"),
+    # identify
+    ("identify --data {d}/model.npz --out {o}", "holds a model, not a dataset"),
+    ("identify --data {b}/foreign.npz --out {o}", "not a jaxcmsd file"),
+    ("identify --data {b}/tampered.npz --out {o}", "checksum mismatch"),
+    ("identify --data {b}/missing.npz --out {o}", "no such file"),
+    ("identify --data {d}/data.npz --structure cubic --out {o}", "expected 'paper'"),
+    ("identify --data {d}/data.npz --structure unique:0:1 --out {o}", "DEGREE >= 1"),
+    ("identify --data {d}/data.npz", "the following arguments are required: --out"),
+    # design
+    ("design --model {d}/model.npz --q-diag 1,1 --out {o}", "expected 4 numbers"),
+    ("design --model {d}/model.npz --q-diag 1,1,-1,1 --out {o}", "must be >= 0"),
+    ("design --model {d}/model.npz --r-diag 0,1 --out {o}", "must be > 0"),
+    ("design --model {d}/model.npz --degree 0 --out {o}", "--degree 0: must be >= 1"),
+    ("design --model {d}/gains.npz --out {o}", "holds gains, not a model"),
+    ("design --model {b}/uncontrollable.npz --out {o}", "no stabilising solution"),
+    # sweep
+    ("sweep --gains {d}/gains.npz --out {o}", "one of the arguments --grid --random"),
+    ("sweep --gains {d}/gains.npz --grid 0 --out {o}", "--grid 0: must be >= 1"),
+    ("sweep --gains {d}/gains.npz --grid x --out {o}", "invalid int value: 'x'"),
+    ("sweep --gains {d}/gains.npz --grid 3 --u-max -1 --out {o}", "must be a finite"),
+    ("sweep --gains {d}/gains.npz --grid 3 --extent 0 --out {o}", "--extent 0.0"),
+    ("sweep --gains {d}/model.npz --grid 3 --out {o}", "holds a model, not gains"),
+    ("sweep --gains {b}/old.npz --grid 3 --out {o}", "written by jaxcmsd 0.0.0, this"),
+    ("sweep --gains {b}/small_gains.npz --grid 3 --out {o}", "the CMSD plant has n=4"),
+    # tune
+    ("tune --model {d}/model.npz --train 0 --out {o}", "--train 0: must be >= 1"),
+    ("tune --model {d}/model.npz --test 0 --out {o}", "--test 0: must be >= 1"),
+    ("tune --model {d}/model.npz --iterations -1 --out {o}", "must be >= 0"),
+    ("tune --model {d}/model.npz --learning-rate 0 --out {o}", "must be a finite"),
+    ("tune --model {d}/model.npz --objective fast --out {o}", "invalid choice"),
+    ("tune --model {d}/data.npz --out {o}", "holds a dataset, not a model"),
+    ("tune --model {d}/model.npz --gains-out {d} --out {o}", "--gains-out .*folder"),
+]
+
+
+@pytest.mark.parametrize("line, message", CASES, ids=[c[0][:48] for c in CASES])
+def test_user_errors_are_one_line_and_exit_2(chain, line, message, capsys):
+    f, _ = chain
+    bad = _make_bad_files(f["dir"])
+    argv = line.format(d=f["dir"], b=bad, o=bad / "out.npz").split()
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:  # argparse's own checks
+        code = e.code
+    captured = capsys.readouterr()
+    assert code == 2
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith(f"jaxcmsd {argv[0]}: error: ")
+    assert "Traceback" not in captured.err
+    assert re.search(message, lines[0]), lines[0]
+    assert not (bad / "out.npz").exists()
