@@ -49,10 +49,14 @@ class LQRDesign(eqx.Module):
         tuning run or a sweep over weights can flag it)."""
         a1, b0 = self.model.A[0], self.model.B[0]
         dtype = b0.dtype
-        k1, ok = lqr_gain(
-            a1, b0, jnp.asarray(Q, dtype), jnp.asarray(R, dtype),
-            throw=False, return_status=True,
-        )  # fmt: skip
+        q, r = jnp.asarray(Q, dtype), jnp.asarray(R, dtype)
+        # Non-finite weights (e.g. exp overflow in float32) fail the design; the DARE
+        # then sees benign inputs, so no 0 * inf reaches the gradient.
+        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(r))
+        q = jnp.where(finite, q, jnp.eye(q.shape[-1], dtype=dtype))
+        r = jnp.where(finite, r, jnp.eye(r.shape[-1], dtype=dtype))
+        k1, ok = lqr_gain(a1, b0, q, r, throw=False, return_status=True)
+        ok = ok & finite
         gains = kronecker_gains(self.model, k1, self.degree)
         return tuple(jnp.where(ok, k, 0) for k in gains), ok
 

@@ -261,8 +261,8 @@ def _tuning_section(report: dict) -> str:
     out = [
         f"Design {setup['design']}. Baseline {setup['baseline']}; tuned: "
         f"{setup['parametrisation']}, {setup['optimizer']}, {setup['iterations']} "
-        f"iterations, {setup['n_train']} training and {setup['n_test']} held-out "
-        f"initial states {setup['initial_states']}, |u| <= {setup['u_max']}, "
+        f"iterations, {setup['n_train']} training, {setup['n_test']} validation and "
+        f"{setup['n_test']} test initial states {setup['initial_states']}, |u| <= {setup['u_max']}, "
         f"{setup['horizon_s']} s, {setup['convention']} plant, {setup['seeds']} "
         f"seeds. {setup['values']}; {setup['selection']}.\n\n",
         _table(
@@ -332,7 +332,7 @@ def report_markdown(report: dict) -> str:
         parts.append("\n## Control: K1, K2, closed loops (eq. (18), (20), (23))\n")
         parts.append(_control_section(report))
     if "tuning" in report:
-        parts.append("\n## Tuning Q, R by gradient descent (held-out)\n")
+        parts.append("\n## Tuning Q, R by gradient descent (test set)\n")
         parts.append(_tuning_section(report))
     parts.append("\n## Figures\n")
     for name, f in report["figures"].items():

@@ -91,7 +91,14 @@ class ClosedLoopObjective(eqx.Module):
         self.failure_penalty = jnp.asarray(failure_penalty)
         for name in ("dt", "time_power", "input_weight", "failure_penalty"):
             if getattr(self, name).shape != ():
-                raise ValueError(f"{name} must be a scalar")
+                raise ValueError(
+                    f"{name} must be a scalar, got shape {getattr(self, name).shape}"
+                )
+        if self.input_limit.shape not in ((), (self.R.shape[0],)):
+            raise ValueError(
+                f"input_limit must be a scalar or of shape ({self.R.shape[0]},), got "
+                f"{self.input_limit.shape}"
+            )
 
     def per_run(self, runs):
         """``j_b`` for every run, shape `(B,)` (not yet replaced for failed runs)."""

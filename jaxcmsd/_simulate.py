@@ -282,8 +282,12 @@ def zoh_scan(
     # A fixed step as long as the interval is one step of the solver: taken directly,
     # without diffeqsolve's adaptive loop and its checkpointing (the same result,
     # tested; ~3x cheaper forward and backward, what Monte-Carlo tuning needs).
-    one_step = max_steps == 1 and isinstance(
-        solve_kwargs["stepsize_controller"], diffrax.ConstantStepSize
+    # (Only with the default adjoint: the step is then differentiated directly, which
+    # is what RecursiveCheckpointAdjoint would do with one step.)
+    one_step = (
+        max_steps == 1
+        and isinstance(solve_kwargs["stepsize_controller"], diffrax.ConstantStepSize)
+        and type(solve_kwargs["adjoint"]) is diffrax.RecursiveCheckpointAdjoint
     )
 
     def solve(y0, args):

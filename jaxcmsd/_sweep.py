@@ -17,9 +17,11 @@ devices of every host; see the README.
 **Default integrator.** Sampled-data runs of the true plant use a fixed-step
 ``diffrax.Tsit5`` with one step per sample interval unless told otherwise: at the
 paper's ``Te = 0.01 s`` its costs agree with the adaptive ``Dopri8`` (rtol 1e-10) of
-`jaxcmsd.rollout_plant` to ~1e-12 relative (tested), at about a tenth of the time and
-with a cheap reverse-mode gradient. Pass `solver`, `stepsize_controller`, `max_steps`
-to choose another.
+`jaxcmsd.rollout_plant` to ~1e-13 relative (tested), at a fraction of the time and
+with a cheap reverse-mode gradient. The step is not error-controlled: measured cost
+gaps to Dopri8 are 7e-8 at ``dt = 0.1`` and 4e-3 at ``dt = 0.2``, so for coarse
+sample times pass `solver`, `stepsize_controller`, `max_steps` (e.g. the adaptive
+defaults of `rollout_plant` with `max_steps=512`).
 """
 
 import diffrax
@@ -163,13 +165,23 @@ def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
     size = x0s.shape[0]
     x0s, plant = _pad(x0s, plant, batched, (-size) % mesh.devices.size)
     spec = P(mesh.axis_names[0])
+    # Only arrays cross the shard_map boundary; the rest (functions, strings, static
+    # fields of the controller or objective) is closed over.
+    (c_arr, o_arr), (c_static, o_static) = eqx.partition(
+        (controller, objective), eqx.is_array
+    )
+
+    def sharded(c_arr, o_arr, x0s, plant, dt, Q, R):
+        c, o = eqx.combine((c_arr, o_arr), (c_static, o_static))
+        return local(c, o, x0s, plant, dt, Q, R)
+
     out = jax.shard_map(
-        local,
+        sharded,
         mesh=mesh,
         in_specs=(P(), P(), spec, spec if batched else P(), P(), P(), P()),
         out_specs=spec,
         check_vma=False,
-    )(controller, objective, x0s, plant, dt, Q, R)
+    )(c_arr, o_arr, x0s, plant, dt, Q, R)
     return jax.tree.map(lambda a: a[:size], out)
 
 
@@ -179,6 +191,23 @@ def _pad(x0s, plant, batched: bool, pad: int):
         return x0s, plant
     grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
     return grow(x0s), jax.tree.map(grow, plant) if batched else plant
+
+
+def _devices(devices) -> list:
+    """`None` (all of `jax.devices()`), `1` (no sharding) or a sequence of devices."""
+    if devices is None:
+        return list(jax.devices())
+    if isinstance(devices, int) and not isinstance(devices, bool):
+        if devices != 1:
+            raise ValueError(
+                f"devices must be None, 1 or a sequence of devices, got {devices}; "
+                "for the first k devices pass jax.devices()[:k]"
+            )
+        return list(jax.devices())[:1]
+    devices = list(devices)
+    if not devices:
+        raise ValueError("devices must not be empty")
+    return devices
 
 
 def sweep(
@@ -220,11 +249,8 @@ def sweep(
             "objective must have a per_run(runs) -> (B,) method (e.g. a "
             "ClosedLoopObjective)"
         )
-    if devices is None:
-        devices = jax.devices()
-    mesh = None
-    if devices != 1 and len(devices) > 1:
-        mesh = Mesh(np.asarray(devices), ("scenarios",))
+    devices = _devices(devices)
+    mesh = Mesh(np.asarray(devices), ("scenarios",)) if len(devices) > 1 else None
     options = _plant_options(solver, stepsize_controller, max_steps)
     dt = None if dt is None else jnp.asarray(dt)
     return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,

@@ -24,7 +24,7 @@ from ._objectives import failed
 from ._progress import ProgressBar
 from ._rollout import _check_steps
 from ._scenarios import Scenarios
-from ._sweep import _check_scenarios, _plant_options, _vmapped_runs
+from ._sweep import _check_scenarios, _devices, _plant_options, _vmapped_runs
 from ._weights import CholeskyWeights, DiagonalWeights
 
 
@@ -35,8 +35,9 @@ class TuningHistory:
     **Fields:** `loss` `(I+1,)` training objective; `test_loss` `(I+1,)` held-out
     objective (NaN without a held-out set); `n_failed` and `test_n_failed` `(I+1,)`
     failed runs; `Q` `(I+1, n, n)`, `R` `(I+1, m, m)`, `K` `(I+1, m, n)` (``K_1``);
-    `accepted` `(I+1,)`: whether the design was solvable and the gradient finite
-    (an iterate where it was not is never taken as the best and is not stepped from).
+    `accepted` `(I+1,)`: whether the design was solvable and the objective and its
+    gradient finite. Only the last row can be `False`: the run stops there (its
+    `loss` is then that of the zero gains a failed design has, not meaningful).
     """
 
     loss: np.ndarray
@@ -57,7 +58,10 @@ class TuningResult:
     objective without a held-out set); `Q`, `R`, `gains` (``K_1 .. K_r``) and
     `controller` of that iterate; `best_iteration`; `best_loss` its monitored
     objective; `final_weights` the last iterate; `history` a `TuningHistory`;
-    `stopped_early` whether `patience` ended the run.
+    `stop_reason`: `"iterations"` (all done), `"patience"` (early stopping) or
+    `"rejected"` (an iterate where the DARE had no solution or the objective or its
+    gradient was not finite; a warning says so); `stopped_early` is
+    ``stop_reason != "iterations"``.
     """
 
     weights: DiagonalWeights | CholeskyWeights
@@ -69,7 +73,11 @@ class TuningResult:
     best_loss: float
     final_weights: DiagonalWeights | CholeskyWeights
     history: TuningHistory
-    stopped_early: bool
+    stop_reason: str
+
+    @property
+    def stopped_early(self) -> bool:
+        return self.stop_reason != "iterations"
 
 
 def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
@@ -100,8 +108,6 @@ def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, opt
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
     )
     aux["accepted"] = aux["ok"] & finite
-    # A rejected iterate is not stepped from: its update is zero.
-    grads = jax.tree.map(lambda g: jnp.where(aux["accepted"], g, 0), grads)
     return loss, aux, grads
 
 
@@ -111,17 +117,21 @@ def _value(weights, design, objective, scenarios, n_steps, dt, tol, options):
 
 
 @eqx.filter_jit
-def _update(optimizer, grads, opt_state, weights):
-    updates, opt_state = optimizer.update(grads, opt_state, weights)
+def _update(optimizer, grads, opt_state, weights, value, value_fn):
+    # Extra arguments for the optimizers that use them (e.g. optax.lbfgs,
+    # reduce_on_plateau); plain transformations ignore them.
+    opt = optax.with_extra_args_support(optimizer)
+    updates, opt_state = opt.update(
+        grads, opt_state, weights, value=value, grad=grads, value_fn=value_fn
+    )
     return optax.apply_updates(weights, updates), opt_state
 
 
 def _shard(scenarios: Scenarios, devices, name: str) -> Scenarios:
     """`scenarios` split over `devices` along the batch axis (GSPMD then partitions
     the vmapped runs; the objective's mean is an all-reduce)."""
-    if devices is None:
-        devices = jax.devices()
-    if devices == 1 or len(devices) == 1:
+    devices = _devices(devices)
+    if len(devices) == 1:
         return scenarios
     if scenarios.size % len(devices):
         raise ValueError(
@@ -168,13 +178,16 @@ def tune_qr(
       inputs and statuses (use [`jaxcmsd.mean_over_runs`][] to average safely).
     - `weights`: the starting [`jaxcmsd.DiagonalWeights`][] or
       [`jaxcmsd.CholeskyWeights`][] (e.g. `DiagonalWeights.paper()`).
-    - `optimizer`: any optax `GradientTransformation`, e.g. `optax.adam(0.05)`.
+    - `optimizer`: any optax `GradientTransformation`, e.g. `optax.adam(0.1)`;
+      those that take extra arguments (`optax.lbfgs()`) get the training objective's
+      `value`, `grad` and `value_fn`.
     - `train`, `test`: [`jaxcmsd.Scenarios`][]: initial states and plants to train
       on, and held-out ones to select the best iterate and stop early on.
     - `n_steps`, `dt`: horizon (samples) and sample time.
     - `iterations`: optimizer steps; `patience`: stop after this many iterates
       without an improvement of the monitored objective by more than `min_delta`
-      (default `None`: never).
+      (default `None`: never). The best iterate is the first that improved on all
+      before it by more than `min_delta` (`0`: simply the lowest).
     - `progress`: show a progress bar (`False`: silent).
     - `devices`: shard each set of scenarios over these devices (`None`: all of
       `jax.devices()`; `1`: no sharding). The set sizes must divide evenly.
@@ -208,6 +221,8 @@ def tune_qr(
         raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
     if patience is not None and (not isinstance(patience, int) or patience < 1):
         raise ValueError(f"patience must be a positive int or None, got {patience!r}")
+    if not min_delta >= 0:
+        raise ValueError(f"min_delta must be >= 0, got {min_delta!r}")
     _check_scenarios(train, dt)
     if test is not None:
         _check_scenarios(test, dt)
@@ -217,10 +232,18 @@ def tune_qr(
     test = None if test is None else _shard(test, devices, "test")
     statics = (n_steps, dt, tol, options)
 
-    opt_state = optimizer.init(eqx.filter(weights, eqx.is_array))
+    opt_state = optax.with_extra_args_support(optimizer).init(
+        eqx.filter(weights, eqx.is_array)
+    )
     rows = []
     best = (np.inf, 0, weights)
-    since_best, stopped_early = 0, False
+    since_best, stop_reason = 0, "iterations"
+
+    def value_fn(w):
+        # For optimizers that evaluate the objective themselves (optax.lbfgs's line
+        # search): the training objective, built once per call.
+        return _evaluate(w, design, objective, train, *statics)[0]
+
     bar = ProgressBar(iterations, progress)
     for i in range(iterations + 1):
         loss, aux, grads = _value_and_grad(weights, design, objective, train, *statics)
@@ -236,16 +259,30 @@ def tune_qr(
             row["test_loss"], row["test_n_failed"] = np.nan, 0
             accepted, monitored = bool(row["accepted"]), row["loss"]
         rows.append(row)
-        if accepted and monitored < best[0] - min_delta:
+        if not accepted:
+            # The step left the region where the design exists (DARE not solvable)
+            # or the objective is finite: stepping on from here would only follow
+            # momentum further out, so the run ends with the best iterate so far.
+            stop_reason = "rejected"
+            warnings.warn(
+                f"tune_qr: iterate {i} rejected (the DARE was not solvable or the "
+                "objective or its gradient was not finite); stopping with the best "
+                f"iterate so far ({best[1]}). A smaller learning rate may help.",
+                stacklevel=2,
+            )
+            break
+        if monitored < best[0] - min_delta:
             best, since_best = (monitored, i, weights), 0
         else:
             since_best += 1
         if patience is not None and since_best >= patience:
-            stopped_early = True
+            stop_reason = "patience"
             break
         if i == iterations:
             break
-        weights, opt_state = _update(optimizer, grads, opt_state, weights)
+        weights, opt_state = _update(
+            optimizer, grads, opt_state, weights, loss, value_fn
+        )
         fields = {"loss": row["loss"]}
         if test is not None:
             fields["test"] = row["test_loss"]
@@ -262,12 +299,6 @@ def tune_qr(
         K=np.stack([r["K"] for r in rows]),
         accepted=np.array([bool(r["accepted"]) for r in rows]),
     )
-    if not history.accepted.any():
-        warnings.warn(
-            "tune_qr: no iterate was accepted (the DARE was not solvable or the "
-            "objective or its gradient was not finite); the result is the start",
-            stacklevel=2,
-        )
     best_loss, best_i, best_w = best
     controller, _ = design.from_weights(best_w)
     q, r = best_w.matrices()
@@ -281,5 +312,5 @@ def tune_qr(
         best_loss=float(best_loss),
         final_weights=weights,
         history=history,
-        stopped_early=stopped_early,
+        stop_reason=stop_reason,
     )

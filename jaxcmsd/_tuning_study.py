@@ -20,7 +20,7 @@ import optax
 
 from . import paper
 from ._design import LQRDesign
-from ._objectives import quadratic_cost, settling_cost
+from ._objectives import failed, quadratic_cost, settling_cost
 from ._plant import CMSDParams
 from ._scenarios import Scenarios, sample_initial_states, sample_params
 from ._sweep import closed_loop_runs
@@ -78,27 +78,34 @@ def tuning_comparison(
         per_seed = []
         for s in range(seeds):
             key = jax.random.fold_in(jax.random.key(seed), 1000 * index + s)
-            k_train, k_test = jax.random.split(key)
+            k_train, k_val, k_test = jax.random.split(key, 3)
             train = _scenarios(k_train, n_train, spread, dtype)
+            # The best iterate is chosen on a validation set and judged on a test set
+            # it never saw, so the reported improvement carries no selection bias.
+            validation = _scenarios(k_val, n_test, spread, dtype)
             test = _scenarios(k_test, n_test, spread, dtype)
             result = tune_qr(
-                design, objective, start, optax.adam(learning_rate), train, test,
+                design, objective, start, optax.adam(learning_rate), train, validation,
                 n_steps=n_steps, dt=paper.TE, iterations=iterations, progress=False,
             )  # fmt: skip
             baseline_k1, _ = _held_out_value(k1_design, start, objective, test, n_steps)
-            baseline = float(result.history.test_loss[0])
+            baseline, base_runs = _held_out_value(design, start, objective, test,
+                                                  n_steps)  # fmt: skip
+            tuned, tuned_runs = _held_out_value(design, result.weights, objective,
+                                                test, n_steps)  # fmt: skip
             per_seed.append(
                 {
                     "seed": s,
                     "baseline_k1": baseline_k1,
                     "baseline": baseline,
-                    "tuned": result.best_loss,
-                    "improvement_pct": 100 * (baseline - result.best_loss) / baseline,
+                    "tuned": tuned,
+                    "improvement_pct": 100 * (baseline - tuned) / baseline,
+                    "validation_improvement_pct": 100
+                    * (1 - result.best_loss / result.history.test_loss[0]),
                     "best_iteration": result.best_iteration,
-                    "failed_baseline": int(result.history.test_n_failed[0]),
-                    "failed_tuned": int(
-                        result.history.test_n_failed[result.best_iteration]
-                    ),
+                    "stop_reason": result.stop_reason,
+                    "failed_baseline": int(np.sum(failed(base_runs.status))),
+                    "failed_tuned": int(np.sum(failed(tuned_runs.status))),
                     "Q_diag": np.diag(result.Q).tolist(),
                     "R_diag": np.diag(result.R).tolist(),
                 }
@@ -106,13 +113,10 @@ def tuning_comparison(
             if s == 0:
                 histories[name] = result.history
                 if spread == 0.0 and "settling" in name:
+                    first = lambda r: jax.tree.map(lambda a: a[:1], r)  # noqa: E731
                     trajectories = {
-                        "paper Q, R (K1 + K2)": _held_out_value(
-                            design, start, objective, test[:1], n_steps
-                        )[1],
-                        "tuned Q, R (K1 + K2)": _held_out_value(
-                            design, result.weights, objective, test[:1], n_steps
-                        )[1],
+                        "paper Q, R (K1 + K2)": first(base_runs),
+                        "tuned Q, R (K1 + K2)": first(tuned_runs),
                     }
         imp = np.array([r["improvement_pct"] for r in per_seed])
         rows.append(
@@ -141,9 +145,10 @@ def tuning_comparison(
         "horizon_s": HORIZON_S,
         "u_max": U_MAX,
         "initial_states": f"(x1, 0, x2, 0), x1, x2 uniform in +-{EXTENT} m",
-        "values": "held-out means over seeds; a failed run (escaped) counts 1e4",
+        "values": "test-set means over seeds; a failed run (escaped) counts 1e4",
         "spread_pct": "sample standard deviation of improvement_pct over seeds",
-        "selection": "tuned = the iterate with the lowest held-out value (best so far)",
+        "selection": "tuned = the iterate with the lowest value on a validation set "
+        "(best so far), evaluated on a separate test set of the same size",
     }
     return rows, setup, {"histories": histories, "trajectories": trajectories}
 

@@ -9,68 +9,111 @@ optax optimizer updates:
   factors whose diagonals are ``exp`` of parameters (so they are positive definite and
   every symmetric positive definite pair is reachable).
 
-The paper picks ``Q = I4``, ``R = 0.01 I2`` by hand (ERRATA note 5);
-`DiagonalWeights.paper()` and `CholeskyWeights.paper()` start there.
+Both are positive *definite*: a semi-definite ``Q`` (a state not weighted at all) is
+the limit ``log_q -> -inf``, approached but not represented. The paper picks
+``Q = I4``, ``R = 0.01 I2`` by hand (ERRATA note 5); `DiagonalWeights.paper()` and
+`CholeskyWeights.paper()` start there.
 """
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._linalg import cholesky
 
 
+def _float_param(name, x):
+    """`x` as a floating array, not weakly typed (so that the optimizer's updates,
+    which are strongly typed, do not change the jit cache key)."""
+    x = jnp.asarray(x)
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        x = x.astype(jnp.result_type(float))
+    return jnp.asarray(x, dtype=x.dtype)
+
+
 def _check_square(name, a, size=None):
     a = jnp.asarray(a)
-    if a.ndim != 2 or a.shape[0] != a.shape[1] or (size and a.shape[0] != size):
+    if a.ndim < 2 or a.shape[-1] != a.shape[-2] or (size and a.shape[-1] != size):
         want = f"({size}, {size})" if size else "(k, k)"
         raise ValueError(f"{name} must have shape {want}, got {a.shape}")
     return a
 
 
+def _concrete(a):
+    return None if isinstance(a, jax.core.Tracer) else np.asarray(a)
+
+
+def _diag_matrix(v):
+    """``diag(v)`` for `v` of shape `(..., k)` (batched, unlike `jnp.diag`)."""
+    return v[..., None] * jnp.eye(v.shape[-1], dtype=v.dtype)
+
+
 class DiagonalWeights(eqx.Module):
     """``Q = diag(exp(log_q))``, ``R = diag(exp(log_r))``.
 
-    **Fields:** `log_q` shape `(n,)`, `log_r` shape `(m,)` (unconstrained; a
-    batch of weights to `jax.vmap` over has leading axes).
+    **Fields:** `log_q` shape `(n,)`, `log_r` shape `(m,)` (unconstrained; a batch of
+    weights to `jax.vmap` over has the same leading axes on both).
     """
 
     log_q: jnp.ndarray
     log_r: jnp.ndarray
 
     def __init__(self, log_q, log_r):
-        self.log_q, self.log_r = jnp.asarray(log_q), jnp.asarray(log_r)
-        # Leading axes are allowed: a batch of weights to vmap over.
-        if self.log_q.ndim < 1 or self.log_r.ndim < 1:
+        self.log_q = _float_param("log_q", log_q)
+        self.log_r = _float_param("log_r", log_r)
+        if (
+            self.log_q.ndim < 1
+            or self.log_r.ndim < 1
+            or self.log_q.shape[:-1] != self.log_r.shape[:-1]
+        ):
             raise ValueError(
-                f"log_q and log_r must be vectors (n,), (m,); got {self.log_q.shape} "
-                f"and {self.log_r.shape}"
+                "log_q and log_r must be vectors (n,), (m,) (with the same leading "
+                f"axes for a batch); got {self.log_q.shape} and {self.log_r.shape}"
             )
 
     @classmethod
     def from_matrices(cls, Q, R) -> "DiagonalWeights":
-        """The parameters of diagonal `Q` `(n, n)` and `R` `(m, m)` (positive
-        diagonals; off-diagonal entries must be zero)."""
+        """The parameters of diagonal `Q` `(n, n)` and `R` `(m, m)`.
+
+        **Raises:** `ValueError` if a matrix has non-zero off-diagonal entries or a
+        diagonal entry that is not positive (checked for concrete arrays)."""
         q, r = _check_square("Q", Q), _check_square("R", R)
-        return cls(jnp.log(jnp.diagonal(q)), jnp.log(jnp.diagonal(r)))
+        for name, a in (("Q", q), ("R", r)):
+            c = _concrete(a)
+            if c is None:
+                continue
+            d = np.diagonal(c, axis1=-2, axis2=-1)
+            if np.any(c - d[..., None] * np.eye(c.shape[-1])):
+                raise ValueError(f"{name} must be diagonal (use CholeskyWeights)")
+            if not np.all(d > 0):
+                raise ValueError(f"{name} must have a positive diagonal, got {d}")
+        return cls(
+            jnp.log(jnp.diagonal(q, axis1=-2, axis2=-1)),
+            jnp.log(jnp.diagonal(r, axis1=-2, axis2=-1)),
+        )
 
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "DiagonalWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
-        return cls(jnp.zeros(n, dtype), jnp.full(m, jnp.log(0.01), dtype))
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        return cls(jnp.zeros(n, dtype), jnp.full(m, np.log(0.01), dtype))
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
-        return jnp.diag(jnp.exp(self.log_q)), jnp.diag(jnp.exp(self.log_r))
+        return _diag_matrix(jnp.exp(self.log_q)), _diag_matrix(jnp.exp(self.log_r))
 
 
 def _factor(p):
     """Lower-triangular factor with positive diagonal from an unconstrained square."""
-    return jnp.tril(p, -1) + jnp.diag(jnp.exp(jnp.diagonal(p)))
+    d = jnp.diagonal(p, axis1=-2, axis2=-1)
+    return jnp.tril(p, -1) + _diag_matrix(jnp.exp(d))
 
 
 def _unfactor(c):
     """Inverse of `_factor` for a Cholesky factor `c`."""
-    return jnp.tril(c, -1) + jnp.diag(jnp.log(jnp.diagonal(c)))
+    d = jnp.diagonal(c, axis1=-2, axis2=-1)
+    return jnp.tril(c, -1) + _diag_matrix(jnp.log(d))
 
 
 class CholeskyWeights(eqx.Module):
@@ -85,21 +128,41 @@ class CholeskyWeights(eqx.Module):
     r_factor: jnp.ndarray
 
     def __init__(self, q_factor, r_factor):
-        self.q_factor = _check_square("q_factor", q_factor)
-        self.r_factor = _check_square("r_factor", r_factor)
+        self.q_factor = _float_param("q_factor", _check_square("q_factor", q_factor))
+        self.r_factor = _float_param("r_factor", _check_square("r_factor", r_factor))
+        if self.q_factor.shape[:-2] != self.r_factor.shape[:-2]:
+            raise ValueError(
+                "q_factor and r_factor must have the same leading (batch) axes; got "
+                f"{self.q_factor.shape} and {self.r_factor.shape}"
+            )
 
     @classmethod
     def from_matrices(cls, Q, R) -> "CholeskyWeights":
-        """The parameters of symmetric positive definite `Q` `(n, n)`, `R` `(m, m)`."""
+        """The parameters of symmetric positive definite `Q` `(n, n)`, `R` `(m, m)`.
+
+        **Raises:** `ValueError` if a matrix is not symmetric or not positive
+        definite (checked for concrete arrays)."""
         q, r = _check_square("Q", Q), _check_square("R", R)
+        for name, a in (("Q", q), ("R", r)):
+            c = _concrete(a)
+            if c is None:
+                continue
+            if not np.allclose(c, np.swapaxes(c, -1, -2), rtol=1e-12, atol=0):
+                raise ValueError(f"{name} must be symmetric")
+            if not np.all(np.linalg.eigvalsh(c) > 0):
+                raise ValueError(
+                    f"{name} must be positive definite (a semi-definite weight is a "
+                    "limit of these parametrisations; use a small positive entry)"
+                )
         return cls(_unfactor(cholesky(q)), _unfactor(cholesky(r)))
 
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "CholeskyWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
-        return cls(jnp.zeros((n, n), dtype), jnp.diag(jnp.full(m, jnp.log(0.1), dtype)))
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        return cls(jnp.zeros((n, n), dtype), jnp.diag(jnp.full(m, np.log(0.1), dtype)))
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
         lq, lr = _factor(self.q_factor), _factor(self.r_factor)
-        return lq @ lq.T, lr @ lr.T
+        return lq @ jnp.swapaxes(lq, -1, -2), lr @ jnp.swapaxes(lr, -1, -2)

@@ -90,6 +90,11 @@ _SHARDED = textwrap.dedent(
     np.testing.assert_allclose(a.cost, b.cost, rtol=1e-13)
     np.testing.assert_allclose(a.value, b.value, rtol=1e-13)
     np.testing.assert_array_equal(a.status, b.status)
+    # A controller with non-array parts (a plain function) shards too.
+    k = jnp.asarray(paper.K1)
+    fn = lambda x: jnp.clip(-k @ x, -5.0, 5.0)  # noqa: E731
+    c = jc.sweep(fn, sc, 100, devices=None, **kw)
+    np.testing.assert_allclose(c.cost, b.cost, rtol=1e-13)
     a1, a2, b0 = paper.table3_matrices(3000)
     design = jc.LQRDesign(jc.PolynomialModel([a1, a2], [b0]), 2, u_max=5.0)
     t = dict(n_steps=100, dt=paper.TE, iterations=2, progress=False)

@@ -58,6 +58,22 @@ def test_weight_parametrisations_round_trip_and_are_positive_definite():
         jc.DiagonalWeights(np.float64(0.0), np.zeros(2))
     with pytest.raises(ValueError, match=r"q_factor must have shape \(k, k\)"):
         jc.CholeskyWeights(np.zeros((4, 3)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="Q must be diagonal"):
+        jc.DiagonalWeights.from_matrices(q_full, np.eye(2))
+    with pytest.raises(ValueError, match="R must have a positive diagonal"):
+        jc.DiagonalWeights.from_matrices(np.eye(4), np.diag([1.0, 0.0]))
+    with pytest.raises(ValueError, match="Q must be positive definite"):
+        jc.CholeskyWeights.from_matrices(np.diag([1.0, 1, 1, -1]), np.eye(2))
+    with pytest.raises(ValueError, match="R must be symmetric"):
+        jc.CholeskyWeights.from_matrices(np.eye(4), np.array([[1.0, 0.5], [0, 1]]))
+    with pytest.raises(ValueError, match="same leading axes"):
+        jc.DiagonalWeights(np.zeros((3, 4)), np.zeros(2))
+    # A batch of weights gives a batch of matrices; integers become floats.
+    qb, rb = jc.DiagonalWeights(np.zeros((3, 4)), np.zeros((3, 2))).matrices()
+    assert qb.shape == (3, 4, 4) and rb.shape == (3, 2, 2)
+    assert jnp.issubdtype(jc.DiagonalWeights([0, 0], [0]).log_q.dtype, jnp.floating)
+    # Not weakly typed: the optimizer's updates do not change the jit cache key.
+    assert not jc.DiagonalWeights.paper().log_r.weak_type
 
 
 def test_design_is_dlqr_plus_kronecker_gains_and_vmaps_over_weights(model, design):
@@ -262,23 +278,59 @@ def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, smal
 
 def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
     train, test = small_sets
-    # A learning rate far too large: the held-out value gets worse, patience ends it.
-    res = jc.tune_qr(
-        design, jc.settling_cost(paper.TE), jc.DiagonalWeights.paper(),
-        optax.sgd(5.0), train, test, n_steps=N_STEPS, dt=paper.TE, iterations=20,
-        patience=2, progress=True,
-    )  # fmt: skip
-    assert res.stopped_early
-    assert len(res.history.loss) < 21
+    obj = jc.settling_cost(paper.TE)
+    kw = dict(n_steps=N_STEPS, dt=paper.TE, iterations=20)
+    # Gradient *ascent* (a negative step): every iterate is valid and worse than the
+    # start, so patience ends the run exactly `patience` iterates after the best.
+    res = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.sgd(-0.02),
+                     train, test, patience=2, progress=True, **kw)  # fmt: skip
+    h = res.history
+    assert res.stop_reason == "patience" and res.stopped_early
+    assert h.accepted.all() and np.all(np.diff(h.test_loss) > 0)
+    assert res.best_iteration == 0 and len(h.loss) == 0 + 2 + 1
     assert "loss=" in capsys.readouterr().err
-    # Without a held-out set the training objective is monitored.
+    # min_delta: improvements smaller than it do not count.
     res = jc.tune_qr(
-        design, jc.settling_cost(paper.TE), jc.DiagonalWeights.paper(),
-        optax.adam(0.1), train, n_steps=N_STEPS, dt=paper.TE, iterations=1,
-        progress=False,
+        design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train, test,
+        patience=2, min_delta=1e9, progress=False, **kw,
     )  # fmt: skip
+    assert res.history.test_loss[1] < res.history.test_loss[0]
+    assert res.best_iteration == 0 and len(res.history.loss) == 3
+    assert capsys.readouterr().err == ""  # progress=False is silent
+    # Without a held-out set the training objective is monitored.
+    res = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1),
+                     train, n_steps=N_STEPS, dt=paper.TE, iterations=1,
+                     progress=False)  # fmt: skip
     assert np.all(np.isnan(res.history.test_loss))
     assert res.best_loss == pytest.approx(res.history.loss.min())
+
+
+def test_tune_qr_stops_at_a_rejected_iterate_and_keeps_the_best(design, small_sets):
+    train, _ = small_sets
+    obj = jc.settling_cost(paper.TE)
+    start = float(obj(jc.closed_loop_runs(design(*jc.DiagonalWeights.paper()
+                                                  .matrices()), train, N_STEPS,
+                                          dt=paper.TE)))  # fmt: skip
+
+    def fragile(runs):  # not finite once the objective improves by 2 %
+        v = obj(runs)
+        return jnp.where(v < 0.98 * start, jnp.nan, v)
+
+    with pytest.warns(UserWarning, match="rejected"):
+        res = jc.tune_qr(design, fragile, jc.DiagonalWeights.paper(),
+                         optax.adam(0.1), train, n_steps=N_STEPS, dt=paper.TE,
+                         iterations=20, progress=False)  # fmt: skip
+    h = res.history
+    assert res.stop_reason == "rejected"
+    assert not h.accepted[-1] and h.accepted[:-1].all()
+    assert res.best_iteration == len(h.loss) - 2 and np.isfinite(res.best_loss)
+    # An optimizer that takes extra arguments (value, grad, value_fn) works too.
+    res = jc.tune_qr(
+        design, obj, jc.DiagonalWeights.paper(), optax.lbfgs(), train,
+        n_steps=N_STEPS, dt=paper.TE, iterations=2, progress=False,
+    )  # fmt: skip
+    assert res.history.accepted.all()
+    assert res.history.loss[-1] < res.history.loss[0]
 
 
 def test_tune_qr_bad_arguments(design, small_sets):
