@@ -262,7 +262,8 @@ def _tuning_section(report: dict) -> str:
         f"Design {setup['design']}. Baseline {setup['baseline']}; tuned: "
         f"{setup['parametrisation']}, {setup['optimizer']}, {setup['iterations']} "
         f"iterations, {setup['n_train']} training, {setup['n_test']} validation and "
-        f"{setup['n_test']} test initial states {setup['initial_states']}, |u| <= {setup['u_max']}, "
+        f"{setup['n_test']} test initial states {setup['initial_states']}, "
+        f"|u| <= {setup['u_max']}, "
         f"{setup['horizon_s']} s, {setup['convention']} plant, {setup['seeds']} "
         f"seeds. {setup['values']}; {setup['selection']}.\n\n",
         _table(

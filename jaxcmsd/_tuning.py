@@ -99,6 +99,12 @@ def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
     return loss, aux
 
 
+def _train_value(design, objective, scenarios, n_steps, dt, tol, options, weights):
+    return _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options)[
+        0
+    ]
+
+
 @eqx.filter_jit
 def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, options):
     (loss, aux), grads = eqx.filter_value_and_grad(_evaluate, has_aux=True)(
@@ -239,10 +245,10 @@ def tune_qr(
     best = (np.inf, 0, weights)
     since_best, stop_reason = 0, "iterations"
 
-    def value_fn(w):
-        # For optimizers that evaluate the objective themselves (optax.lbfgs's line
-        # search): the training objective, built once per call.
-        return _evaluate(w, design, objective, train, *statics)[0]
+    # For optimizers that evaluate the objective themselves (optax.lbfgs's line
+    # search): the training objective, as a pytree (`Partial`), so that `_update`
+    # is not recompiled for every call of `tune_qr`.
+    value_fn = jax.tree_util.Partial(_train_value, design, objective, train, *statics)
 
     bar = ProgressBar(iterations, progress)
     for i in range(iterations + 1):

@@ -14,6 +14,7 @@ Every run: inputs saturated at ``|u_i| <= 5``, initial displacements uniform in
 diagonal weights, Adam. Each seed draws new training and held-out sets.
 """
 
+import equinox as eqx
 import jax
 import numpy as np
 import optax
@@ -49,10 +50,17 @@ def _scenarios(key, n, spread, dtype):
     return Scenarios(sample_initial_states(kx, n, EXTENT, dtype), plants)
 
 
-def _held_out_value(design, weights, objective, scenarios, n_steps):
+@eqx.filter_jit
+def _test_runs(design, weights, objective, scenarios, n_steps):
+    # One compiled program (design, runs, objective): called 45 times a reproduce.
     controller, _ = design.from_weights(weights)
     runs = closed_loop_runs(controller, scenarios, n_steps, dt=paper.TE)
-    return float(objective(runs)), runs
+    return objective(runs), runs
+
+
+def _held_out_value(design, weights, objective, scenarios, n_steps):
+    value, runs = _test_runs(design, weights, objective, scenarios, n_steps)
+    return float(value), runs
 
 
 def tuning_comparison(
@@ -74,6 +82,7 @@ def tuning_comparison(
     design = LQRDesign(model, 2, u_max=U_MAX)
     start = DiagonalWeights.paper(dtype=dtype)
     rows, histories, trajectories = [], {}, {}
+    optimizer = optax.adam(learning_rate)  # one object: one compiled update
     for index, (name, objective, spread) in enumerate(_objectives(paper.TE)):
         per_seed = []
         for s in range(seeds):
@@ -85,7 +94,7 @@ def tuning_comparison(
             validation = _scenarios(k_val, n_test, spread, dtype)
             test = _scenarios(k_test, n_test, spread, dtype)
             result = tune_qr(
-                design, objective, start, optax.adam(learning_rate), train, validation,
+                design, objective, start, optimizer, train, validation,
                 n_steps=n_steps, dt=paper.TE, iterations=iterations, progress=False,
             )  # fmt: skip
             baseline_k1, _ = _held_out_value(k1_design, start, objective, test, n_steps)
