@@ -38,8 +38,8 @@ class ReproduceConfig:
     roa_extent: float = 6.0
     control_steps: int = 3000
     tuning_train: int = 32
-    tuning_test: int = 128
-    tuning_iterations: int = 8
+    tuning_test: int = 96
+    tuning_iterations: int = 7
     tuning_seeds: int = 5
     tuning_learning_rate: float = 0.1
 

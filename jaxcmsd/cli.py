@@ -54,8 +54,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     for flag, kind, help_ in (
         ("--tuning-train", int, "training initial states per seed (default 32)"),
-        ("--tuning-test", int, "held-out initial states per seed (default 128)"),
-        ("--tuning-iterations", int, "Adam steps per run (default 8)"),
+        (
+            "--tuning-test",
+            int,
+            "validation and test initial states per seed (default 96 each)",
+        ),
+        ("--tuning-iterations", int, "Adam steps per run (default 7)"),
         ("--tuning-seeds", int, "seeds per objective (default 5)"),
         ("--tuning-learning-rate", float, "Adam learning rate (default 0.1)"),
     ):
