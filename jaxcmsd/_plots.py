@@ -113,8 +113,10 @@ def plot_control_signals(ts, runs: dict, path) -> Path:
     )
 
 
-def plot_closed_loop_states(ts, runs: dict, path) -> Path:
-    """Figure 5: closed-loop x1 and x2 on the true plant."""
+def plot_closed_loop_states(
+    ts, runs: dict, path, title="Figure 5: closed-loop x1, x2 on the true plant"
+) -> Path:
+    """Figure 5: closed-loop x1 and x2 (name -> `Rollout`); also the tuning figure."""
 
     def draw(ax, ts, out, panel, name):
         ax.plot(ts, np.asarray(out.states)[:, 2 * panel], lw=1.1, label=name)
@@ -124,7 +126,7 @@ def plot_closed_loop_states(ts, runs: dict, path) -> Path:
         runs,
         draw,
         (_LABELS[0], _LABELS[2]),
-        "Figure 5: closed-loop x1, x2 on the true plant",
+        title,
         path,
     )
 
@@ -169,20 +171,3 @@ def plot_tuning_history(histories: dict, path) -> Path:
     fig.suptitle("Tuning Q, R by gradient descent on the true plant")
     fig.tight_layout()
     return _save(fig, path, plt)
-
-
-def plot_tuning_trajectories(ts, runs: dict, path) -> Path:
-    """x1 and x2 of one held-out initial state under the paper's and the tuned
-    weights (name -> `Rollout`)."""
-
-    def draw(ax, ts, out, panel, name):
-        ax.plot(ts, np.asarray(out.states)[:, 2 * panel], lw=1.1, label=name)
-
-    return _two_panel_transient(
-        ts,
-        runs,
-        draw,
-        (_LABELS[0], _LABELS[2]),
-        "Settling objective: paper vs tuned Q, R (held-out initial state)",
-        path,
-    )

@@ -266,7 +266,6 @@ def reproduce(
         plot_open_loop,
         plot_region_of_attraction,
         plot_tuning_history,
-        plot_tuning_trajectories,
     )
 
     paper_ident = idents["printed"]
@@ -310,10 +309,11 @@ def reproduce(
         plot_tuning_history(tuning_figs["histories"], out / "fig_tuning_history.png")
         traj = tuning_figs["trajectories"]
         n_traj = next(iter(traj.values())).inputs.shape[1]
-        plot_tuning_trajectories(
+        plot_closed_loop_states(
             np.arange(n_traj + 1) * paper.TE,
             {k: jax.tree.map(lambda a: a[0], r) for k, r in traj.items()},
             out / "fig_tuning_trajectories.png",
+            "Settling objective: paper vs tuned Q, R (a test-set initial state)",
         )
 
     stages.run("figures", figures)
