@@ -246,7 +246,8 @@ def reproduce(
     tuning, tuning_setup, tuning_figs = stages.run(
         f"tuning Q, R by Adam on the true plant (3 objectives x "
         f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
-        f"{config.tuning_test} held-out states, {config.tuning_iterations} steps)",
+        f"{config.tuning_test} validation + test states, {config.tuning_iterations} "
+        "steps)",
         tst.tuning_comparison,
         ms_models["paper_structure"],
         n_train=config.tuning_train,

@@ -170,7 +170,7 @@ def tuning_finding(rows) -> str:
     if q:
         text.append(
             f"Quadratic cost: tuning improves it by {q['improvement_pct']:.2f} +- "
-            f"{q['spread_pct']:.2f} % on held-out states. This is expected to be "
+            f"{q['spread_pct']:.2f} % on test states. This is expected to be "
             "small: with Q = I, R = 0.01 I the DLQR gain already minimises exactly "
             "this cost for the linear part of the model, so tuning can only "
             "correct for what the linear design does not see (saturation at 5 N, "
