@@ -3,7 +3,7 @@
 Run: `.venv/bin/python benchmarks/run_all.py [--out benchmarks/results.json]`.
 Each script runs in its own process (fresh JAX, its own compiles) with `--json`; the
 output holds each script's measurements (ratios included) under its name, with the
-command and its wall time. Takes ~10 min on a 2-core machine.
+command and its wall time. Takes 3-4 min on a 2-core machine.
 """
 
 import argparse
