@@ -126,8 +126,8 @@ def reproduce(
     dtype = jnp.dtype(config.precision)
     if jnp.asarray(0.0, dtype).dtype != dtype:
         raise ValueError(
-            "precision float64 needs 64-bit JAX: run inside `with jax.enable_x64(True)`"
-            " or set JAX_ENABLE_X64=1"
+            "precision float64 needs 64-bit JAX: enable it in your script (or set "
+            "JAX_ENABLE_X64=1), as the `jaxcmsd` command does"
         )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -155,8 +155,8 @@ def _load(path, kind: str) -> dict:
         if jax.dtypes.canonicalize_dtype(a.dtype) != a.dtype:
             raise ValueError(
                 f"{path}: array {name!r} is {a.dtype}, which JAX in 32-bit mode "
-                "cannot hold; enable 64-bit mode first "
-                "(jax.config.update('jax_enable_x64', True))"
+                "cannot hold; enable 64-bit mode first (in your script, or "
+                "JAX_ENABLE_X64=1)"
             )
     return arrays
 

@@ -52,12 +52,15 @@ def _plant_options(solver, stepsize_controller, max_steps):
 
 
 def _check_scenarios(scenarios, dt):
+    """Check `scenarios` (and that the true plant has a `dt`); return `dt` as an
+    array (or `None`)."""
     if not isinstance(scenarios, Scenarios):
         raise ValueError(
             f"scenarios must be a jaxcmsd.Scenarios, got {type(scenarios).__name__}"
         )
     if isinstance(scenarios.plant, CMSDParams) and dt is None:
         raise ValueError("dt (the sample time) is required to run the true plant")
+    return None if dt is None else jnp.asarray(dt)
 
 
 def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, options):
@@ -106,9 +109,8 @@ def closed_loop_runs(
     initial states and the plants; failed runs are flagged, never raised.
     """
     _check_steps(n_steps)
-    _check_scenarios(scenarios, dt)
+    dt = _check_scenarios(scenarios, dt)
     options = _plant_options(solver, stepsize_controller, max_steps)
-    dt = None if dt is None else jnp.asarray(dt)
     return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
 
 
@@ -241,7 +243,7 @@ def sweep(
     **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
     """
     _check_steps(n_steps)
-    _check_scenarios(scenarios, dt)
+    dt = _check_scenarios(scenarios, dt)
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     if objective is not None and not hasattr(objective, "per_run"):
@@ -252,7 +254,6 @@ def sweep(
     devices = _devices(devices)
     mesh = Mesh(np.asarray(devices), ("scenarios",)) if len(devices) > 1 else None
     options = _plant_options(solver, stepsize_controller, max_steps)
-    dt = None if dt is None else jnp.asarray(dt)
     return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
                   chunk_size, mesh)  # fmt: skip
 

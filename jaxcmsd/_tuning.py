@@ -229,11 +229,10 @@ def tune_qr(
         raise ValueError(f"patience must be a positive int or None, got {patience!r}")
     if not min_delta >= 0:
         raise ValueError(f"min_delta must be >= 0, got {min_delta!r}")
-    _check_scenarios(train, dt)
     if test is not None:
         _check_scenarios(test, dt)
+    dt = _check_scenarios(train, dt)
     options = _plant_options(solver, stepsize_controller, max_steps)
-    dt = None if dt is None else jnp.asarray(dt)
     train = _shard(train, devices, "train")
     test = None if test is None else _shard(test, devices, "test")
     statics = (n_steps, dt, tol, options)

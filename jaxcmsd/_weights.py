@@ -23,7 +23,7 @@ import numpy as np
 from ._linalg import cholesky
 
 
-def _float_param(name, x):
+def _float_param(x):
     """`x` as a floating array, not weakly typed (so that the optimizer's updates,
     which are strongly typed, do not change the jit cache key)."""
     x = jnp.asarray(x)
@@ -60,8 +60,8 @@ class DiagonalWeights(eqx.Module):
     log_r: jnp.ndarray
 
     def __init__(self, log_q, log_r):
-        self.log_q = _float_param("log_q", log_q)
-        self.log_r = _float_param("log_r", log_r)
+        self.log_q = _float_param(log_q)
+        self.log_r = _float_param(log_r)
         if (
             self.log_q.ndim < 1
             or self.log_r.ndim < 1
@@ -128,8 +128,8 @@ class CholeskyWeights(eqx.Module):
     r_factor: jnp.ndarray
 
     def __init__(self, q_factor, r_factor):
-        self.q_factor = _float_param("q_factor", _check_square("q_factor", q_factor))
-        self.r_factor = _float_param("r_factor", _check_square("r_factor", r_factor))
+        self.q_factor = _float_param(_check_square("q_factor", q_factor))
+        self.r_factor = _float_param(_check_square("r_factor", r_factor))
         if self.q_factor.shape[:-2] != self.r_factor.shape[:-2]:
             raise ValueError(
                 "q_factor and r_factor must have the same leading (batch) axes; got "

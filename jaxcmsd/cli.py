@@ -315,20 +315,18 @@ def _reproduce(args) -> int:
 
 
 def main(argv=None) -> int:
-    """Entry point of the `jaxcmsd` console script; returns the exit code."""
-    import jax
-
+    """Run one command; returns the exit code. Precision is the caller's: the
+    `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode."""
     args = _parser().parse_args(argv)
     try:
-        # A scoped switch for this command only: the library never flips precision.
-        # `reproduce` is float64 only: in float32 the paper's own experiment cannot
-        # be identified (see `ReproduceConfig`).
-        with jax.enable_x64(True):
-            return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
+        return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
     except _UserError as e:
         print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
         return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m jaxcmsd.cli` behaves as the console script (64-bit mode).
+    from jaxcmsd_console import main as console_main
+
+    sys.exit(console_main())

@@ -1,0 +1,22 @@
+"""The `jaxcmsd` console script: the one place that picks precision for the command
+line. The library (`jaxcmsd/`) never does; this wrapper, like a user's script, runs
+`jaxcmsd.cli.main` in 64-bit mode, because `reproduce` is float64 only (in float32
+the paper's own experiment cannot be identified, see `jaxcmsd.ReproduceConfig`) and
+the other commands' files are written in float64.
+"""
+
+import sys
+
+
+def main(argv=None) -> int:
+    """Run `jaxcmsd.cli.main` with 64-bit JAX (scoped to this call)."""
+    import jax
+
+    from jaxcmsd import cli
+
+    with jax.enable_x64(True):
+        return cli.main(argv)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
