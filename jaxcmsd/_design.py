@@ -43,6 +43,7 @@ class LQRDesign(eqx.Module):
         self.degree = degree
         self.u_max = _check_u_max(u_max, model.m)
 
+    @eqx.filter_jit
     def gains(self, Q, R):
         """``((K_1, ..., K_r), ok)``: the gains for weights `Q`, `R`, and whether the
         DARE was solved (where it was not, every gain is zero; nothing raises, so a

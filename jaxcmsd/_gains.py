@@ -29,6 +29,7 @@ most of them; `jaxcmsd reproduce` measures what that does to the region of
 attraction.)
 """
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from ._kron import kron_gain_lift
@@ -71,6 +72,7 @@ def _input_pinv(b0):
     return solve_upper_t(r.T, q.T)
 
 
+@eqx.filter_jit
 def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
     """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
     corrected eq. (20) (see the module docstring for the derivation).

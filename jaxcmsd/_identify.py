@@ -69,6 +69,7 @@ class ModelFit(eqx.Module):
     free_run_status: jnp.ndarray
 
 
+@eqx.filter_jit
 def evaluate_model(model: PolynomialModel, dataset: Dataset) -> ModelFit:
     """Judge `model` on `dataset` (eq. (9)-(10)).
 

@@ -333,8 +333,7 @@ def rls(
             f"regressors and targets need the same length N; got {regressors.shape[0]}"
             f" and {targets.shape[0]}"
         )
-    n, p = regressors.shape
-    q = targets.shape[1]
+    n = regressors.shape[0]
     if block_size is not None and int(block_size) < 1:
         raise ValueError(f"block_size must be >= 1 or None, got {block_size}")
     checkpoints = tuple(int(k) for k in checkpoints)
@@ -353,7 +352,16 @@ def rls(
         _check_concrete_rows(regressors, "regressors")
         _check_concrete_rows(targets, "targets")
     est = RecursiveLeastSquares(forgetting, p0, theta0)
-    state = est.init(p, q, dtype)
+    return _rls_compiled(est, regressors, targets, checkpoints, block_size, throw)
+
+
+@eqx.filter_jit
+def _rls_compiled(est, regressors, targets, checkpoints, block_size, throw):
+    # One compiled program per (shapes, static configuration): called eagerly, the
+    # segments' Cholesky loops would otherwise each compile on their own, every call.
+    n, p = regressors.shape
+    q = targets.shape[1]
+    state = est.init(p, q, regressors.dtype)
 
     saved, start = [], 0
     for end in checkpoints + (n,):
@@ -365,7 +373,7 @@ def rls(
     theta_at = (
         jnp.stack(saved[: len(checkpoints)])
         if checkpoints
-        else jnp.zeros((0, p, q), dtype)
+        else jnp.zeros((0, p, q), regressors.dtype)
     )
     theta, P = saved[-1], state.P
     # Non-finite data always reach the information matrix or vector (NaN and inf

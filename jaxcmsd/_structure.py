@@ -117,6 +117,7 @@ class Structure(eqx.Module):
         ]
         return jnp.concatenate(parts)
 
+    @eqx.filter_jit
     def regressors(self, states, inputs):
         """Regressors of a dataset: ``psi_k`` from ``(X_k, U_k)``, ``k = 0..N-1``.
 
@@ -140,6 +141,7 @@ class Structure(eqx.Module):
             )
         return jax.vmap(self.regressor)(states[: inputs.shape[0]], inputs)
 
+    @eqx.filter_jit
     def to_model(self, theta) -> PolynomialModel:
         """Scatter ``theta`` `(n_params, n)` into the matrices of a `PolynomialModel`;
         coefficients that are not free are zero."""
@@ -163,6 +165,7 @@ class Structure(eqx.Module):
         b = mats[p:] if self.b_columns else [jnp.zeros((n, m), theta.dtype)]
         return PolynomialModel(tuple(mats[:p]), tuple(b))
 
+    @eqx.filter_jit
     def from_model(self, model: PolynomialModel):
         """Gather the free coefficients of `model` into theta `(n_params, n)`."""
         if len(model.A) < len(self.a_columns) or len(model.B) < len(self.b_columns):

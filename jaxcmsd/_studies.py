@@ -227,9 +227,10 @@ def noise_study(
     rows = []
     for std in stds:
         for lam in forgettings:
-            # lam = 1 takes the plain-RLS path; lam < 1 is passed traced (one compile).
-            lam_arg = 1.0 if lam == 1.0 else jnp.asarray(lam, dtype)
-            b0, ok = estimates(keys, jnp.asarray(std, dtype), lam_arg)
+            # Every lam is passed traced: one compiled program for the six rows
+            # (lam = 1 traced adds lam^k = 1 and (1 - 1) P0^-1 = 0, so it gives the
+            # plain-RLS sums; the report's values agree to the last digit).
+            b0, ok = estimates(keys, jnp.asarray(std, dtype), jnp.asarray(lam, dtype))
             b0, ok = np.asarray(b0), np.asarray(ok)
             good = b0[ok]
             scale = np.abs(bd).max()

@@ -16,10 +16,12 @@ diagonal weights, Adam. Each seed draws new training and held-out sets.
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
 from . import paper
+from ._controllers import PolynomialController
 from ._design import LQRDesign
 from ._objectives import failed, quadratic_cost, settling_cost
 from ._plant import CMSDParams
@@ -51,15 +53,20 @@ def _scenarios(key, n, spread, dtype):
 
 
 @eqx.filter_jit
-def _test_runs(design, weights, objective, scenarios, n_steps):
-    # One compiled program (design, runs, objective): called 45 times a reproduce.
-    controller, _ = design.from_weights(weights)
+def _test_runs(controller, objective, scenarios, n_steps):
+    # One compiled program for every held-out evaluation of a reproduce (45 calls):
+    # K1 alone is passed as (K1, 0), the same pytree as K1 + K2, and gives the same
+    # inputs exactly (adding 0 K2 X^[2] changes nothing).
     runs = closed_loop_runs(controller, scenarios, n_steps, dt=paper.TE)
     return objective(runs), runs
 
 
-def _held_out_value(design, weights, objective, scenarios, n_steps):
-    value, runs = _test_runs(design, weights, objective, scenarios, n_steps)
+def _held_out_value(design, weights, objective, scenarios, n_steps, *, k1_only=False):
+    controller, _ = design.from_weights(weights)
+    if k1_only:
+        k1, k2 = controller.gains
+        controller = PolynomialController((k1, jnp.zeros_like(k2)), controller.u_max)
+    value, runs = _test_runs(controller, objective, scenarios, n_steps)
     return float(value), runs
 
 
@@ -78,7 +85,6 @@ def tuning_comparison(
     ``tuning`` list and what the figures need (loss histories and the held-out
     trajectories of seed 0)."""
     n_steps = int(round(HORIZON_S / paper.TE))
-    k1_design = LQRDesign(model, 1, u_max=U_MAX)
     design = LQRDesign(model, 2, u_max=U_MAX)
     start = DiagonalWeights.paper(dtype=dtype)
     rows, histories, trajectories = [], {}, {}
@@ -97,7 +103,8 @@ def tuning_comparison(
                 design, objective, start, optimizer, train, validation,
                 n_steps=n_steps, dt=paper.TE, iterations=iterations, progress=False,
             )  # fmt: skip
-            baseline_k1, _ = _held_out_value(k1_design, start, objective, test, n_steps)
+            baseline_k1, _ = _held_out_value(design, start, objective, test, n_steps,
+                                             k1_only=True)  # fmt: skip
             baseline, base_runs = _held_out_value(design, start, objective, test,
                                                   n_steps)  # fmt: skip
             tuned, tuned_runs = _held_out_value(design, result.weights, objective,

@@ -108,3 +108,26 @@ def test_identify_rejects_a_mismatched_structure():
     data = jc.paper_experiment(n_samples=20)
     with pytest.raises(ValueError, match="the structure has n=3"):
         jc.identify(data, jc.Structure.unique(3, 2, 1, 0))
+
+
+def test_eager_identification_compiles_once_per_shape(paper_ident, caplog):
+    # `identify`, `evaluate_model` and the design are called eagerly in scripts and
+    # notebooks: each runs as one compiled program, so a second call on new data of
+    # the same shapes compiles nothing (before, every call compiled dozens of small
+    # programs: 6.5 s for the paper's identification).
+    data = paper_ident["table3"].dataset
+    other = jc.Dataset(data.states * 1.01, data.inputs, data.dt)
+    structure = jc.Structure.paper()
+
+    def run(d):
+        model, _ = jc.identify(d, structure, checkpoints=(1000, 2500))
+        fit = jc.evaluate_model(model, d)
+        gains = jc.kronecker_gains(model, jnp.zeros((2, 4), d.states.dtype), 2)
+        return jax.block_until_ready((model, fit, gains))
+
+    run(data)
+    caplog.clear()
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        run(other)
+    compiles = [r.getMessage() for r in caplog.records if "compil" in r.getMessage()]
+    assert compiles == []
