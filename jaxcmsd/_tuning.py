@@ -118,8 +118,13 @@ def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, opt
 
 
 @eqx.filter_jit
-def _value(weights, design, objective, scenarios, n_steps, dt, tol, options):
-    return _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options)
+def _objective_and_runs(controller, objective, scenarios, n_steps, dt, tol, options):
+    """The objective of `controller`'s closed loops and the runs: the held-out
+    evaluation. It takes a controller, not weights, so that one compiled program
+    serves every design of the same gains' shapes (the main job evaluates K1 alone
+    as ``(K1, 0)`` with it too)."""
+    runs = _vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    return objective(runs), runs
 
 
 @eqx.filter_jit
@@ -255,10 +260,11 @@ def tune_qr(
         row = {k: np.asarray(v) for k, v in aux.items()}
         row["loss"] = float(loss)
         if test is not None:
-            test_loss, test_aux = _value(weights, design, objective, test, *statics)
+            controller, ok = design.from_weights(weights)
+            test_loss, runs = _objective_and_runs(controller, objective, test, *statics)
             row["test_loss"] = float(test_loss)
-            row["test_n_failed"] = int(test_aux["n_failed"])
-            accepted = bool(row["accepted"]) and bool(test_aux["ok"])
+            row["test_n_failed"] = int(np.sum(failed(np.asarray(runs.status))))
+            accepted = bool(row["accepted"]) and bool(ok)
             monitored = row["test_loss"]
         else:
             row["test_loss"], row["test_n_failed"] = np.nan, 0

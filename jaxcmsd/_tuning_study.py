@@ -14,7 +14,6 @@ Every run: inputs saturated at ``|u_i| <= 5``, initial displacements uniform in
 diagonal weights, Adam. Each seed draws new training and held-out sets.
 """
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,8 +25,8 @@ from ._design import LQRDesign
 from ._objectives import failed, quadratic_cost, settling_cost
 from ._plant import CMSDParams
 from ._scenarios import Scenarios, sample_initial_states, sample_params
-from ._sweep import closed_loop_runs
-from ._tuning import tune_qr
+from ._sweep import _plant_options
+from ._tuning import _objective_and_runs, tune_qr
 from ._weights import DiagonalWeights
 
 U_MAX = 5.0
@@ -52,13 +51,10 @@ def _scenarios(key, n, spread, dtype):
     return Scenarios(sample_initial_states(kx, n, EXTENT, dtype), plants)
 
 
-@eqx.filter_jit
-def _test_runs(controller, objective, scenarios, n_steps):
-    # One compiled program for every held-out evaluation of a reproduce (45 calls):
-    # K1 alone is passed as (K1, 0), the same pytree as K1 + K2, and gives the same
-    # inputs exactly (adding 0 K2 X^[2] changes nothing).
-    runs = closed_loop_runs(controller, scenarios, n_steps, dt=paper.TE)
-    return objective(runs), runs
+# The held-out program of `tune_qr`: every test evaluation of a reproduce (45 calls)
+# reuses what the tuning runs compiled. K1 alone is passed as (K1, 0), the same pytree
+# as K1 + K2, and gives the same inputs exactly (adding 0 K2 X^[2] changes nothing).
+_OPTIONS = _plant_options(None, None, None)
 
 
 def _held_out_value(design, weights, objective, scenarios, n_steps, *, k1_only=False):
@@ -66,7 +62,9 @@ def _held_out_value(design, weights, objective, scenarios, n_steps, *, k1_only=F
     if k1_only:
         k1, k2 = controller.gains
         controller = PolynomialController((k1, jnp.zeros_like(k2)), controller.u_max)
-    value, runs = _test_runs(controller, objective, scenarios, n_steps)
+    value, runs = _objective_and_runs(
+        controller, objective, scenarios, n_steps, jnp.asarray(paper.TE), 1e-3, _OPTIONS
+    )
     return float(value), runs
 
 
