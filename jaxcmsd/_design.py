@@ -43,23 +43,12 @@ class LQRDesign(eqx.Module):
         self.degree = degree
         self.u_max = _check_u_max(u_max, model.m)
 
-    @eqx.filter_jit
     def gains(self, Q, R):
-        """``((K_1, ..., K_r), ok)``: the gains for weights `Q`, `R`, and whether the
+        """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
+        weights `Q` `(n, n)` and `R` `(m, m)`, and whether the
         DARE was solved (where it was not, every gain is zero; nothing raises, so a
         tuning run or a sweep over weights can flag it)."""
-        a1, b0 = self.model.A[0], self.model.B[0]
-        dtype = b0.dtype
-        q, r = jnp.asarray(Q, dtype), jnp.asarray(R, dtype)
-        # Non-finite weights (e.g. exp overflow in float32) fail the design; the DARE
-        # then sees benign inputs, so no 0 * inf reaches the gradient.
-        finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(r))
-        q = jnp.where(finite, q, jnp.eye(q.shape[-1], dtype=dtype))
-        r = jnp.where(finite, r, jnp.eye(r.shape[-1], dtype=dtype))
-        k1, ok = lqr_gain(a1, b0, q, r, throw=False, return_status=True)
-        ok = ok & finite
-        gains = kronecker_gains(self.model, k1, self.degree)
-        return tuple(jnp.where(ok, k, 0) for k in gains), ok
+        return _design_gains(self, Q, R)
 
     def __call__(self, Q, R) -> PolynomialController:
         """The controller ``U = sat(-sum_j K_j X^[j])`` for `Q` `(n, n)`, `R`
@@ -71,3 +60,19 @@ class LQRDesign(eqx.Module):
         """`(controller, ok)` for parametrised weights."""
         gains, ok = self.gains(*weights.matrices())
         return PolynomialController(gains, self.u_max), ok
+
+
+@eqx.filter_jit  # eager calls compile once per design structure
+def _design_gains(design: LQRDesign, Q, R):
+    a1, b0 = design.model.A[0], design.model.B[0]
+    dtype = b0.dtype
+    q, r = jnp.asarray(Q, dtype), jnp.asarray(R, dtype)
+    # Non-finite weights (e.g. exp overflow in float32) fail the design; the DARE
+    # then sees benign inputs, so no 0 * inf reaches the gradient.
+    finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(r))
+    q = jnp.where(finite, q, jnp.eye(q.shape[-1], dtype=dtype))
+    r = jnp.where(finite, r, jnp.eye(r.shape[-1], dtype=dtype))
+    k1, ok = lqr_gain(a1, b0, q, r, throw=False, return_status=True)
+    ok = ok & finite
+    gains = kronecker_gains(design.model, k1, design.degree)
+    return tuple(jnp.where(ok, k, 0) for k in gains), ok

@@ -72,7 +72,6 @@ def _input_pinv(b0):
     return solve_upper_t(r.T, q.T)
 
 
-@eqx.filter_jit
 def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
     """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
     corrected eq. (20) (see the module docstring for the derivation).
@@ -93,7 +92,11 @@ def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
     """
     if not isinstance(degree, int) or degree < 1:
         raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
-    k1 = _check_k1(model, K1)
+    return _kronecker_gains(model, _check_k1(model, K1), degree)
+
+
+@eqx.filter_jit  # eager calls compile once per model structure and degree
+def _kronecker_gains(model: PolynomialModel, k1, degree: int) -> tuple:
     b0 = model.B[0]
     pinv = _input_pinv(b0)
     gains = [k1.astype(b0.dtype)]

@@ -334,8 +334,10 @@ def rls(
             f" and {targets.shape[0]}"
         )
     n = regressors.shape[0]
-    if block_size is not None and int(block_size) < 1:
-        raise ValueError(f"block_size must be >= 1 or None, got {block_size}")
+    if block_size is not None:
+        if int(block_size) < 1:
+            raise ValueError(f"block_size must be >= 1 or None, got {block_size}")
+        block_size = int(block_size)  # static in the compiled program, as is `throw`
     checkpoints = tuple(int(k) for k in checkpoints)
     if any(not 1 <= k <= n for k in checkpoints) or list(checkpoints) != sorted(
         set(checkpoints)
@@ -346,13 +348,17 @@ def rls(
         )
     if _is_concrete(forgetting):
         _check_forgetting(forgetting)
+    # A concrete scalar p0 is checked here, before the compiled program traces it
+    # (inside, a NumPy or JAX scalar is a tracer and only a run-time check remains).
+    if _is_concrete(p0) and np.ndim(p0) == 0 and not float(np.asarray(p0)) > 0:
+        raise ValueError(f"p0 must be positive, got {p0}")
     dtype = jnp.result_type(float, regressors, targets)
     regressors, targets = regressors.astype(dtype), targets.astype(dtype)
     if throw and _is_concrete(regressors) and _is_concrete(targets):
         _check_concrete_rows(regressors, "regressors")
         _check_concrete_rows(targets, "targets")
     est = RecursiveLeastSquares(forgetting, p0, theta0)
-    return _rls_compiled(est, regressors, targets, checkpoints, block_size, throw)
+    return _rls_compiled(est, regressors, targets, checkpoints, block_size, bool(throw))
 
 
 @eqx.filter_jit

@@ -117,7 +117,6 @@ class Structure(eqx.Module):
         ]
         return jnp.concatenate(parts)
 
-    @eqx.filter_jit
     def regressors(self, states, inputs):
         """Regressors of a dataset: ``psi_k`` from ``(X_k, U_k)``, ``k = 0..N-1``.
 
@@ -139,9 +138,8 @@ class Structure(eqx.Module):
                 "regressors needs states (N+1, n) or (N, n) and inputs (N, m); got "
                 f"{states.shape} and {inputs.shape}"
             )
-        return jax.vmap(self.regressor)(states[: inputs.shape[0]], inputs)
+        return _regressors(self, states, inputs)
 
-    @eqx.filter_jit
     def to_model(self, theta) -> PolynomialModel:
         """Scatter ``theta`` `(n_params, n)` into the matrices of a `PolynomialModel`;
         coefficients that are not free are zero."""
@@ -150,33 +148,13 @@ class Structure(eqx.Module):
             raise ValueError(
                 f"theta must have shape ({self.n_params}, {self.n}), got {theta.shape}"
             )
-        n, m = self.n, self.m
-        mats, row = [], 0
-        for size, cols in [(n ** (i + 1), c) for i, c in enumerate(self.a_columns)] + [
-            (m * n**i, c) for i, c in enumerate(self.b_columns)
-        ]:
-            block = jnp.zeros((n, size), theta.dtype)
-            block = block.at[:, np.asarray(cols, int)].set(
-                theta[row : row + len(cols)].T
-            )
-            mats.append(block)
-            row += len(cols)
-        p = len(self.a_columns)
-        b = mats[p:] if self.b_columns else [jnp.zeros((n, m), theta.dtype)]
-        return PolynomialModel(tuple(mats[:p]), tuple(b))
+        return _scatter(self, theta)
 
-    @eqx.filter_jit
     def from_model(self, model: PolynomialModel):
         """Gather the free coefficients of `model` into theta `(n_params, n)`."""
         if len(model.A) < len(self.a_columns) or len(model.B) < len(self.b_columns):
             raise ValueError("the model has lower degrees than the structure")
-        parts = [
-            model.A[i][:, np.asarray(c, int)].T for i, c in enumerate(self.a_columns)
-        ]
-        parts += [
-            model.B[i][:, np.asarray(c, int)].T for i, c in enumerate(self.b_columns)
-        ]
-        return jnp.concatenate(parts, axis=0)
+        return _gather(self, model)
 
     def column_names(
         self,
@@ -198,3 +176,40 @@ class Structure(eqx.Module):
                 idx = np.unravel_index(rest, (self.n,) * i) if i else ()
                 names.append("·".join([input_names[j]] + [state_names[k] for k in idx]))
         return names
+
+
+# The work of the methods above, after their checks, as compiled programs: eager
+# calls (scripts, notebooks) then compile once per structure and shape instead of
+# running, and compiling, every small operation. Module functions rather than
+# jitted methods, so that the methods stay plain (`jax.jit(structure.to_model)`
+# works, `help` shows their docstrings).
+@eqx.filter_jit
+def _regressors(structure: Structure, states, inputs):
+    return jax.vmap(structure.regressor)(states[: inputs.shape[0]], inputs)
+
+
+@eqx.filter_jit
+def _scatter(structure: Structure, theta) -> PolynomialModel:
+    n, m = structure.n, structure.m
+    mats, row = [], 0
+    for size, cols in [(n ** (i + 1), c) for i, c in enumerate(structure.a_columns)] + [
+        (m * n**i, c) for i, c in enumerate(structure.b_columns)
+    ]:
+        block = jnp.zeros((n, size), theta.dtype)
+        block = block.at[:, np.asarray(cols, int)].set(theta[row : row + len(cols)].T)
+        mats.append(block)
+        row += len(cols)
+    p = len(structure.a_columns)
+    b = mats[p:] if structure.b_columns else [jnp.zeros((n, m), theta.dtype)]
+    return PolynomialModel(tuple(mats[:p]), tuple(b))
+
+
+@eqx.filter_jit
+def _gather(structure: Structure, model: PolynomialModel):
+    parts = [
+        model.A[i][:, np.asarray(c, int)].T for i, c in enumerate(structure.a_columns)
+    ]
+    parts += [
+        model.B[i][:, np.asarray(c, int)].T for i, c in enumerate(structure.b_columns)
+    ]
+    return jnp.concatenate(parts, axis=0)

@@ -118,13 +118,15 @@ def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, opt
 
 
 @eqx.filter_jit
-def _objective_and_runs(controller, objective, scenarios, n_steps, dt, tol, options):
-    """The objective of `controller`'s closed loops and the runs: the held-out
-    evaluation. It takes a controller, not weights, so that one compiled program
-    serves every design of the same gains' shapes (the main job evaluates K1 alone
-    as ``(K1, 0)`` with it too)."""
+def _held_out(controller, objective, scenarios, n_steps, dt, tol, options):
+    """The held-out evaluation: `(value, status, first)`, the objective of
+    `controller`'s closed loops, every run's status `(B,)` and the first run (a
+    `Rollout` with a leading axis of 1, for plots; the others' trajectories stay
+    inside the program). It takes a controller, not weights, so that one compiled
+    program serves every design with gains of the same shapes (the main job
+    evaluates K1 alone as ``(K1, 0)`` with it too)."""
     runs = _vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
-    return objective(runs), runs
+    return objective(runs), runs.status, jax.tree.map(lambda a: a[:1], runs)
 
 
 @eqx.filter_jit
@@ -261,9 +263,9 @@ def tune_qr(
         row["loss"] = float(loss)
         if test is not None:
             controller, ok = design.from_weights(weights)
-            test_loss, runs = _objective_and_runs(controller, objective, test, *statics)
+            test_loss, status, _ = _held_out(controller, objective, test, *statics)
             row["test_loss"] = float(test_loss)
-            row["test_n_failed"] = int(np.sum(failed(np.asarray(runs.status))))
+            row["test_n_failed"] = int(np.sum(failed(np.asarray(status))))
             accepted = bool(row["accepted"]) and bool(ok)
             monitored = row["test_loss"]
         else:

@@ -26,7 +26,7 @@ from ._objectives import failed, quadratic_cost, settling_cost
 from ._plant import CMSDParams
 from ._scenarios import Scenarios, sample_initial_states, sample_params
 from ._sweep import _plant_options
-from ._tuning import _objective_and_runs, tune_qr
+from ._tuning import _held_out, tune_qr
 from ._weights import DiagonalWeights
 
 U_MAX = 5.0
@@ -62,10 +62,10 @@ def _held_out_value(design, weights, objective, scenarios, n_steps, *, k1_only=F
     if k1_only:
         k1, k2 = controller.gains
         controller = PolynomialController((k1, jnp.zeros_like(k2)), controller.u_max)
-    value, runs = _objective_and_runs(
+    value, status, first = _held_out(
         controller, objective, scenarios, n_steps, jnp.asarray(paper.TE), 1e-3, _OPTIONS
     )
-    return float(value), runs
+    return float(value), status, first
 
 
 def tuning_comparison(
@@ -101,12 +101,12 @@ def tuning_comparison(
                 design, objective, start, optimizer, train, validation,
                 n_steps=n_steps, dt=paper.TE, iterations=iterations, progress=False,
             )  # fmt: skip
-            baseline_k1, _ = _held_out_value(design, start, objective, test, n_steps,
-                                             k1_only=True)  # fmt: skip
-            baseline, base_runs = _held_out_value(design, start, objective, test,
-                                                  n_steps)  # fmt: skip
-            tuned, tuned_runs = _held_out_value(design, result.weights, objective,
-                                                test, n_steps)  # fmt: skip
+            baseline_k1, _, _ = _held_out_value(design, start, objective, test,
+                                                n_steps, k1_only=True)  # fmt: skip
+            baseline, base_status, base_first = _held_out_value(
+                design, start, objective, test, n_steps)  # fmt: skip
+            tuned, tuned_status, tuned_first = _held_out_value(
+                design, result.weights, objective, test, n_steps)  # fmt: skip
             per_seed.append(
                 {
                     "seed": s,
@@ -118,8 +118,8 @@ def tuning_comparison(
                     * (1 - result.best_loss / result.history.test_loss[0]),
                     "best_iteration": result.best_iteration,
                     "stop_reason": result.stop_reason,
-                    "failed_baseline": int(np.sum(failed(base_runs.status))),
-                    "failed_tuned": int(np.sum(failed(tuned_runs.status))),
+                    "failed_baseline": int(np.sum(failed(base_status))),
+                    "failed_tuned": int(np.sum(failed(tuned_status))),
                     "Q_diag": np.diag(result.Q).tolist(),
                     "R_diag": np.diag(result.R).tolist(),
                 }
@@ -127,10 +127,9 @@ def tuning_comparison(
             if s == 0:
                 histories[name] = result.history
                 if spread == 0.0 and "settling" in name:
-                    first = lambda r: jax.tree.map(lambda a: a[:1], r)  # noqa: E731
                     trajectories = {
-                        "paper Q, R (K1 + K2)": first(base_runs),
-                        "tuned Q, R (K1 + K2)": first(tuned_runs),
+                        "paper Q, R (K1 + K2)": base_first,
+                        "tuned Q, R (K1 + K2)": tuned_first,
                     }
         imp = np.array([r["improvement_pct"] for r in per_seed])
         rows.append(

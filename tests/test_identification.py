@@ -131,3 +131,15 @@ def test_eager_identification_compiles_once_per_shape(paper_ident, caplog):
         run(other)
     compiles = [r.getMessage() for r in caplog.records if "compil" in r.getMessage()]
     assert compiles == []
+
+
+def test_structure_methods_stay_plain_under_jax_jit():
+    # The compiled programs are module functions: the bound methods still hash, so
+    # `jax.jit(structure.method)` works, and they keep their own docstrings.
+    s = jc.Structure.paper()
+    theta = jnp.arange(19 * 4, dtype=jnp.float64).reshape(19, 4) / 100
+    model = jax.jit(s.to_model)(theta)
+    np.testing.assert_array_equal(jax.jit(s.from_model)(model), theta)
+    x, u = jnp.ones((11, 4)), jnp.ones((10, 2))
+    np.testing.assert_array_equal(jax.jit(s.regressors)(x, u), s.regressors(x, u))
+    assert s.regressors.__doc__.startswith("Regressors of a dataset")

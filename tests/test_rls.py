@@ -57,7 +57,9 @@ def test_rls_equals_regularised_weighted_least_squares(key, lam, p0_kind):
 
 def test_block_size_changes_nothing_and_block_one_is_eq7(key):
     x, y, _ = _data(key, n=203)
-    results = [jc.rls(x, y, forgetting=0.99, block_size=b).theta for b in (1, 7, 256)]
+    # NumPy integers too (e.g. from a np.array of sizes): block_size is static.
+    sizes = np.array([1, 7, 256])
+    results = [jc.rls(x, y, forgetting=0.99, block_size=b).theta for b in sizes]
     for r in results[1:]:
         np.testing.assert_allclose(r, results[0], rtol=1e-10, atol=1e-12)
     # Eq. (7) written out sample by sample, in NumPy, covariance form.
@@ -141,6 +143,9 @@ def test_no_covariance_windup_with_forgetting_and_partial_excitation(key):
         (dict(forgetting=0.0), r"forgetting must be a scalar in \(0, 1\]"),
         (dict(forgetting=1.5), r"forgetting must be a scalar in \(0, 1\]"),
         (dict(p0=-1.0), "p0 must be positive"),
+        (dict(p0=np.float64(-1.0)), "p0 must be positive"),
+        (dict(p0=jnp.asarray(0.0)), "p0 must be positive"),
+        (dict(block_size=np.int64(0)), "block_size must be >= 1"),
         (dict(p0=jnp.eye(3)), r"p0 must be a scalar or of shape \(4, 4\)"),
         (dict(theta0=jnp.zeros((4, 3))), r"theta0 must have shape \(4, 2\)"),
         (dict(checkpoints=(50, 20)), "checkpoints must be increasing"),
