@@ -243,3 +243,48 @@ def spectral_radius(
     zero = jnp.zeros(a.shape[:-2], a.dtype)
     _, log_rho = lax.fori_loop(0, squarings, step, (a, zero))
     return jnp.exp(log_rho)
+
+
+# Taylor degree of `expm`: after scaling to ||X||_1 <= 1/2 the remainder is below
+# 0.5^17 / 17! * e^(1/2) ~ 3e-20, under float64's rounding.
+_EXPM_DEGREE = 16
+
+
+def expm(a: Float[Array, "*batch n n"], max_squarings: int = 40):
+    """The matrix exponential ``e^a``, by scaling and squaring a Taylor polynomial.
+
+    ``a`` is scaled by ``2^-s`` so that ``||a 2^-s||_1 <= 1/2``, the degree-16
+    Taylor polynomial of the exponential is evaluated there by Horner's rule (its
+    truncation error is below float64's rounding) and squared ``s`` times. The
+    squarings are a loop of fixed length `max_squarings` in which steps beyond
+    ``s`` keep the matrix, so the function is differentiable and vmappable, and it
+    needs no LAPACK (`jax.scipy.linalg.expm` calls LAPACK's LU for its Padé solve).
+    Used for the zero-order-hold discretisation, where ``a`` is a small block
+    matrix times the sample time.
+
+    **Arguments:** `a` square matrices `(*batch, n, n)`; `max_squarings` (static):
+    the largest ``s``, so ``||a||_1 <= 2^(max_squarings - 1)``.
+
+    **Returns:** shape `(*batch, n, n)`, in the dtype of `a`; NaN where ``a`` is not
+    finite or its norm needs more than `max_squarings` squarings.
+    """
+    a = jnp.asarray(a)
+    if a.ndim < 2 or a.shape[-1] != a.shape[-2]:
+        raise ValueError(f"expm needs square matrices, got shape {a.shape}")
+    eye = jnp.eye(a.shape[-1], dtype=a.dtype)
+    norm = lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1))
+    tiny = jnp.finfo(a.dtype).tiny
+    s = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, tiny)) + 1.0), 0.0)
+    bad = ~(s <= max_squarings)  # also NaN norms
+    s = jnp.where(bad, 0.0, s)
+    x = a * (0.5**s)[..., None, None]
+    t = eye
+    for k in range(_EXPM_DEGREE, 0, -1):
+        t = eye + matmul(x, t) / k
+    count = s.astype(jnp.int32)[..., None, None]
+
+    def square(i, t):
+        return jnp.where(i < count, matmul(t, t), t)
+
+    t = lax.fori_loop(0, max_squarings, square, t)
+    return jnp.where(bad[..., None, None], jnp.nan, t)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from ._custom_types import Input, ScalarLike, State
+from ._linalg import expm
 
 Convention = Literal["printed", "table3"]
 
@@ -150,7 +151,8 @@ def zoh_discretise(a, b, dt):
 
     Uses the block matrix exponential ``expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]``
     (Van Loan), so that ``X_{k+1} = Ad X_k + Bd U_k`` holds exactly for inputs held
-    constant over each sample interval.
+    constant over each sample interval. The exponential is plain JAX (no LAPACK), so
+    `zoh_discretise` can be vmapped (e.g. over sampled plants) and differentiated.
 
     **Arguments:**
 
@@ -175,5 +177,5 @@ def zoh_discretise(a, b, dt):
     n, m = b.shape
     top = jnp.concatenate([a, b], axis=1)
     block = jnp.concatenate([top, jnp.zeros((m, n + m), top.dtype)], axis=0)
-    e = jax.scipy.linalg.expm(block * dt)
+    e = expm(block * dt)
     return e[:n, :n], e[:n, n:]

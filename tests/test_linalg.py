@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 
 import jaxcmsd as jc
 from jaxcmsd import _linalg
@@ -75,3 +76,61 @@ def test_vmapped_rls_and_identify_contain_no_lapack_call():
     # Guard the guard: the same check does see LAPACK where it is used.
     calls = _custom_calls(jax.vmap(jnp.linalg.cholesky), jnp.ones((3, 4, 4)))
     assert any("lapack" in c for c in calls), calls
+
+
+@pytest.mark.parametrize("scale", [1e-6, 1e-2, 1.0, 10.0, 100.0])
+def test_expm_matches_scipy(scale):
+    rng = np.random.default_rng(int(scale * 1e6) % 1000)
+    a = rng.normal(size=(3, 6, 6)) * scale / 6
+    ours = np.asarray(_linalg.expm(jnp.asarray(a)))
+    for i in range(3):
+        ref = scipy.linalg.expm(a[i])
+        # Relative to the result's size; the error of scaling and squaring grows
+        # with the norm (SciPy's Padé and JAX's differ from each other as much).
+        err = np.max(np.abs(ours[i] - ref)) / np.max(np.abs(ref))
+        assert err <= 1e-15 * max(1.0, 20 * scale), (scale, err)
+    np.testing.assert_array_equal(jax.vmap(_linalg.expm)(jnp.asarray(a)), ours)
+
+
+def test_expm_float32_gradient_and_bad_input():
+    a = np.random.default_rng(3).normal(size=(6, 6))
+    a32 = jnp.asarray(a, jnp.float32)
+    e32 = _linalg.expm(a32)
+    assert e32.dtype == jnp.float32
+    np.testing.assert_allclose(e32, scipy.linalg.expm(a), rtol=2e-5, atol=2e-5)
+    # The gradient is that of the computed approximant: it matches JAX's own
+    # (Padé, LAPACK-backed) expm, an independent implementation.
+    w = jnp.asarray(np.random.default_rng(4).normal(size=(6, 6)))
+
+    def loss(f):
+        return lambda m: jnp.sum(w * f(m))
+
+    np.testing.assert_allclose(
+        jax.grad(loss(_linalg.expm))(jnp.asarray(a)),
+        jax.grad(loss(jax.scipy.linalg.expm))(jnp.asarray(a)),
+        rtol=1e-11,
+        atol=1e-11,
+    )
+    assert np.all(np.isnan(_linalg.expm(jnp.full((2, 2), jnp.nan))))
+    assert np.all(np.isnan(_linalg.expm(jnp.eye(2) * 1e300)))
+    with pytest.raises(ValueError, match="square"):
+        _linalg.expm(jnp.ones((2, 3)))
+
+
+def test_vmapped_zoh_discretisation_over_plants_has_no_lapack_call():
+    scales = jnp.linspace(0.8, 1.2, 5)
+
+    def discretise(s):
+        p = jc.CMSDParams(m1=s, k1=0.5 * s)
+        return jc.zoh_discretise(*jc.linearised_plant(p, jnp.float64), 0.01)
+
+    calls = _custom_calls(jax.vmap(discretise), scales)
+    assert not any("lapack" in c for c in calls), calls
+    ads, bds = jax.vmap(discretise)(scales)
+    for i, s in enumerate(np.asarray(scales)):
+        a, b = jc.linearised_plant(jc.CMSDParams(m1=s, k1=0.5 * s), jnp.float64)
+        blk = np.zeros((6, 6))
+        blk[:4, :4], blk[:4, 4:] = a, b
+        e = scipy.linalg.expm(blk * 0.01)
+        np.testing.assert_allclose(ads[i], e[:4, :4], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(bds[i], e[:4, 4:], rtol=0, atol=1e-14)
