@@ -174,6 +174,11 @@ def zoh_discretise(a, b, dt):
             f"zoh_discretise needs a of shape (n, n) and b of shape (n, m); got "
             f"a {a.shape} and b {b.shape}"
         )
+    return _zoh(a, b, jnp.asarray(dt))
+
+
+@eqx.filter_jit  # one compiled program per shape: eager calls are then cheap
+def _zoh(a, b, dt):
     n, m = b.shape
     top = jnp.concatenate([a, b], axis=1)
     block = jnp.concatenate([top, jnp.zeros((m, n + m), top.dtype)], axis=0)
