@@ -16,6 +16,7 @@ The parsers (options, defaults, help) are in `jaxcmsd.cli`.
 """
 
 import csv
+import sys
 import zipfile
 import zlib
 from pathlib import Path
@@ -28,6 +29,7 @@ import optax
 from . import _status as st
 from ._controllers import PolynomialController
 from ._design import LQRDesign
+from ._diagnostics import regressor_diagnostics
 from ._experiments import Dataset
 from ._identify import evaluate_model, identify
 from ._io import FORMAT_KEY, save_json
@@ -43,9 +45,10 @@ from ._saved import (
     save_model,
 )
 from ._scenarios import Scenarios, initial_state_grid, sample_initial_states
-from ._signals import paper_input
+from ._signals import multisine, paper_input
 from ._simulate import simulate_plant
 from ._structure import Structure
+from ._studies import multisine_design
 from ._sweep import summarise, sweep
 from ._tuning import tune_qr
 from ._weights import DiagonalWeights
@@ -239,13 +242,25 @@ def simulate_command(args) -> int:
     dt = _positive(args.dt, "--dt")
     x0 = _floats(args.x0, "--x0", 4)
     params = _plant(args.convention)
-    if args.paper:
+    if args.paper or args.multisine:
         n = _at_least(3000 if args.samples is None else args.samples, 1, "--samples")
+    if args.seed is not None and not args.multisine:
+        raise _UserError("--seed: only with --multisine")
+    if args.paper:
         u = np.asarray(paper_input(n, dt, jnp.float64))
         source = "paper"
+    elif args.multisine:
+        seed = 0 if args.seed is None else args.seed
+        design = multisine_design(n, dt)
+        u = np.asarray(
+            multisine(jax.random.key(seed), n, dt, dtype=jnp.float64, **design)
+        )
+        source = {"multisine": design, "seed": seed}
     else:
         if args.samples is not None:
-            raise _UserError("--samples: only with --paper (the input file sets N)")
+            raise _UserError(
+                "--samples: only with --paper or --multisine (the input file sets N)"
+            )
         u = _read_inputs(args.inputs)
         source = str(args.inputs)
     states, status = simulate_plant(params, jnp.asarray(x0), u, dt, return_status=True)
@@ -319,6 +334,9 @@ def identify_command(args) -> int:
             f"for structure {args.structure!r}; try a lower degree)"
         )
     fit = evaluate_model(model, data)
+    diag = regressor_diagnostics(
+        structure.regressors(data.states, data.inputs), structure.column_names()
+    )
     data_header = read_header(args.data)
     config = {
         "command": "identify",
@@ -342,6 +360,17 @@ def identify_command(args) -> int:
     print(f"{'free-run MSE':16}" + _row(fit.free_run_mse))
     if status != "success":
         print(f"the free run did not finish: {status} (metrics on the held states)")
+    if not diag.full_rank:
+        # The fit can look perfect and the model still be wrong off the data (the
+        # paper's own input has u2 = 0.6 u1: ERRATA note 7); say so, on stderr.
+        relations = [g.relation for g in diag.collinear_groups]
+        example = f"; e.g. {relations[0]}" if relations else ""
+        print(
+            f"jaxcmsd identify: warning: {diag.warnings[0]}{example}. Use a "
+            "persistently exciting input (jaxcmsd simulate --multisine) before "
+            "designing gains.",
+            file=sys.stderr,
+        )
     if report is not None:
         body = {
             "config": config,
@@ -352,6 +381,12 @@ def identify_command(args) -> int:
                 "mse": fit.free_run_mse,
                 "vaf": fit.free_run_vaf,
                 "status": status,
+            },
+            "regressor": {
+                "rank": diag.rank,
+                "n_columns": diag.n_columns,
+                "condition": diag.to_json()["condition"],
+                "warnings": list(diag.warnings),
             },
         }
         _save(save_json, report, "--report", _jsonable(body))

@@ -17,7 +17,7 @@ from ._plant import CMSDParams
 from ._rollout import rollout_plant
 from ._signals import multisine
 from ._structure import Structure
-from ._studies import _multisine_design
+from ._studies import multisine_design
 from ._sweep import _plant_options
 
 #: The weights that reproduce the printed K1 (ERRATA note 5): only Q/R = 100 matters.
@@ -41,7 +41,7 @@ def multisine_models(n_samples: int, dtype, convention: str = CONVENTION) -> dic
     exciting multisine experiment on the plant of `convention`."""
     params = CMSDParams.paper(convention)
     u = multisine(jax.random.key(0), n_samples, paper.TE, dtype=dtype,
-                  **_multisine_design(n_samples))  # fmt: skip
+                  **multisine_design(n_samples))  # fmt: skip
     data = run_experiment(params, jnp.asarray(PAPER_X0, dtype), u, paper.TE)
     return {
         "paper_structure": identify(data, Structure.paper())[0],

@@ -149,9 +149,10 @@ def table2(ident: PaperIdentification) -> dict:
 MULTISINE = dict(n_tones=39, f_max=3.0, amplitude=0.5)
 
 
-def _multisine_design(n_samples: int) -> dict:
-    """`MULTISINE`, with fewer tones when a short run has fewer frequency lines."""
-    lines = int(MULTISINE["f_max"] * n_samples * paper.TE)
+def multisine_design(n_samples: int, dt: float = paper.TE) -> dict:
+    """`MULTISINE`, with fewer tones when a short run has fewer frequency lines
+    (also the input of `jaxcmsd simulate --multisine`)."""
+    lines = int(MULTISINE["f_max"] * n_samples * dt)
     return MULTISINE | {"n_tones": min(MULTISINE["n_tones"], max(1, lines // 2 - 1))}
 
 
@@ -161,7 +162,7 @@ def beyond_paper(convention: str, n_samples: int, dtype, key) -> dict:
     params = CMSDParams.paper(convention)
     k_id, k_val = jax.random.split(key)
     x0 = jnp.asarray(PAPER_X0, dtype)
-    design = _multisine_design(n_samples)
+    design = multisine_design(n_samples)
     u_id = multisine(k_id, n_samples, paper.TE, dtype=dtype, **design)
     u_val = multisine(k_val, n_samples, paper.TE, dtype=dtype, **design)
     data = run_experiment(params, x0, u_id, paper.TE)
@@ -206,7 +207,7 @@ def noise_study(
     """Bias and spread of B0 (degree-3 structure) over seeded noise realisations,
     vmapped, for each noise level and forgetting factor."""
     params = CMSDParams.paper(convention)
-    design = _multisine_design(n_samples)
+    design = multisine_design(n_samples)
     u = multisine(jax.random.key(0), n_samples, paper.TE, dtype=dtype, **design)
     data = run_experiment(params, jnp.asarray(PAPER_X0, dtype), u, paper.TE)
     a, b = linearised_plant(params, dtype)

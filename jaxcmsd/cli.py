@@ -113,22 +113,34 @@ def _add_pipeline(sub) -> None:
         "simulate the plant on an input and save the dataset",
         "Simulate the CMSD of eq. (21) (diffrax, zero-order hold) from X0 on an input\n"
         "sequence and save the dataset (states (N+1, 4), inputs (N, 2), dt).\n\n"
-        "The input is either the paper's (--paper: u1 = sin(k pi Te)/3,\n"
-        "u2 = sin(k pi Te)/5) or a file (--inputs):\n"
+        "The input is the paper's (--paper: u1 = sin(k pi Te)/3, u2 = sin(k pi Te)/5;\n"
+        "u2 = 0.6 u1, not persistently exciting, ERRATA note 7), a multisine\n"
+        "(--multisine: random phases from --seed, 39 tones per channel up to 3 Hz,\n"
+        "peak 0.5; what the main job identifies beyond the paper) or a file\n"
+        "(--inputs):\n"
         "  .csv  two columns u1,u2, one row per sample; an optional header line\n"
         "        (e.g. 'u1,u2') and lines starting with '#' are skipped\n"
         "  .npz  an array named 'inputs' of shape (N, 2), or a saved dataset\n"
         "        (whose inputs are used)\n\n"
-        "example: jaxcmsd simulate --paper --samples 3000 --out data.npz",
+        "example: jaxcmsd simulate --multisine --samples 3000 --out data.npz",
     )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--inputs", metavar="FILE", help="input file (.csv or .npz)")
     source.add_argument("--paper", action="store_true", help="the paper's input")
+    source.add_argument(
+        "--multisine", action="store_true", help="a random-phase multisine input"
+    )
     p.add_argument(
         "--samples",
         type=int,
         default=None,
-        help="number of samples N of the paper's input (default 3000; --paper only)",
+        help="number of samples N (default 3000; --paper and --multisine only)",
+    )
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="seed of the multisine's phases, jax.random.key(SEED) (default 0)",
     )
     _shared(p, "--dt")
     p.add_argument(

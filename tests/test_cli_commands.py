@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import jaxcmsd
-from jaxcmsd import cli
+from jaxcmsd import _studies, cli
 from jaxcmsd._commands import COMMANDS
 from jaxcmsd._io import FORMAT_KEY
 
@@ -102,6 +102,36 @@ def test_simulate_from_csv_is_run_experiment(chain):
     np.testing.assert_array_equal(data.inputs, u)  # 17 digits: exact
     np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
     assert jaxcmsd.read_header(f["data"]).config["inputs"] == str(f["inputs"])
+
+
+def test_simulate_multisine_is_the_main_jobs_input(tmp_path):
+    target = tmp_path / "ms.npz"
+    _run(f"simulate --multisine --samples {N_SAMPLES} --seed 3 --out {target}")
+    got = jaxcmsd.load_dataset(target)
+    design = _studies.multisine_design(N_SAMPLES, DT)
+    u = jaxcmsd.multisine(jax.random.key(3), N_SAMPLES, DT, **design)
+    want = jaxcmsd.run_experiment(
+        jaxcmsd.CMSDParams(), np.asarray(jaxcmsd.PAPER_X0), u, DT
+    )
+    np.testing.assert_array_equal(got.inputs, u)
+    np.testing.assert_allclose(got.states, want.states, rtol=0, atol=1e-13)
+    config = jaxcmsd.read_header(target).config
+    assert config["inputs"] == {"multisine": design, "seed": 3}
+    # Persistently exciting: the degree-3 structure is identifiable, so identify
+    # prints no warning (the paper's input gets one: see the next test).
+    _, err = _run(f"identify --data {target} --structure unique:3:1 "
+                  f"--out {tmp_path / 'm.npz'}")  # fmt: skip
+    assert err == ""
+
+
+def test_identify_warns_when_the_regressor_is_rank_deficient(chain):
+    f, out = chain
+    _, err = out["identify"]
+    assert err.count("\n") == 1 and err.startswith("jaxcmsd identify: warning:")
+    assert "rank 13 of 19" in err and "simulate --multisine" in err
+    regressor = json.loads(f["fit"].read_text())["regressor"]
+    assert (regressor["rank"], regressor["n_columns"]) == (13, 19)
+    assert regressor["condition"] == "inf"  # rank deficient
 
 
 def test_simulate_from_npz_inputs(chain, tmp_path):
@@ -298,7 +328,9 @@ CASES = [
     ("simulate --paper --dt 0 --out {o}", "--dt 0.0: must be a finite number > 0"),
     ("simulate --paper --samples 0 --out {o}", "--samples 0: must be >= 1"),
     ("simulate --paper --out {d}", "is a folder"),
-    ("simulate --out {o}", "one of the arguments --inputs --paper is required"),
+    ("simulate --out {o}", "one of the arguments --inputs --paper --multisine is"),
+    ("simulate --paper --seed 3 --out {o}", "--seed: only with --multisine"),
+    ("simulate --paper --multisine --out {o}", "not allowed with argument"),
     ("simulate --paper --convention mine --out {o}", "invalid choice: 'mine'"),
     ("simulate --inputs {b}/three_columns.csv --out {o}", "line 3: expected 2 columns"),
     ("simulate --inputs {b}/words.csv --out {o}", "line 3: expected two numbers"),
@@ -308,7 +340,7 @@ CASES = [
     ("simulate --inputs {b}/no_inputs.npz --out {o}", "no array named 'inputs'"),
     ("simulate --inputs {b}/wide_inputs.npz --out {o}", r"shape \(N, 2\), got"),
     ("simulate --inputs {b}/tampered.npz --out {o}", "checksum mismatch"),
-    ("simulate --inputs {b}/huge.csv --samples 5 --out {o}", "only with --paper"),
+    ("simulate --inputs {b}/huge.csv --samples 5 --out {o}", "only with --paper or"),
     ("simulate --inputs {b}/huge.csv --out {o}", r"the plant's run failed \(escaped"),
     # identify
     ("identify --data {d}/model.npz --out {o}", "holds a model, not a dataset"),
