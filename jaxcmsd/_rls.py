@@ -96,16 +96,19 @@ class RecursiveLeastSquares(eqx.Module):
     theta0: Float[Array, "p q"] | None = None
 
     def __check_init__(self):
+        # Construction is eager (also in `rls`, before its compiled program), so the
+        # concrete values are checked here; traced ones get run-time checks in `init`.
         if _is_concrete(self.forgetting):
             _check_forgetting(self.forgetting)
+        p0 = self.p0
+        if _is_concrete(p0) and np.ndim(p0) == 0 and not float(np.asarray(p0)) > 0:
+            raise ValueError(f"p0 must be positive, got {p0}")
 
     def _prior(self, n_params: int, dtype):
         """``R_0 = P0^-1``, with the checks on `p0`."""
         p0 = jnp.asarray(self.p0, dtype)
         eye = jnp.eye(n_params, dtype=dtype)
         if p0.ndim == 0:
-            if _is_concrete(self.p0) and not float(np.asarray(self.p0)) > 0:
-                raise ValueError(f"p0 must be positive, got {self.p0}")
             p0 = eqx.error_if(p0, ~(p0 > 0), "p0 must be positive")
             return eye / p0
         if p0.shape != (n_params, n_params):
@@ -346,18 +349,12 @@ def rls(
             f"checkpoints must be increasing sample counts in [1, {n}], got "
             f"{checkpoints}"
         )
-    if _is_concrete(forgetting):
-        _check_forgetting(forgetting)
-    # A concrete scalar p0 is checked here, before the compiled program traces it
-    # (inside, a NumPy or JAX scalar is a tracer and only a run-time check remains).
-    if _is_concrete(p0) and np.ndim(p0) == 0 and not float(np.asarray(p0)) > 0:
-        raise ValueError(f"p0 must be positive, got {p0}")
+    est = RecursiveLeastSquares(forgetting, p0, theta0)  # checks concrete values
     dtype = jnp.result_type(float, regressors, targets)
     regressors, targets = regressors.astype(dtype), targets.astype(dtype)
     if throw and _is_concrete(regressors) and _is_concrete(targets):
         _check_concrete_rows(regressors, "regressors")
         _check_concrete_rows(targets, "targets")
-    est = RecursiveLeastSquares(forgetting, p0, theta0)
     return _rls_compiled(est, regressors, targets, checkpoints, block_size, bool(throw))
 
 

@@ -117,6 +117,15 @@ def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, opt
     return loss, aux, grads
 
 
+def _run_statics(n_steps, dt, tol=1e-3, solver=None, stepsize_controller=None,
+                 max_steps=None) -> tuple:  # fmt: skip
+    """The trailing arguments `(n_steps, dt, tol, options)` of `_value_and_grad` and
+    `_held_out`, built one way so that callers with the same settings share their
+    compiled programs (the main job's test evaluations reuse `tune_qr`'s)."""
+    options = _plant_options(solver, stepsize_controller, max_steps)
+    return n_steps, None if dt is None else jnp.asarray(dt), tol, options
+
+
 @eqx.filter_jit
 def _held_out(controller, objective, scenarios, n_steps, dt, tol, options):
     """The held-out evaluation: `(value, status, first)`, the objective of
@@ -239,10 +248,9 @@ def tune_qr(
     if test is not None:
         _check_scenarios(test, dt)
     dt = _check_scenarios(train, dt)
-    options = _plant_options(solver, stepsize_controller, max_steps)
     train = _shard(train, devices, "train")
     test = None if test is None else _shard(test, devices, "test")
-    statics = (n_steps, dt, tol, options)
+    statics = _run_statics(n_steps, dt, tol, solver, stepsize_controller, max_steps)
 
     opt_state = optax.with_extra_args_support(optimizer).init(
         eqx.filter(weights, eqx.is_array)

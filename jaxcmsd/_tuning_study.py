@@ -25,8 +25,7 @@ from ._design import LQRDesign
 from ._objectives import failed, quadratic_cost, settling_cost
 from ._plant import CMSDParams
 from ._scenarios import Scenarios, sample_initial_states, sample_params
-from ._sweep import _plant_options
-from ._tuning import _held_out, tune_qr
+from ._tuning import _held_out, _run_statics, tune_qr
 from ._weights import DiagonalWeights
 
 U_MAX = 5.0
@@ -51,20 +50,16 @@ def _scenarios(key, n, spread, dtype):
     return Scenarios(sample_initial_states(kx, n, EXTENT, dtype), plants)
 
 
-# The held-out program of `tune_qr`: every test evaluation of a reproduce (45 calls)
-# reuses what the tuning runs compiled. K1 alone is passed as (K1, 0), the same pytree
-# as K1 + K2, and gives the same inputs exactly (adding 0 K2 X^[2] changes nothing).
-_OPTIONS = _plant_options(None, None, None)
-
-
 def _held_out_value(design, weights, objective, scenarios, n_steps, *, k1_only=False):
+    # `tune_qr`'s held-out program with its settings: the 45 test evaluations of a
+    # reproduce reuse what the tuning runs compiled. K1 alone is passed as (K1, 0),
+    # the same pytree as K1 + K2, and gives the same inputs exactly.
     controller, _ = design.from_weights(weights)
     if k1_only:
         k1, k2 = controller.gains
         controller = PolynomialController((k1, jnp.zeros_like(k2)), controller.u_max)
-    value, status, first = _held_out(
-        controller, objective, scenarios, n_steps, jnp.asarray(paper.TE), 1e-3, _OPTIONS
-    )
+    statics = _run_statics(n_steps, paper.TE)
+    value, status, first = _held_out(controller, objective, scenarios, *statics)
     return float(value), status, first
 
 
