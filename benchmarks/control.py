@@ -96,9 +96,7 @@ def _paper_design():
     """The paper's structure identified on a multisine (Table III convention), with
     the printed K1 and our K2: the design `jaxcmsd reproduce` reports as stabilising
     the true plant."""
-    from jaxcmsd._control_studies import multisine_models
-
-    model = multisine_models(3000, jnp.float64)["paper_structure"]
+    model = paper.multisine_models(3000, jnp.float64).paper_structure
     gains = jc.kronecker_gains(model, jnp.asarray(paper.K1), 2)
     return model, gains
 

@@ -29,7 +29,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import diffrax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import optax  # noqa: E402
 
@@ -54,7 +53,7 @@ def _design():
     u = jc.multisine(
         jax.random.key(0), 3000, paper.TE, n_tones=39, f_max=3.0, amplitude=0.5
     )
-    data = jc.run_experiment(plant, jnp.asarray(jc.PAPER_X0), u, paper.TE)
+    data = jc.run_experiment(plant, jnp.asarray(paper.PAPER_X0), u, paper.TE)
     model, _ = jc.identify(data, jc.Structure.paper())
     return plant, jc.LQRDesign(model, degree=2, u_max=5.0)
 
@@ -65,10 +64,12 @@ def tuning_step(n_states, repeats):
     objective = jc.settling_cost(paper.TE)
     w = jc.DiagonalWeights.paper()
 
-    def step(**integrator):
+    def step(integrator):
         def loss(w):
             ctrl, _ = design.from_weights(w)
-            runs = jc.closed_loop_runs(ctrl, train, N_STEPS, dt=paper.TE, **integrator)
+            runs = jc.closed_loop_runs(
+                ctrl, train, N_STEPS, dt=paper.TE, integrator=integrator
+            )
             return objective(runs)
 
         f = jax.jit(jax.value_and_grad(loss))
@@ -78,15 +79,17 @@ def tuning_step(n_states, repeats):
         best, (value, _) = best_of(lambda: f(w), repeats)
         return best, compile_s, float(value)
 
-    fast, fast_compile, fast_value = step()
-    slow, slow_compile, slow_value = step(
-        solver=diffrax.Dopri8(),
-        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-12),
-        max_steps=512,
-    )
+    fast, fast_compile, fast_value = step(jc.Integrator.fixed_step())
+    # The default integrator: adaptive Dopri8 (rtol 1e-10, atol 1e-12 in float64).
+    slow, slow_compile, slow_value = step(jc.Integrator())
     # A whole tune_qr iteration, held-out evaluation included.
     test = jc.Scenarios(jc.sample_initial_states(jax.random.key(2), 1024), plant)
-    kw = dict(n_steps=N_STEPS, dt=paper.TE, progress=False)
+    kw = dict(
+        n_steps=N_STEPS,
+        dt=paper.TE,
+        progress=False,
+        integrator=jc.Integrator.fixed_step(),
+    )
     opt = optax.adam(0.1)
     jc.tune_qr(design, objective, w, opt, train, test, iterations=1, **kw)  # compile
     t0 = time.perf_counter()
@@ -117,7 +120,10 @@ _SWEEP = textwrap.dedent(
     plant, design = _design()
     ctrl = design(*jc.DiagonalWeights.paper().matrices())
     sc = jc.Scenarios(jc.sample_initial_states(jax.random.key(3), n), plant)
-    run = lambda: jc.sweep(ctrl, sc, N_STEPS, dt=paper.TE, chunk_size=256).cost
+    fixed = jc.Integrator.fixed_step()
+    run = lambda: jc.sweep(  # noqa: E731
+        ctrl, sc, N_STEPS, dt=paper.TE, chunk_size=256, integrator=fixed
+    ).cost
     jax.block_until_ready(run())
     best = float("inf")
     for _ in range(2):

@@ -1,7 +1,13 @@
 """jaxcmsd: identify and control nonlinear systems with Kronecker-power polynomial
-models, in JAX. Its first system is the coupled mass-spring-damper (CMSD) of
-"Nonlinear Identification and Control of Coupled Mass-Spring-Damper System using
-Polynomial Structures" (equation numbers in the docstrings refer to that paper).
+models, in JAX.
+
+Any plant is an `AbstractSystem` (shipped: `jaxcmsd.systems`); the library layers
+are the core (statuses, types, linear algebra), systems and their simulation, data
+and identification, control design, closed loops (rollouts, sweeps, tuning), and
+files and figures (`jaxcmsd.io`, `jaxcmsd.plot`). The reproduction of the paper that
+started it, "Nonlinear Identification and Control of Coupled Mass-Spring-Damper
+System using Polynomial Structures" (equation numbers in the docstrings refer to
+it), is an application on top: `jaxcmsd.paper`, with the command line `jaxcmsd.cli`.
 """
 
 from ._closed_loop import (
@@ -13,18 +19,16 @@ from ._controllers import (
     PolynomialController as PolynomialController,
 )
 from ._dare import solve_dare as solve_dare
+from ._data import (
+    Dataset as Dataset,
+    add_measurement_noise as add_measurement_noise,
+    run_experiment as run_experiment,
+)
 from ._design import LQRDesign as LQRDesign
 from ._diagnostics import (
     CollinearGroup as CollinearGroup,
     RegressorDiagnostics as RegressorDiagnostics,
     regressor_diagnostics as regressor_diagnostics,
-)
-from ._experiments import (
-    PAPER_X0 as PAPER_X0,
-    Dataset as Dataset,
-    add_measurement_noise as add_measurement_noise,
-    paper_experiment as paper_experiment,
-    run_experiment as run_experiment,
 )
 from ._gains import (
     closed_loop_coefficients as closed_loop_coefficients,
@@ -53,12 +57,6 @@ from ._objectives import (
     mean_over_runs as mean_over_runs,
     quadratic_cost as quadratic_cost,
     settling_cost as settling_cost,
-)
-from ._plant import (
-    CMSDParams as CMSDParams,
-    cmsd_vector_field as cmsd_vector_field,
-    linearised_plant as linearised_plant,
-    zoh_discretise as zoh_discretise,
 )
 from ._rls import (
     RecursiveLeastSquares as RecursiveLeastSquares,
@@ -93,30 +91,64 @@ from ._signals import (
     paper_input as paper_input,
     prbs as prbs,
 )
-from ._simulate import simulate_plant as simulate_plant
+from ._simulate import (
+    Integrator as Integrator,
+    simulate_plant as simulate_plant,
+)
 from ._status import (
+    DESIGN_FAILED as DESIGN_FAILED,
+    ESCAPE_RADIUS as ESCAPE_RADIUS,
     ESCAPED as ESCAPED,
     NONFINITE as NONFINITE,
     NOT_CONVERGED as NOT_CONVERGED,
+    RESULTS as RESULTS,
     SOLVER_FAILED as SOLVER_FAILED,
     SUCCESS as SUCCESS,
+    run_failed as run_failed,
     status_name as status_name,
 )
 from ._structure import Structure as Structure
 from ._sweep import (
+    RegionOfAttraction as RegionOfAttraction,
     SweepResult as SweepResult,
     closed_loop_runs as closed_loop_runs,
+    region_of_attraction as region_of_attraction,
     summarise as summarise,
     sweep as sweep,
+)
+from ._system import (
+    AbstractSystem as AbstractSystem,
+    ODESystem as ODESystem,
+    get_param as get_param,
+    replace_params as replace_params,
+    zoh_discretise as zoh_discretise,
 )
 from ._tuning import (
     TuningHistory as TuningHistory,
     TuningResult as TuningResult,
+    evaluate_controller as evaluate_controller,
     tune_qr as tune_qr,
 )
+from ._version import __version__ as __version__
 from ._weights import (
     CholeskyWeights as CholeskyWeights,
     DiagonalWeights as DiagonalWeights,
 )
+from .systems import (
+    CMSDParams as CMSDParams,
+    cmsd_vector_field as cmsd_vector_field,
+    linearised_plant as linearised_plant,
+)
 
-__version__ = "0.1.0"
+# Names of the paper's reproduction that lived here before it became the application
+# `jaxcmsd.paper`: still importable from `jaxcmsd`, loaded on first use so that the
+# library never imports its applications.
+_PAPER_NAMES = ("PAPER_X0", "paper_experiment")
+
+
+def __getattr__(name):
+    if name in _PAPER_NAMES:
+        import importlib
+
+        return getattr(importlib.import_module("jaxcmsd.paper"), name)
+    raise AttributeError(f"module 'jaxcmsd' has no attribute {name!r}")

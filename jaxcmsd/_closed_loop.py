@@ -25,7 +25,7 @@ from . import _status as st
 from ._gains import closed_loop_coefficients
 from ._kron import monomials, unique_to_kron
 from ._model import PolynomialModel
-from ._rollout import _check_steps, _weights
+from ._rollout import check_steps, check_weights
 
 
 class BatchRollout(eqx.Module):
@@ -122,7 +122,7 @@ class PolynomialClosedLoop(eqx.Module):
         Q=None,
         R=None,
         tol: float = 1e-3,
-        escape_radius: float = 1e6,
+        escape_radius: float = st.ESCAPE_RADIUS,
         chunk_size: int = 4096,
     ) -> BatchRollout:
         """Run every initial state of `x0s` `(B, n)` for `n_steps` steps.
@@ -137,10 +137,10 @@ class PolynomialClosedLoop(eqx.Module):
         n = self.n
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
-        _check_steps(n_steps)
+        check_steps(n_steps)
         dtype = jnp.result_type(float, x0s, self.state_coefficients)
         m = self.input_coefficients.shape[0]
-        q, r = _weights(Q, R, n, m, dtype)
+        q, r = check_weights(Q, R, n, m, dtype)
         loop = jax.tree.map(lambda a: jnp.asarray(a, dtype), self)
         batch = x0s.shape[0]
         chunk = int(min(chunk_size, batch))

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _status as st
 from ._kron import kron_power
 
 
@@ -21,7 +22,7 @@ def _saturate(u, u_max):
     return jnp.clip(u, -u_max, u_max)
 
 
-def _check_u_max(u_max, m: int):
+def check_u_max(u_max, m: int):
     if u_max is None:
         return None
     u_max = jnp.asarray(u_max)
@@ -53,7 +54,7 @@ class LinearController(eqx.Module):
         self.K = jnp.asarray(K)
         if self.K.ndim != 2:
             raise ValueError(f"K must have shape (m, n), got {self.K.shape}")
-        self.u_max = _check_u_max(u_max, self.K.shape[0])
+        self.u_max = check_u_max(u_max, self.K.shape[0])
 
     def __call__(self, x):
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
@@ -64,15 +65,19 @@ class PolynomialController(eqx.Module):
     """``U = sat(-sum_{j=1}^r K_j X^[j])``, eq. (12) (eq. (23) is ``r = 2``).
 
     **Fields:** `gains` a tuple ``(K_1, ..., K_r)``, ``K_j`` of shape `(m, n^j)`
-    (e.g. from [`jaxcmsd.kronecker_gains`][]); `u_max` as in `LinearController`.
+    (e.g. from [`jaxcmsd.kronecker_gains`][]); `u_max` as in `LinearController`;
+    `status`: `None` for gains given by hand, or the `int32` status of the design
+    that made them (`jaxcmsd.LQRDesign` sets it): a controller whose design failed
+    (`DESIGN_FAILED`) is never run, and every rollout with it reports that status.
 
     **Raises:** `ValueError` if the gains' shapes do not fit.
     """
 
     gains: tuple
     u_max: jnp.ndarray | None = None
+    status: jnp.ndarray | None = None
 
-    def __init__(self, gains, u_max=None):
+    def __init__(self, gains, u_max=None, status=None):
         gains = tuple(jnp.asarray(k) for k in gains)
         if not gains or gains[0].ndim != 2:
             raise ValueError("gains must start with K_1 of shape (m, n)")
@@ -81,9 +86,18 @@ class PolynomialController(eqx.Module):
             if k.shape != (m, n**j):
                 raise ValueError(f"K_{j} must have shape ({m}, {n**j}), got {k.shape}")
         self.gains = gains
-        self.u_max = _check_u_max(u_max, m)
+        self.u_max = check_u_max(u_max, m)
+        self.status = None if status is None else jnp.asarray(status, jnp.int32)
 
     def __call__(self, x):
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
         u = -sum(k @ kron_power(x, j) for j, k in enumerate(self.gains, start=1))
         return _saturate(u, self.u_max)
+
+
+def design_status(controller):
+    """The status a closed loop with `controller` starts from: the design's status
+    for a `PolynomialController` made by a design, `SUCCESS` otherwise."""
+    if isinstance(controller, PolynomialController) and controller.status is not None:
+        return controller.status
+    return jnp.asarray(st.SUCCESS, jnp.int32)

@@ -81,7 +81,8 @@ _MESSAGES = (
     "detectable? the doubling needs both)",
     "solve_dare: the doubling iteration did not converge in max_steps steps (a "
     "closed-loop eigenvalue on or too near the unit circle, or (A, B) not "
-    "stabilizable?); raise max_steps or pass return_status=True",
+    "stabilizable?); raise max_steps, or pass return_status=True (without "
+    "throw=True) to get ok=False instead of an error",
 )
 (
     _OK,
@@ -317,6 +318,15 @@ def _prepare(name, a, b, q, r, s):
     return a, b, q, r, s
 
 
+def _should_throw(throw, return_status):
+    """The plain `bool` that the compiled program is specialised on: `throw` if it
+    was given, else `not return_status` (the default `None`), so that
+    `return_status=True` alone never raises."""
+    if throw is None:
+        return not bool(return_status)
+    return bool(throw)
+
+
 def _raise_if_failed(x, code, name):
     messages = [m.replace("solve_dare", name) for m in _MESSAGES]
     return eqx.branched_error_if(x, code != _OK, code, messages)
@@ -335,7 +345,7 @@ def solve_dare(
     R,
     S=None,
     *,
-    throw: bool = True,
+    throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = _DEFAULT_MAX_STEPS,
 ):
@@ -365,9 +375,15 @@ def solve_dare(
     - `R`: input weight, symmetric positive definite `(m, m)`.
     - `S`: cross weight ``x^T S u`` (twice it, in the cost), shape `(n, m)`; `None`
       (default) for zero.
-    - `throw`: if `True` (default), raise (`eqx.error_if`) when there is no
-      accepted solution, naming the problem.
-    - `return_status`: if `True`, return `(X, ok)` as well.
+    - `throw`: whether to raise (`eqx.error_if`) when there is no accepted
+      solution, naming the problem. `None` (default) means `not return_status`:
+      raise when only `X` is returned, report through `ok` when the status is
+      returned. An explicit `throw=True` with `return_status=True` raises all the
+      same (both were asked for); `throw=False` with `return_status=False` makes a
+      failure silent (see **Returns**).
+    - `return_status`: if `True`, return `(X, ok)`, and (unless `throw=True`)
+      never raise on a failed solve, so that a vmapped batch is not aborted by one
+      bad member.
     - `max_steps`: most doubling steps (static); the default 64 is generous: the
       iteration needs about ``log2(1 / (1 - rho(A - B K)))`` steps plus a few.
 
@@ -379,10 +395,12 @@ def solve_dare(
     units of the unit circle). Where `ok` is `False`, `X` is the zero matrix:
     a finite placeholder, never NaN, so that a vmapped sweep carries on (its
     gradient is zero). With `throw=False` and `return_status=False` a failure is
-    therefore silent.
+    therefore silent: the zero matrix is returned with nothing to flag it.
 
     **Raises:** `ValueError` at trace time for shapes that do not fit, naming the
-    argument and the shapes, non-real dtypes or `max_steps < 1`; with `throw=True` an
+    argument and the shapes, non-real dtypes or `max_steps < 1` (whatever `throw`
+    and `return_status` are). When a solve fails and `throw` is in effect (the
+    default call, `return_status=False`, or an explicit `throw=True`), an
     `eqx.EquinoxRuntimeError` (a `JaxRuntimeError` under `jax.jit`) with one of
     the messages "solve_dare: A is not finite" (likewise B, Q, R, S), "solve_dare:
     Q must be symmetric", "solve_dare: R must be symmetric positive definite",
@@ -395,7 +413,8 @@ def solve_dare(
     """
     if int(max_steps) < 1:
         raise ValueError(f"solve_dare: max_steps must be >= 1, got {max_steps}")
-    x, code = _solve_dare(A, B, Q, R, S, int(max_steps), bool(throw), "solve_dare")
+    throw = _should_throw(throw, return_status)
+    x, code = _solve_dare(A, B, Q, R, S, int(max_steps), throw, "solve_dare")
     if return_status:
         return x, code == _OK
     return x

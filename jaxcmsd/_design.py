@@ -9,7 +9,8 @@ of eq. (20), eq. (18) and the implicit gradient of the DARE (`jaxcmsd.solve_dare
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._controllers import PolynomialController, _check_u_max
+from . import _status as st
+from ._controllers import PolynomialController, check_u_max
 from ._gains import kronecker_gains
 from ._lqr import lqr_gain
 from ._model import PolynomialModel
@@ -41,7 +42,7 @@ class LQRDesign(eqx.Module):
             raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
         self.model = model
         self.degree = degree
-        self.u_max = _check_u_max(u_max, model.m)
+        self.u_max = check_u_max(u_max, model.m)
 
     def gains(self, Q, R):
         """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
@@ -52,14 +53,21 @@ class LQRDesign(eqx.Module):
 
     def __call__(self, Q, R) -> PolynomialController:
         """The controller ``U = sat(-sum_j K_j X^[j])`` for `Q` `(n, n)`, `R`
-        `(m, m)`."""
-        gains, _ = self.gains(Q, R)
-        return PolynomialController(gains, self.u_max)
+        `(m, m)`; where the DARE has no solution its `status` is `DESIGN_FAILED`
+        (its gains are zero placeholders and rollouts with it report that status)."""
+        return self._controller(*self.gains(Q, R))
 
     def from_weights(self, weights: DiagonalWeights | CholeskyWeights):
         """`(controller, ok)` for parametrised weights."""
         gains, ok = self.gains(*weights.matrices())
-        return PolynomialController(gains, self.u_max), ok
+        return self._controller(gains, ok), ok
+
+    def _controller(self, gains, ok) -> PolynomialController:
+        # A failed design's gains are zero placeholders: the controller carries the
+        # failure as its status, so that every rollout with it reports DESIGN_FAILED
+        # (and objectives count it as failed) instead of running a zero controller.
+        status = jnp.where(ok, st.SUCCESS, st.DESIGN_FAILED)
+        return PolynomialController(gains, self.u_max, status)
 
 
 @eqx.filter_jit  # eager calls compile once per design structure

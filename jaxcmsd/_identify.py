@@ -4,7 +4,7 @@ model is then judged by MSE and VAF (eq. (9)-(10)) one step ahead and in free ru
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._experiments import Dataset
+from ._data import Dataset
 from ._metrics import mse, vaf
 from ._model import PolynomialModel
 from ._rls import RLSResult, rls

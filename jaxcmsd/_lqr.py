@@ -18,6 +18,7 @@ from ._dare import (
     _dare,
     _gain,
     _prepare,
+    _should_throw,
     _sym,
 )
 
@@ -60,7 +61,7 @@ def dlqr(
     R,
     S=None,
     *,
-    throw: bool = True,
+    throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = _DEFAULT_MAX_STEPS,
 ):
@@ -87,18 +88,27 @@ def dlqr(
 
     - `A`: `(n, n)`; `B`: `(n, m)`; `Q`: symmetric `(n, n)`; `R`: symmetric
       positive definite `(m, m)`; `S`: `(n, m)` or `None` (zero).
-    - `throw`, `return_status`, `max_steps`: as for `jaxcmsd.solve_dare`.
+    - `throw`, `return_status`, `max_steps`: as for `jaxcmsd.solve_dare`: `throw`
+      defaults to `None`, meaning `not return_status`, so `return_status=True`
+      alone never raises on a failed solve; an explicit `throw=True` with it still
+      raises.
 
     **Returns:** `(K, X, E)`: the gain `K` `(m, n)`, the Riccati solution `X`
     `(n, n)` and the eigenvalues `E` `(n,)` of ``A - B K`` (complex, in NumPy's
     order), or `(K, X, E, ok)` with `return_status=True`. Where `ok` is `False`,
-    `K` and `X` are zeros and `E` is NaN.
+    `K` and `X` are zeros (finite placeholders) and `E` is NaN. With `throw=False`
+    and `return_status=False` a failure is silent.
 
-    **Raises:** as `jaxcmsd.solve_dare`, with messages starting "dlqr:".
+    **Raises:** as `jaxcmsd.solve_dare`, with messages starting "dlqr:": a
+    `ValueError` at trace time for bad shapes, dtypes or `max_steps`; on a failed
+    solve an `eqx.EquinoxRuntimeError` (`JaxRuntimeError` under `jax.jit`) only
+    where `throw` is in effect (the default call, or an explicit `throw=True`),
+    never for `return_status=True` alone.
     """
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")
-    k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), bool(throw), True, "dlqr")
+    throw = _should_throw(throw, return_status)
+    k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, True, "dlqr")
     return (k, x, e, ok) if return_status else (k, x, e)
 
 
@@ -109,21 +119,26 @@ def lqr_gain(
     R,
     S=None,
     *,
-    throw: bool = True,
+    throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = _DEFAULT_MAX_STEPS,
 ):
     """The DLQR gain ``K`` of eq. (18) alone: `dlqr` without the eigenvalues, so
     without a host callback (the form for jitted, vmapped and differentiated code).
 
-    **Arguments:** as `jaxcmsd.dlqr`.
+    **Arguments:** as `jaxcmsd.dlqr` (`throw` defaults to `None`, meaning
+    `not return_status`).
 
     **Returns:** `K`, shape `(m, n)`, or `(K, ok)` with `return_status=True`
-    (`K` is zeros where `ok` is `False`).
+    (`K` is zeros, a finite placeholder, where `ok` is `False`). With
+    `throw=False` and `return_status=False` a failure is silent.
 
-    **Raises:** as `jaxcmsd.solve_dare`, with messages starting "lqr_gain:".
+    **Raises:** as `jaxcmsd.solve_dare`, with messages starting "lqr_gain:": on a
+    failed solve only where `throw` is in effect (the default call, or an explicit
+    `throw=True`), never for `return_status=True` alone.
     """
     if int(max_steps) < 1:
         raise ValueError(f"lqr_gain: max_steps must be >= 1, got {max_steps}")
-    k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), bool(throw), False, "lqr_gain")
+    throw = _should_throw(throw, return_status)
+    k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, False, "lqr_gain")
     return (k, ok) if return_status else k

@@ -82,7 +82,9 @@ class PolynomialModel(eqx.Module):
             )
         return jax.vmap(self.step)(states[: inputs.shape[0]], inputs)
 
-    def simulate(self, x0, inputs, *, escape_radius=1e6, return_status=False):
+    def simulate(
+        self, x0, inputs, *, escape_radius=st.ESCAPE_RADIUS, return_status=False
+    ):
         """Free-run simulation: iterate eq. (1) from `x0` (`lax.scan`).
 
         **Arguments:**
@@ -102,16 +104,13 @@ class PolynomialModel(eqx.Module):
                 f"{x0.shape} and {inputs.shape}"
             )
 
+        def step(x, u):
+            y = self.step(x, u)
+            return y, st.bounded_status(y, escape_radius)
+
         def body(carry, u):
             x, code = carry
-            y = self.step(x, u)
-            bad = jnp.where(
-                jnp.all(jnp.isfinite(y)),
-                jnp.where(jnp.max(jnp.abs(y)) > escape_radius, st.ESCAPED, st.SUCCESS),
-                st.NONFINITE,
-            )
-            code = jnp.where(code == st.SUCCESS, bad, code).astype(jnp.int32)
-            x = jnp.where(code == st.SUCCESS, y, x)
+            x, _, code = st.held_step(step, x, u, code)
             return (x, code), x
 
         init = (x0, jnp.asarray(st.SUCCESS, jnp.int32))
@@ -119,9 +118,4 @@ class PolynomialModel(eqx.Module):
         states = jnp.concatenate([x0[None], xs])
         if return_status:
             return states, code
-        states = eqx.error_if(
-            states, code == st.ESCAPED, "PolynomialModel.simulate: the model diverged"
-        )
-        return eqx.error_if(
-            states, code == st.NONFINITE, "PolynomialModel.simulate: non-finite state"
-        )
+        return st.raise_on_failure(states, code, "PolynomialModel.simulate")

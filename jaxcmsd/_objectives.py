@@ -26,13 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import _status as st
-
-
-def failed(status):
-    """Which runs failed (escaped, solver failed, non-finite), from `status` `(B,)`."""
-    return (
-        (status == st.ESCAPED) | (status == st.SOLVER_FAILED) | (status == st.NONFINITE)
-    )
+from ._weights import default_weights
 
 
 def mean_over_runs(values, status, failure_penalty):
@@ -41,7 +35,7 @@ def mean_over_runs(values, status, failure_penalty):
     The building block for user objectives: `values` `(B,)` per-run values computed
     from the (finite, held) trajectories, `status` `(B,)`. NaN-free in value and
     gradient as long as `values` is finite for every run."""
-    bad = failed(status)
+    bad = st.run_failed(status)
     safe = jnp.where(bad, 0.0, values)  # a failed run's cotangent is exactly 0
     return jnp.mean(jnp.where(bad, jnp.asarray(failure_penalty, safe.dtype), safe))
 
@@ -51,7 +45,8 @@ class ClosedLoopObjective(eqx.Module):
 
     **Fields:**
 
-    - `Q` `(n, n)`, `R` `(m, m)`: weights of the stage cost.
+    - `Q` `(n, n)`, `R` `(m, m)`: weights of the stage cost; `None` for the default
+      weights ``I_n`` and ``0.01 I_m`` of the runs' dimensions.
     - `dt`: sample time (for ``t_k = k dt``).
     - `time_power`: ``p``; `0.0` quadratic cost, `1.0` settling-time proxy.
     - `input_limit`, `input_weight`: the input penalty (`input_weight = 0` off).
@@ -62,8 +57,8 @@ class ClosedLoopObjective(eqx.Module):
     compiled program.
     """
 
-    Q: jnp.ndarray
-    R: jnp.ndarray
+    Q: jnp.ndarray | None
+    R: jnp.ndarray | None
     dt: jnp.ndarray
     time_power: jnp.ndarray
     input_limit: jnp.ndarray
@@ -80,9 +75,10 @@ class ClosedLoopObjective(eqx.Module):
         input_weight=0.0,
         failure_penalty=1e4,
     ):
-        self.Q, self.R = jnp.asarray(Q), jnp.asarray(R)
+        self.Q = None if Q is None else jnp.asarray(Q)
+        self.R = None if R is None else jnp.asarray(R)
         for name, a in (("Q", self.Q), ("R", self.R)):
-            if a.ndim != 2 or a.shape[0] != a.shape[1]:
+            if a is not None and (a.ndim != 2 or a.shape[0] != a.shape[1]):
                 raise ValueError(f"{name} must be square, got shape {a.shape}")
         self.dt = jnp.asarray(dt)
         self.time_power = jnp.asarray(time_power)
@@ -94,9 +90,12 @@ class ClosedLoopObjective(eqx.Module):
                 raise ValueError(
                     f"{name} must be a scalar, got shape {getattr(self, name).shape}"
                 )
-        if self.input_limit.shape not in ((), (self.R.shape[0],)):
+        m = None if self.R is None else self.R.shape[0]
+        if self.input_limit.ndim > 1 or (
+            m is not None and self.input_limit.shape not in ((), (m,))
+        ):
             raise ValueError(
-                f"input_limit must be a scalar or of shape ({self.R.shape[0]},), got "
+                f"input_limit must be a scalar or of shape (m,) = ({m},), got "
                 f"{self.input_limit.shape}"
             )
 
@@ -104,17 +103,20 @@ class ClosedLoopObjective(eqx.Module):
         """``j_b`` for every run, shape `(B,)` (not yet replaced for failed runs)."""
         x, u = runs.states[..., :-1, :], runs.inputs
         n, m = x.shape[-1], u.shape[-1]
-        if self.Q.shape != (n, n) or self.R.shape != (m, m):
+        dtype = x.dtype
+        q0, r0 = default_weights(n, m, dtype)
+        q = q0 if self.Q is None else self.Q
+        r = r0 if self.R is None else self.R
+        if q.shape != (n, n) or r.shape != (m, m):
             raise ValueError(
-                f"the objective's Q {self.Q.shape} and R {self.R.shape} do not fit "
+                f"the objective's Q {q.shape} and R {r.shape} do not fit "
                 f"states of size {n} and inputs of size {m}"
             )
-        dtype = x.dtype
         t = jnp.arange(x.shape[-2], dtype=dtype) * self.dt.astype(dtype)
         # t^0 = 1 also at t = 0 (jnp.power(0, 0) = 1).
         w = jnp.power(t, self.time_power.astype(dtype))
-        xq = jnp.einsum("...ki,ij,...kj->...k", x, self.Q.astype(dtype), x)
-        ur = jnp.einsum("...ki,ij,...kj->...k", u, self.R.astype(dtype), u)
+        xq = jnp.einsum("...ki,ij,...kj->...k", x, q.astype(dtype), x)
+        ur = jnp.einsum("...ki,ij,...kj->...k", u, r.astype(dtype), u)
         excess = jnp.maximum(jnp.abs(u) - self.input_limit.astype(dtype), 0.0)
         over = jnp.sum(excess**2, axis=(-2, -1))
         return jnp.sum(w * xq + ur, axis=-1) + self.input_weight.astype(dtype) * over
@@ -126,17 +128,12 @@ class ClosedLoopObjective(eqx.Module):
 
 def quadratic_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
     """``mean_b sum_k X_k^T Q X_k + U_k^T R U_k`` (eq. (17) without the 1/2; default
-    ``Q = I4``, ``R = 0.01 I2`` as in the paper); `kwargs` as `ClosedLoopObjective`."""
-    return ClosedLoopObjective(*_defaults(Q, R), dt, time_power=0.0, **kwargs)
+    ``Q = I``, ``R = 0.01 I`` of the runs' dimensions, as the paper's); `kwargs` as
+    `ClosedLoopObjective`."""
+    return ClosedLoopObjective(Q, R, dt, time_power=0.0, **kwargs)
 
 
 def settling_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
     """``mean_b sum_k t_k X_k^T Q X_k + U_k^T R U_k``: a settling-time proxy (errors
     that persist cost more the later they occur)."""
-    return ClosedLoopObjective(*_defaults(Q, R), dt, time_power=1.0, **kwargs)
-
-
-def _defaults(Q, R):
-    Q = jnp.eye(4) if Q is None else Q
-    R = 0.01 * jnp.eye(2) if R is None else R
-    return Q, R
+    return ClosedLoopObjective(Q, R, dt, time_power=1.0, **kwargs)

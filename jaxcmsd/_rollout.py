@@ -14,16 +14,23 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._controllers import design_status
 from ._model import PolynomialModel
-from ._plant import CMSDParams
 from ._simulate import (
-    _check_finite,
-    _checked_dt,
-    _checked_state,
-    _float_dtype,
-    _solver_setup,
+    Integrator,
+    check_dt,
+    check_finite,
+    check_output_shape,
+    check_state,
+    check_system,
+    check_vector_field,
+    float_dtype,
+    prepared,
+    resolve_integrator,
     zoh_scan,
 )
+from ._system import AbstractSystem
+from ._weights import default_weights
 
 
 class Rollout(eqx.Module):
@@ -51,11 +58,12 @@ class Rollout(eqx.Module):
         return self.status == st.SUCCESS
 
 
-def _weights(q, r, n: int, m: int, dtype):
-    """``Q`` `(n, n)` and ``R`` `(m, m)`; defaults ``I`` and ``0.01 I`` (the paper's
-    choice, ERRATA note 5)."""
-    q = jnp.eye(n, dtype=dtype) if q is None else jnp.asarray(q, dtype)
-    r = 0.01 * jnp.eye(m, dtype=dtype) if r is None else jnp.asarray(r, dtype)
+def check_weights(q, r, n: int, m: int, dtype):
+    """``Q`` `(n, n)` and ``R`` `(m, m)` in `dtype`; `None` gives the default
+    weights (`jaxcmsd.DiagonalWeights.paper()`'s ``I`` and ``0.01 I``)."""
+    q0, r0 = default_weights(n, m, dtype)
+    q = q0 if q is None else jnp.asarray(q, dtype)
+    r = r0 if r is None else jnp.asarray(r, dtype)
     if q.shape != (n, n) or r.shape != (m, m):
         raise ValueError(
             f"Q must have shape ({n}, {n}) and R ({m}, {m}); got {q.shape} and "
@@ -77,29 +85,14 @@ def _finish(states, inputs, code, cost, tol):
     return Rollout(states, inputs, cost, code.astype(jnp.int32))
 
 
-def _check_x0(x0, n: int):
-    x0 = jnp.asarray(x0)
-    if x0.shape != (n,):
-        raise ValueError(f"x0 must have shape ({n},), got {x0.shape}")
-    return x0
-
-
-def _check_controller(controller, x0, m: int):
+def check_controller(controller, x0, m: int):
     """Trace-time check that `controller` maps a state to an input of shape (m,)."""
-    try:
-        out = jax.eval_shape(controller, x0)
-    except Exception as e:  # a shape error inside the controller
-        raise ValueError(
-            f"the controller cannot be evaluated on a state of shape {x0.shape}: {e}"
-        ) from e
-    if getattr(out, "shape", None) != (m,):
-        raise ValueError(
-            f"the controller must return an input of shape ({m},) for a state of "
-            f"shape {x0.shape}; it returns {getattr(out, 'shape', type(out))}"
-        )
+    check_output_shape(
+        controller, (x0,), (m,), "the controller", f"a state of shape {x0.shape}"
+    )
 
 
-def _check_steps(n_steps):
+def check_steps(n_steps):
     if not isinstance(n_steps, int) or n_steps < 1:
         raise ValueError(f"n_steps must be a positive int, got {n_steps!r}")
 
@@ -113,7 +106,7 @@ def rollout_model(
     Q=None,
     R=None,
     tol: float = 1e-3,
-    escape_radius: float = 1e6,
+    escape_radius: float = st.ESCAPE_RADIUS,
 ) -> Rollout:
     """The closed loop ``X_{k+1} = f(X_k, c(X_k))`` on a polynomial model (eq. (13)),
     by `lax.scan`.
@@ -130,42 +123,32 @@ def rollout_model(
 
     **Returns:** a `Rollout`. Never raises for a failed run: the status says.
     """
-    _check_steps(n_steps)
-    x0 = _check_x0(x0, model.n)
-    dtype = _float_dtype(x0, model.B[0])
-    x0 = _check_finite(x0.astype(dtype), "x0")
-    q, r = _weights(Q, R, model.n, model.m, dtype)
+    check_steps(n_steps)
+    x0 = check_state(x0, model.n)
+    dtype = float_dtype(x0, model.B[0], name="rollout_model")
+    x0 = check_finite(x0.astype(dtype), "x0")
+    q, r = check_weights(Q, R, model.n, model.m, dtype)
+    check_controller(controller, x0, model.m)
 
-    _check_controller(controller, x0, model.m)
+    def step(x, u):
+        y = model.step(x, u)
+        return y, st.bounded_status(y, escape_radius)
 
     def body(carry, _):
         x, code, cost = carry
-        u = jnp.asarray(controller(x), dtype)
-        code = jnp.where(
-            (code == st.SUCCESS) & ~jnp.all(jnp.isfinite(u)), st.NONFINITE, code
-        )
-        alive = code == st.SUCCESS
-        u = jnp.where(alive, u, 0.0)
-        y = model.step(x, u)
-        new = jnp.where(
-            jnp.all(jnp.isfinite(y)),
-            jnp.where(jnp.max(jnp.abs(y)) > escape_radius, st.ESCAPED, st.SUCCESS),
-            st.NONFINITE,
-        )
-        code = jnp.where(alive, new, code).astype(jnp.int32)
+        x_next, u, code = st.held_step(step, x, jnp.asarray(controller(x), dtype), code)
         # The cost is a carry, not a sum over the stacked states: a sweep that only
         # asks for costs and statuses then never materialises the trajectories.
         cost = cost + _stage_cost(x, u, q, r)
-        x = jnp.where(code == st.SUCCESS, y, x)
-        return (x, code, cost), (x, u)
+        return (x_next, code, cost), (x_next, u)
 
-    init = (x0, jnp.asarray(st.SUCCESS, jnp.int32), jnp.zeros((), dtype))
+    init = (x0, design_status(controller), jnp.zeros((), dtype))
     (_, code, cost), (xs, us) = lax.scan(body, init, None, length=n_steps)
     return _finish(jnp.concatenate([x0[None], xs]), us, code, cost, tol)
 
 
 def rollout_plant(
-    params: CMSDParams,
+    system: AbstractSystem,
     controller,
     x0,
     n_steps: int,
@@ -174,51 +157,63 @@ def rollout_plant(
     Q=None,
     R=None,
     tol: float = 1e-3,
-    escape_radius: float = 1e3,
+    integrator: Integrator | None = None,
+    escape_radius=None,
     solver=None,
     rtol=None,
     atol=None,
     stepsize_controller=None,
-    max_steps: int = 512,
+    max_steps=None,
     adjoint=None,
 ) -> Rollout:
-    """The sampled-data closed loop on the true plant: at ``t = k dt`` the controller
-    sees ``X_k``, its output is held on ``[k dt, (k+1) dt)`` and eq. (21) is integrated
-    by diffrax over the interval (as [`jaxcmsd.simulate_plant`][], whose solver
-    arguments these are).
+    """The sampled-data closed loop on a true plant: at ``t = k dt`` the controller
+    sees ``X_k``, its output is held on ``[k dt, (k+1) dt)`` and the system is
+    integrated by diffrax over the interval (as [`jaxcmsd.simulate_plant`][], whose
+    integrator arguments these are).
 
-    **Arguments:** `params` a [`jaxcmsd.CMSDParams`][]; `controller`, `x0` `(4,)`,
-    `n_steps`, `Q`, `R`, `tol` as in `rollout_model`; `dt` the sample time;
-    `escape_radius` (default 1e3) as in `simulate_plant`.
+    **Arguments:** `system` any [`jaxcmsd.AbstractSystem`][]; `controller`, `x0`
+    `(n,)`, `n_steps`, `Q`, `R`, `tol` as in `rollout_model`; `dt` the sample time;
+    `integrator` (default `Integrator()`) and its per-call overrides as in
+    `simulate_plant`.
 
-    **Returns:** a `Rollout` (states `(N+1, 4)`, inputs `(N, 2)`). Never raises for
-    a failed run; differentiable in `params`, `x0` and the controller's gains.
+    **Returns:** a `Rollout` (states `(N+1, n)`, inputs `(N, m)`). Never raises for
+    a failed run; differentiable in the system's parameters, `x0` and the
+    controller's gains.
     """
-    if not isinstance(params, CMSDParams):
-        raise ValueError(f"params must be a CMSDParams, got {type(params).__name__}")
-    _check_steps(n_steps)
-    x0 = _check_x0(x0, 4)
-    dt = jnp.asarray(dt)
-    if dt.shape != ():
-        raise ValueError(f"dt must be a scalar, got shape {dt.shape}")
-    dtype = _float_dtype(x0, dt)
-    solver, solve_kwargs = _solver_setup(
-        dtype, solver, rtol, atol, stepsize_controller, adjoint, escape_radius
+    system = check_system(system)
+    integrator = resolve_integrator(
+        integrator,
+        escape_radius=escape_radius,
+        solver=solver,
+        rtol=rtol,
+        atol=atol,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        adjoint=adjoint,
     )
-    params, x0 = _checked_state(jax.tree.map(jnp.asarray, params), x0, dtype)
-    dt = _checked_dt(dt, dtype)
-    q, r = _weights(Q, R, 4, 2, dtype)
-    _check_controller(controller, x0, 2)
+    return plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator)
+
+
+def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
+    """`rollout_plant` with its arguments resolved (the form vmapped by sweeps)."""
+    check_steps(n_steps)
+    n, m = system.n_states, system.n_inputs
+    x0 = check_state(x0, n)
+    dt = check_dt(dt)
+    dtype = float_dtype(x0, dt, name="rollout_plant")
+    check_vector_field(system, x0.astype(dtype), m)
+    system, x0, dt = prepared(system, x0, dt, dtype)
+    q, r = check_weights(Q, R, n, m, dtype)
+    check_controller(controller, x0, m)
     states, us, code = zoh_scan(
-        params,
+        system,
         x0,
         dt,
-        solver,
-        max_steps,
-        solve_kwargs,
+        integrator,
         lambda x, _: controller(x),
         None,
         length=n_steps,
+        code=design_status(controller),
     )
     cost = jnp.sum(_stage_cost(states[:-1], us, q, r))
     return _finish(states, us, code, cost, tol)

@@ -27,9 +27,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._experiments import Dataset
-from ._io import load_npz, save_npz
+from ._data import Dataset
 from ._model import PolynomialModel
+from ._version import __version__
+from .io import load_npz, save_npz
 
 KINDS = ("model", "gains", "dataset")
 _WHAT = {"model": "a model", "gains": "gains", "dataset": "a dataset"}
@@ -115,8 +116,6 @@ def _parse_header(path, header: dict) -> SavedHeader:
 def _read(path, *, kind: str | None) -> tuple[dict, SavedHeader]:
     """Arrays and header of a saved result, checked against each other (and, for a
     given `kind`, against this version of jaxcmsd and that kind)."""
-    from . import __version__
-
     arrays, raw = load_npz(path)
     if kind is not None and str(raw["version"]) != __version__:
         raise ValueError(

@@ -1,19 +1,24 @@
-"""Integration of the CMSD plant (eq. (21)) with diffrax.
+"""Integration of any [`jaxcmsd.AbstractSystem`][] with diffrax.
 
 Two forms share one implementation of the solver, the escape test and the status:
 
-- **Sampled inputs, zero-order hold.** ``u`` has shape ``(N, 2)`` and ``u[k]`` is
+- **Sampled inputs, zero-order hold.** ``u`` has shape ``(N, m)`` and ``u[k]`` is
   held on ``[k dt, (k+1) dt)``. Each sample interval is its own
   `diffrax.diffeqsolve`, chained by `lax.scan`. The solver therefore never steps
   across an input switch, and nothing has to decide which side of a switching instant
   a stage evaluation falls on (the failure mode of a searchsorted-based ZOH control,
   diffrax issue #766): the switching instants are handled exactly by construction.
-- **Continuous forcing.** ``u`` is a function ``t -> (2,)`` (e.g. ``F cos(w t)``) and
+- **Continuous forcing.** ``u`` is a function ``t -> (m,)`` (e.g. ``F cos(w t)``) and
   the states are returned at the requested times ``ts``; one solve, dense output.
 
 A run that escapes (``max |x_i| > escape_radius``), whose solver fails, or whose state
 turns non-finite is not returned as silent ``inf``/``NaN``: the states are held at the
 last good sample and an integer status (see `jaxcmsd.status_name`) says what happened.
+
+**One integrator.** How a plant is integrated is an `Integrator`, the same for
+`simulate_plant`, `rollout_plant`, `closed_loop_runs`, `sweep` and `tune_qr`, with one
+default (`Integrator()`: adaptive `Dopri8`, tolerances by dtype, escape radius 1e3)
+and one explicit switch to a fixed step (`Integrator.fixed_step()`).
 """
 
 from collections.abc import Callable
@@ -26,7 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
-from ._plant import CMSDParams, cmsd_vector_field
+from ._system import AbstractSystem
 
 _DEFAULT_TOLERANCES = {
     # (rtol, atol). Float64 defaults meet the 1e-8 agreement with SciPy DOP853 at
@@ -38,26 +43,178 @@ _DEFAULT_TOLERANCES = {
 }
 
 
-def _float_dtype(*arrays):
+class Integrator(eqx.Module):
+    """How a plant is integrated: solver, step size control, escape radius.
+
+    `Integrator()` is the default everywhere: adaptive `diffrax.Dopri8` with a
+    `PIDController` whose tolerances depend on the dtype (``(1e-10, 1e-12)`` in
+    float64, ``(1e-6, 1e-8)`` in float32), at most 512 steps per sample interval
+    (sampled inputs) or ``max(4096, 64 T)`` in all (continuous forcing), and escape
+    radius 1e3. `Integrator.fixed_step()` is the explicit switch to one fixed step
+    per sample interval (Tsit5 by default): at the CMSD's ``dt = 0.01 s`` its costs
+    agree with the adaptive default to ~1e-13 relative (tested), at a fraction of
+    the time and with a cheap reverse-mode gradient, which is what Monte-Carlo
+    sweeps and tuning want; it is not error-controlled (measured CMSD cost gaps:
+    7e-8 at ``dt = 0.1``, 4e-3 at ``dt = 0.2``), so check it against the default at
+    your sample time.
+
+    **Fields:** `solver` (default `Dopri8()`); `stepsize_controller` (default
+    `PIDController(rtol, atol)`); `rtol`, `atol` (default by dtype); `max_steps`;
+    `adjoint` (default `RecursiveCheckpointAdjoint()`, reverse-mode
+    differentiable); `escape_radius`.
+    """
+
+    solver: diffrax.AbstractSolver | None = None
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None
+    rtol: float | None = None
+    atol: float | None = None
+    max_steps: int | None = eqx.field(static=True, default=None)
+    adjoint: diffrax.AbstractAdjoint | None = None
+    escape_radius: float = st.ESCAPE_RADIUS
+
+    @classmethod
+    def fixed_step(cls, solver=None, escape_radius: float = st.ESCAPE_RADIUS):
+        """One fixed step of `solver` (default `diffrax.Tsit5()`) per sample
+        interval, taken directly (no adaptive loop)."""
+        return cls(
+            solver=diffrax.Tsit5() if solver is None else solver,
+            stepsize_controller=diffrax.ConstantStepSize(),
+            max_steps=1,
+            escape_radius=escape_radius,
+        )
+
+    def replace(self, **changes) -> "Integrator":
+        """A copy with the fields in `changes` that are not `None` replaced."""
+        fields = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        fields.update({k: v for k, v in changes.items() if v is not None})
+        return Integrator(**fields)
+
+    def setup(self, dtype):
+        """``(solver, diffeqsolve keywords)`` for states of `dtype`."""
+        default_rtol, default_atol = _DEFAULT_TOLERANCES[jnp.dtype(dtype).itemsize]
+        controller = self.stepsize_controller
+        if controller is None:
+            controller = diffrax.PIDController(
+                rtol=default_rtol if self.rtol is None else self.rtol,
+                atol=default_atol if self.atol is None else self.atol,
+            )
+        solver = diffrax.Dopri8() if self.solver is None else self.solver
+        adjoint = (
+            diffrax.RecursiveCheckpointAdjoint()
+            if self.adjoint is None
+            else self.adjoint
+        )
+        radius = self.escape_radius
+        event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > radius)
+        return solver, dict(
+            stepsize_controller=controller, adjoint=adjoint, event=event, throw=False
+        )
+
+
+def resolve_integrator(integrator, **overrides) -> Integrator:
+    """`integrator` (default `Integrator()`) with the keyword `overrides` that are not
+    `None` applied (the per-call solver arguments of `simulate_plant`)."""
+    if integrator is None:
+        integrator = Integrator()
+    elif not isinstance(integrator, Integrator):
+        raise ValueError(
+            f"integrator must be a jaxcmsd.Integrator, got {type(integrator).__name__}"
+        )
+    if any(v is not None for v in overrides.values()):
+        integrator = integrator.replace(**overrides)
+    if not integrator.escape_radius > 0:
+        raise ValueError(
+            f"escape_radius must be positive, got {integrator.escape_radius!r}"
+        )
+    return integrator
+
+
+def check_system(system, name: str = "system") -> AbstractSystem:
+    """Trace-time check that `system` is an `AbstractSystem`; its parameters become
+    arrays so that new values never trigger a recompile."""
+    if not isinstance(system, AbstractSystem):
+        raise ValueError(
+            f"{name} must be a jaxcmsd.AbstractSystem (e.g. CMSDParams, Duffing, or an "
+            f"ODESystem wrapping a function), got {type(system).__name__}"
+        )
+    return jax.tree.map(
+        lambda p: (
+            jnp.asarray(p)
+            if isinstance(p, (int, float)) and not isinstance(p, bool)
+            else p
+        ),
+        system,
+    )
+
+
+def float_dtype(*arrays, name: str = "simulate_plant"):
     dtype = jnp.result_type(float, *arrays)
     if not jnp.issubdtype(dtype, jnp.floating):
-        raise ValueError(f"simulate_plant needs real floating inputs, got {dtype}")
+        raise ValueError(f"{name} needs real floating inputs, got {dtype}")
     return dtype
 
 
-def _check_finite(x, name):
+def check_finite(x, name):
     return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"{name} must be finite")
 
 
-def _checked_state(params, x0, dtype):
-    """Parameters and initial state in `dtype`, with their run-time checks."""
-    return params.check().astype(dtype), _check_finite(x0.astype(dtype), "x0")
+def check_state(x0, n: int, name: str = "x0"):
+    """`x0` as an array of shape `(n,)` (trace-time `ValueError` otherwise)."""
+    x0 = jnp.asarray(x0)
+    if x0.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {x0.shape}")
+    return x0
 
 
-def _checked_dt(dt, dtype):
-    """The sample time in `dtype`, checked positive at run time."""
-    dt = dt.astype(dtype)
-    return eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+def check_dt(dt):
+    """A scalar `dt` (trace time), positive if concrete."""
+    if dt is None:
+        raise ValueError("dt (sample time) is required for sampled inputs")
+    if isinstance(dt, Real) and not dt > 0:
+        raise ValueError(f"dt must be positive, got {dt}")
+    dt = jnp.asarray(dt)
+    if dt.shape != ():
+        raise ValueError(f"dt must be a scalar, got shape {dt.shape}")
+    return dt
+
+
+def prepared(system, x0, dt, dtype):
+    """The system, initial state and sample time in `dtype`, with their run-time
+    checks (`system.check()`, finite `x0`, positive finite `dt`)."""
+    system = system.check().astype(dtype)
+    x0 = check_finite(x0.astype(dtype), "x0")
+    if dt is not None:
+        dt = dt.astype(dtype)
+        dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+    return system, x0, dt
+
+
+def check_output_shape(fn, args, shape, what: str, given: str, hint: str = ""):
+    """Trace-time check (`jax.eval_shape`) that `fn(*args)` returns `shape`; the
+    `ValueError` names `what` is evaluated and on what (`given`)."""
+    try:
+        out = jax.eval_shape(fn, *args)
+    except Exception as e:  # a shape error inside fn
+        raise ValueError(f"{what} cannot be evaluated on {given}: {e}") from e
+    if getattr(out, "shape", None) != shape:
+        raise ValueError(
+            f"{what} must return shape {shape} for {given}; it returns "
+            f"{getattr(out, 'shape', type(out))}{hint}"
+        )
+
+
+def check_vector_field(system, x0, n_inputs: int):
+    """Trace-time check that the vector field maps shapes `(n,)`, `(m,)` to `(n,)`."""
+    u = jnp.zeros((n_inputs,), x0.dtype)
+    check_output_shape(
+        lambda s: s.vector_field(0.0, x0, u),
+        (system,),
+        (system.n_states,),
+        f"{type(system).__name__}.vector_field",
+        f"a state of shape {x0.shape} and an input of shape ({n_inputs},)",
+        " (a batch of systems is run with jax.vmap, or as the per-scenario plant of "
+        "Scenarios)",
+    )
 
 
 def _classify(result, y, escaped=None):
@@ -72,97 +229,69 @@ def _classify(result, y, escaped=None):
     return code.astype(jnp.int32)
 
 
-def _raise_on_failure(states, code):
-    states = eqx.error_if(
-        states,
-        code == st.ESCAPED,
-        "simulate_plant: the state left the escape box (max |x_i| > escape_radius); "
-        "pass return_status=True to get a status instead of an error",
-    )
-    states = eqx.error_if(
-        states,
-        code == st.SOLVER_FAILED,
-        "simulate_plant: the ODE solver failed (max_steps reached); raise max_steps "
-        "or loosen rtol/atol, or pass return_status=True",
-    )
-    return eqx.error_if(
-        states,
-        code == st.NONFINITE,
-        "simulate_plant: the state became non-finite; pass return_status=True",
-    )
-
-
 def simulate_plant(
-    params: CMSDParams,
+    system: AbstractSystem,
     x0,
     u,
     dt=None,
     *,
     ts=None,
+    integrator: Integrator | None = None,
     solver: diffrax.AbstractSolver | None = None,
     rtol: float | None = None,
     atol: float | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     max_steps: int | None = None,
-    escape_radius: float = 1e3,
+    escape_radius: float | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
     return_status: bool = False,
 ):
-    """Simulate the CMSD of eq. (21) with diffrax.
+    """Simulate a system with diffrax.
 
-    **Sampled input (zero-order hold):** `simulate_plant(params, x0, u, dt)` with `u` of
-    shape `(N, 2)`; `u[k]` acts on ``[k dt, (k+1) dt)`` and the states at ``t = k dt``,
-    ``k = 0..N``, are returned, shape `(N+1, 4)`. Each interval is solved separately,
-    so the input switches are handled exactly.
+    **Sampled input (zero-order hold):** `simulate_plant(system, x0, u, dt)` with `u`
+    of shape `(N, m)`; `u[k]` acts on ``[k dt, (k+1) dt)`` and the states at
+    ``t = k dt``, ``k = 0..N``, are returned, shape `(N+1, n)`. Each interval is
+    solved separately, so the input switches are handled exactly.
 
-    **Continuous forcing:** `simulate_plant(params, x0, u_fn, ts=ts)` with `u_fn(t)`
-    returning shape `(2,)` and `ts` increasing output times of shape `(T,)`, the first
-    being the initial time; returns shape `(T, 4)`. `u_fn` must be smooth between
-    output times for the adaptive solver to be accurate (use the sampled form for
-    piecewise-constant inputs).
+    **Continuous forcing:** `simulate_plant(system, x0, u_fn, ts=ts)` with `u_fn(t)`
+    returning shape `(m,)` and `ts` increasing output times of shape `(T,)`, the
+    first being the initial time; returns shape `(T, n)`. `u_fn` must be smooth
+    between output times for the adaptive solver to be accurate (use the sampled
+    form for piecewise-constant inputs).
 
     **Arguments:**
 
-    - `params`: a [`jaxcmsd.CMSDParams`][].
-    - `x0`: initial state ``(x1, Omega1, x2, Omega2)``, shape `(4,)`.
-    - `u`: inputs of shape `(N, 2)`, or a callable `t -> (2,)`.
+    - `system`: any [`jaxcmsd.AbstractSystem`][] (e.g. [`jaxcmsd.CMSDParams`][]);
+      ``n = system.n_states``, ``m = system.n_inputs``.
+    - `x0`: initial state, shape `(n,)`.
+    - `u`: inputs of shape `(N, m)`, or a callable `t -> (m,)`.
     - `dt`: sample time (> 0) of the sampled form; must be omitted with a callable.
     - `ts`: output times of the continuous form; must be omitted with sampled `u`.
-    - `solver`: a diffrax solver; default `diffrax.Dopri8()`.
-    - `rtol`, `atol`: tolerances of the default `PIDController`; defaults depend on
-      the dtype: ``(1e-10, 1e-12)`` in float64, ``(1e-6, 1e-8)`` in float32.
-    - `stepsize_controller`: overrides the default `PIDController(rtol, atol)`.
-    - `max_steps`: solver steps allowed per sample interval (sampled form, default 512)
-      or in total (continuous form, default ``max(4096, 64 T)``).
-    - `escape_radius`: a run whose state leaves ``max_i |x_i| <= escape_radius``
-      (default 1e3) has escaped and is stopped.
-    - `adjoint`: a diffrax adjoint (default `RecursiveCheckpointAdjoint()`, which makes
-      the result reverse-mode differentiable in `params`, `x0` and `u`).
+    - `integrator`: an [`jaxcmsd.Integrator`][] (default `Integrator()`, adaptive
+      Dopri8); `solver`, `rtol`, `atol`, `stepsize_controller`, `max_steps`,
+      `escape_radius`, `adjoint` override its fields for this call. `max_steps` is
+      per sample interval (sampled form, default 512) or in total (continuous form,
+      default ``max(4096, 64 T)``).
     - `return_status`: if `False` (default), return only the states and raise an
-      error if the run escaped or failed. If `True`, return `(states, status)` and never
-      raise for a failed run: this is the form for vmapped sweeps, where one failed
-      member must not abort the batch.
+      error if the run escaped or failed. If `True`, return `(states, status)` and
+      never raise for a failed run: this is the form for vmapped sweeps, where one
+      failed member must not abort the batch.
 
-    **Returns:** the states, shape `(N+1, 4)` or `(T, 4)`, in the floating dtype of
-    `x0` and `u` (`params` are cast to it). With `return_status=True`, also an `int32`
-    status: `0` success, `1` escaped, `2` solver failed, `3` non-finite (see
-    [`jaxcmsd.status_name`][]); after a failure the states are held at the last good
-    sample, so they stay finite.
+    **Returns:** the states, shape `(N+1, n)` or `(T, n)`, in the floating dtype of
+    `x0` and `u` (the system's parameters are cast to it). With `return_status=True`,
+    also an `int32` status: `0` success, `1` escaped, `2` solver failed, `3`
+    non-finite (see [`jaxcmsd.status_name`][]); after a failure the states are held
+    at the last good sample, so they stay finite.
 
-    **Raises:** `ValueError` at trace time for wrong shapes, a missing or superfluous
-    `dt`/`ts` or a non-positive Python `dt`; at run time (`eqx.error_if`) for
-    non-finite `x0`, `u` or `params`, non-positive masses or `dt`, decreasing `ts`.
+    **Raises:** `ValueError` at trace time for a system that is not an
+    `AbstractSystem`, wrong shapes, a missing or superfluous `dt`/`ts` or a
+    non-positive Python `dt`; at run time (`eqx.error_if`) for non-finite `x0`, `u`
+    or parameters, the system's own `check()` (e.g. non-positive masses),
+    non-positive `dt`, decreasing `ts`.
     """
-    if not isinstance(params, CMSDParams):
-        raise ValueError(f"params must be a CMSDParams, got {type(params).__name__}")
-    # Parameters become arrays so that new values never trigger a recompile.
-    params = jax.tree.map(jnp.asarray, params)
-    return _simulate_plant(
-        params,
-        x0,
-        u,
-        dt,
-        ts=ts,
+    system = check_system(system)
+    integrator = resolve_integrator(
+        integrator,
         solver=solver,
         rtol=rtol,
         atol=atol,
@@ -170,30 +299,14 @@ def simulate_plant(
         max_steps=max_steps,
         escape_radius=escape_radius,
         adjoint=adjoint,
-        return_status=return_status,
     )
+    return _simulate_plant(system, x0, u, dt, ts, integrator, bool(return_status))
 
 
 @eqx.filter_jit
-def _simulate_plant(
-    params,
-    x0,
-    u,
-    dt,
-    *,
-    ts,
-    solver,
-    rtol,
-    atol,
-    stepsize_controller,
-    max_steps,
-    escape_radius,
-    adjoint,
-    return_status,
-):
-    x0 = jnp.asarray(x0)
-    if x0.shape != (4,):
-        raise ValueError(f"x0 must have shape (4,), got {x0.shape}")
+def _simulate_plant(system, x0, u, dt, ts, integrator, return_status):
+    n, m = system.n_states, system.n_inputs
+    x0 = check_state(x0, n)
     continuous = callable(u)
     if continuous:
         if dt is not None:
@@ -203,81 +316,48 @@ def _simulate_plant(
         ts = jnp.asarray(ts)
         if ts.ndim != 1 or ts.shape[0] < 1:
             raise ValueError(f"ts must have shape (T,) with T >= 1, got {ts.shape}")
-        dtype = _float_dtype(x0, ts)
+        dtype = float_dtype(x0, ts)
     else:
         if ts is not None:
             raise ValueError("ts is only for a callable u; sampled inputs take dt")
-        if dt is None:
-            raise ValueError("dt (sample time) is required for sampled inputs u")
         u = jnp.asarray(u)
-        if u.ndim != 2 or u.shape[1] != 2:
-            raise ValueError(f"u must have shape (N, 2), got {u.shape}")
-        if isinstance(dt, Real) and not dt > 0:
-            raise ValueError(f"dt must be positive, got {dt}")
-        dt = jnp.asarray(dt)
-        if dt.shape != ():
-            raise ValueError(f"dt must be a scalar, got shape {dt.shape}")
-        dtype = _float_dtype(x0, u)
-
-    solver, solve_kwargs = _solver_setup(
-        dtype, solver, rtol, atol, stepsize_controller, adjoint, escape_radius
-    )
-    params, x0 = _checked_state(params, x0, dtype)
+        if u.ndim != 2 or u.shape[1] != m:
+            raise ValueError(f"u must have shape (N, {m}), got {u.shape}")
+        dt = check_dt(dt)
+        dtype = float_dtype(x0, u)
+    check_vector_field(system, x0.astype(dtype), m)
+    system, x0, dt = prepared(system, x0, dt, dtype)
 
     if continuous:
-        states, code = _simulate_continuous(
-            params, x0, u, ts.astype(dtype), solver, max_steps, solve_kwargs
-        )
+        states, code = _simulate_continuous(system, x0, u, ts.astype(dtype), integrator)
     else:
-        u = _check_finite(u.astype(dtype), "u")
-        dt = _checked_dt(dt, dtype)
-        states, _, code = zoh_scan(
-            params,
-            x0,
-            dt,
-            solver,
-            512 if max_steps is None else max_steps,
-            solve_kwargs,
-            lambda x, u_k: u_k,
-            u,
-        )
+        u = check_finite(u.astype(dtype), "u")
+        states, _, code = zoh_scan(system, x0, dt, integrator, lambda x, u_k: u_k, u)
     if return_status:
         return states, code
-    return _raise_on_failure(states, code)
-
-
-def _solver_setup(dtype, solver, rtol, atol, stepsize_controller, adjoint, radius):
-    """The solver and `diffeqsolve` keywords shared by every plant integration:
-    defaults by dtype, and the escape event."""
-    default_rtol, default_atol = _DEFAULT_TOLERANCES[jnp.dtype(dtype).itemsize]
-    if stepsize_controller is None:
-        stepsize_controller = diffrax.PIDController(
-            rtol=default_rtol if rtol is None else rtol,
-            atol=default_atol if atol is None else atol,
-        )
-    solver = diffrax.Dopri8() if solver is None else solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > radius)
-    return solver, dict(
-        stepsize_controller=stepsize_controller,
-        adjoint=adjoint,
-        event=event,
-        throw=False,
-    )
+    return st.raise_on_failure(states, code, "simulate_plant")
 
 
 def zoh_scan(
-    params, x0, dt, solver, max_steps, solve_kwargs, input_fn, xs, length=None
+    system, x0, dt, integrator: Integrator, input_fn, xs, length=None, code=None
 ):
-    """Integrate the plant over sample intervals with the input held on each.
+    """Integrate `system` over sample intervals with the input held on each.
 
     `input_fn(x_k, xs_k)` gives the input held on ``[k dt, (k+1) dt)`` from the
     state at its start (a feedback law) and the scanned `xs_k` (a given input
-    sequence); `xs` may be `None` with `length` steps. Returns the states
-    `(N+1, 4)`, the inputs applied `(N, 2)` and the status; after a failure the
-    states are held and the inputs are zero.
+    sequence); `xs` may be `None` with `length` steps; `code` is the status to start
+    from (default `SUCCESS`; a failed design's run is never made). Returns the states
+    `(N+1, n)`, the inputs applied `(N, m)` and the status; after a failure the
+    states are held and the inputs are zero (`jaxcmsd._status.held_step`).
     """
-    term = diffrax.ODETerm(lambda t, y, args: cmsd_vector_field(args[0], y, args[1]))
+    solver, solve_kwargs = integrator.setup(dt.dtype)
+    max_steps = 512 if integrator.max_steps is None else integrator.max_steps
+    # Every interval is integrated over [0, dt] in local time s, and the system sees
+    # t = t_k + s: the same steps (bitwise) for every interval of an autonomous
+    # system, and the true time for a time-varying one.
+    term = diffrax.ODETerm(
+        lambda s, y, args: args[0].vector_field(args[2] + s, y, args[1])
+    )
     zero = jnp.zeros((), dt.dtype)
     # A fixed step as long as the interval is one step of the solver: taken directly,
     # without diffeqsolve's adaptive loop and its checkpointing (the same result,
@@ -305,43 +385,37 @@ def zoh_scan(
         return y1, _classify(sol.result, y1)
 
     def interval(carry, xs_k):
-        x, code = carry
+        k, x, code = carry
         u_k = jnp.asarray(input_fn(x, xs_k), x.dtype)
-        # A non-finite input (e.g. from a feedback law) fails the run here, before it
-        # reaches the solver, where it would only exhaust max_steps.
-        code = jnp.where(
-            (code == st.SUCCESS) & ~jnp.all(jnp.isfinite(u_k)), st.NONFINITE, code
+        t0 = k.astype(dt.dtype) * dt
+        x, u_k, code = st.held_step(
+            lambda y0, u: solve(y0, (system, u, t0)), x, u_k, code
         )
-        alive = code == st.SUCCESS
-        u_k = jnp.where(alive, u_k, 0.0)
-        # A member that has already failed integrates the zero state (one cheap step),
-        # so that under vmap it does not hold the batch's while-loop hostage.
-        y0 = jnp.where(alive, x, 0.0)
-        # The plant is autonomous: every interval is integrated over [0, dt].
-        y1, new_code = solve(y0, (params, u_k))
-        code = jnp.where(alive, new_code, code).astype(jnp.int32)
-        x = jnp.where(code == st.SUCCESS, y1, x)
-        return (x, code), (x, u_k)
+        return (k + 1, x, code), (x, u_k)
 
-    init = (x0, jnp.asarray(st.SUCCESS, jnp.int32))
-    (_, code), (xs_out, us) = lax.scan(interval, init, xs, length=length)
+    code = jnp.asarray(st.SUCCESS if code is None else code, jnp.int32)
+    init = (jnp.asarray(0, jnp.int32), x0, code)
+    (_, _, code), (xs_out, us) = lax.scan(interval, init, xs, length=length)
     return jnp.concatenate([x0[None], xs_out]), us, code
 
 
-def _simulate_continuous(params, x0, u_fn: Callable, ts, solver, max_steps, kw):
+def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator):
     ts = eqx.error_if(ts, ~jnp.all(jnp.isfinite(ts)), "ts must be finite")
     ts = eqx.error_if(ts, jnp.any(jnp.diff(ts) <= 0), "ts must be strictly increasing")
     n_out = ts.shape[0]
     if n_out == 1:
         return x0[None], jnp.asarray(st.SUCCESS, jnp.int32)
+    max_steps = integrator.max_steps
     if max_steps is None:
         max_steps = max(4096, 64 * n_out)
+    solver, kw = integrator.setup(x0.dtype)
+    m = system.n_inputs
 
-    def field(t, y, args):
+    def field(t, y, sys):
         u_t = jnp.asarray(u_fn(t), y.dtype)
-        if u_t.shape != (2,):
-            raise ValueError(f"u(t) must return shape (2,), got {u_t.shape}")
-        return cmsd_vector_field(args, y, u_t)
+        if u_t.shape != (m,):
+            raise ValueError(f"u(t) must return shape ({m},), got {u_t.shape}")
+        return sys.vector_field(t, y, u_t)
 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
@@ -350,7 +424,7 @@ def _simulate_continuous(params, x0, u_fn: Callable, ts, solver, max_steps, kw):
         ts[-1],
         None,
         x0,
-        params,
+        system,
         saveat=diffrax.SaveAt(ts=ts),
         max_steps=max_steps,
         **kw,

@@ -1,32 +1,75 @@
-"""Run status codes shared by every simulation and rollout.
+"""Run statuses: one enumeration for every simulation, rollout, sweep and design.
 
 A run never reports failure by returning ``inf``/``NaN``: it returns an integer status
 alongside finite (held) states, so that a vmapped sweep can flag the members that failed
 and carry on with the others (the pattern of diffrax's ``RESULTS``).
+
+The table is `RESULTS`, an `eqx.Enumeration`; the integer codes (`SUCCESS`,
+`ESCAPED`, ...) are its indices, which is what the status arrays returned by jaxcmsd
+hold (plain `int32` arrays, so that they can be saved, compared with NumPy and
+summed over a sweep). `held_step` is the one implementation of "stop a run at its
+first failure and hold its state".
 """
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 
+#: The escape radius of every run (true plant and identified model) unless told
+#: otherwise: a run with ``max_i |x_i| > ESCAPE_RADIUS`` has escaped.
+ESCAPE_RADIUS = 1e3
+
+
+class RESULTS(eqx.Enumeration):
+    """What happened to a run (the messages are what a raising call says)."""
+
+    success = ""
+    escaped = (
+        "the state diverged: it left the escape box (max |x_i| > escape_radius); pass "
+        "return_status=True to get a status instead of an error"
+    )
+    solver_failed = (
+        "the ODE solver failed (max_steps reached); raise max_steps or loosen "
+        "rtol/atol, or pass return_status=True"
+    )
+    nonfinite = "the state or the input became non-finite; pass return_status=True"
+    not_converged = (
+        "the closed loop stayed bounded and finite but did not settle within tol"
+    )
+    design_failed = (
+        "the controller's design failed (the DARE had no stabilising solution or a "
+        "weight was not finite): its gains are placeholders"
+    )
+
+
+def _code(item) -> int:
+    return int(item._value)
+
+
 #: The run finished normally.
-SUCCESS = 0
-#: A state left the escape box ``max |x_i| <= escape_radius`` (the softening springs of
-#: eq. (21) lose their restoring force beyond |x1| ~ 1.55 m and the masses run away).
-ESCAPED = 1
+SUCCESS = _code(RESULTS.success)
+#: A state left the escape box ``max |x_i| <= escape_radius`` (e.g. the softening
+#: springs of the CMSD lose their restoring force and the masses run away).
+ESCAPED = _code(RESULTS.escaped)
 #: The ODE solver failed (maximum number of steps reached or step size underflow).
-SOLVER_FAILED = 2
+SOLVER_FAILED = _code(RESULTS.solver_failed)
 #: A non-finite value appeared in the state or the input.
-NONFINITE = 3
+NONFINITE = _code(RESULTS.nonfinite)
 #: Closed loops only: the run stayed bounded and finite but its final state is not
 #: within the convergence tolerance (not stabilised in the horizon). A closed loop
 #: that does converge reports `SUCCESS`; one that diverges reports `ESCAPED`.
-NOT_CONVERGED = 4
+NOT_CONVERGED = _code(RESULTS.not_converged)
+#: Closed loops only: the controller came from a design that failed (e.g. a
+#: `jaxcmsd.LQRDesign` whose DARE had no stabilising solution); the run was not made.
+DESIGN_FAILED = _code(RESULTS.design_failed)
 
-STATUS_NAMES = {
+_NAMES = {
     SUCCESS: "success",
     ESCAPED: "escaped",
     SOLVER_FAILED: "solver_failed",
     NONFINITE: "nonfinite",
     NOT_CONVERGED: "not_converged",
+    DESIGN_FAILED: "design_failed",
 }
 
 
@@ -38,15 +81,66 @@ def status_name(code) -> str | np.ndarray:
     - `code`: an integer status (Python int or array of any shape) as returned by
       [`jaxcmsd.simulate_plant`][] with `return_status=True`.
 
-    **Returns:** `"success"`, `"escaped"`, `"solver_failed"`, `"nonfinite"` or
-    `"not_converged"` (a NumPy array of such strings for array input).
+    **Returns:** `"success"`, `"escaped"`, `"solver_failed"`, `"nonfinite"`,
+    `"not_converged"` or `"design_failed"` (a NumPy array of such strings for array
+    input).
 
     **Raises:** `ValueError` for a code that is not one of the above.
     """
     arr = np.asarray(code)
-    unknown = set(np.unique(arr).tolist()) - set(STATUS_NAMES)
+    unknown = set(np.unique(arr).tolist()) - set(_NAMES)
     if unknown:
         raise ValueError(f"unknown status code(s) {sorted(unknown)}")
     if arr.ndim == 0:
-        return STATUS_NAMES[int(arr)]
-    return np.vectorize(STATUS_NAMES.__getitem__, otypes=[object])(arr)
+        return _NAMES[int(arr)]
+    return np.vectorize(_NAMES.__getitem__, otypes=[object])(arr)
+
+
+def run_failed(status):
+    """Whether a run failed: escaped, solver failed, non-finite or design failed (a
+    run that is merely not converged did not fail). Works on NumPy and JAX arrays."""
+    return (
+        (status == ESCAPED)
+        | (status == SOLVER_FAILED)
+        | (status == NONFINITE)
+        | (status == DESIGN_FAILED)
+    )
+
+
+def raise_on_failure(x, code, where: str):
+    """`x` with a run-time error (`eqx.error_if`) if `code` is not `SUCCESS`, whose
+    message names `where` and the status."""
+    messages = [f"{where}: {m}" if m else "" for m in RESULTS._index_to_message]
+    return eqx.branched_error_if(x, code != SUCCESS, code, messages)
+
+
+def held_step(step, x, u, code):
+    """One step of a run that stops at its first failure.
+
+    A non-finite input fails the run before `step` sees it. A run that has failed
+    steps the zero state with a zero input (cheap, and under `vmap` it does not hold
+    the batch's solver loop hostage) and keeps its last good state and its status.
+
+    **Arguments:** `step(x, u) -> (y, new_code)`; `x` the state; `u` the input
+    proposed for this step; `code` the run's status so far.
+
+    **Returns:** `(x_next, u_applied, code)`; `u_applied` is zero once failed.
+    """
+    code = jnp.where(
+        (code == SUCCESS) & ~jnp.all(jnp.isfinite(u)), NONFINITE, code
+    ).astype(jnp.int32)
+    alive = code == SUCCESS
+    u = jnp.where(alive, u, 0)
+    y, new = step(jnp.where(alive, x, 0), u)
+    code = jnp.where(alive, new, code).astype(jnp.int32)
+    return jnp.where(code == SUCCESS, y, x), u, code
+
+
+def bounded_status(y, escape_radius):
+    """`SUCCESS`, `ESCAPED` (``max |y_i| > escape_radius``) or `NONFINITE` for a new
+    state `y`."""
+    return jnp.where(
+        jnp.all(jnp.isfinite(y)),
+        jnp.where(jnp.max(jnp.abs(y)) > escape_radius, ESCAPED, SUCCESS),
+        NONFINITE,
+    ).astype(jnp.int32)

@@ -14,17 +14,13 @@ chunks, and the results are the unsharded ones (tested). Across machines the sam
 code runs under `jax.distributed.initialize()`, after which `jax.devices()` lists the
 devices of every host; see the README.
 
-**Default integrator.** Sampled-data runs of the true plant use a fixed-step
-``diffrax.Tsit5`` with one step per sample interval unless told otherwise: at the
-paper's ``Te = 0.01 s`` its costs agree with the adaptive ``Dopri8`` (rtol 1e-10) of
-`jaxcmsd.rollout_plant` to ~1e-13 relative (tested), at a fraction of the time and
-with a cheap reverse-mode gradient. The step is not error-controlled: measured cost
-gaps to Dopri8 are 7e-8 at ``dt = 0.1`` and 4e-3 at ``dt = 0.2``, so for coarse
-sample times pass `solver`, `stepsize_controller`, `max_steps` (e.g. the adaptive
-defaults of `rollout_plant` with `max_steps=512`).
+**Integrator.** True plants are integrated by an [`jaxcmsd.Integrator`][], by
+default `Integrator()` (adaptive Dopri8, as `jaxcmsd.simulate_plant`). For large
+sweeps and tuning pass `integrator=Integrator.fixed_step()`: one Tsit5 step per
+sample interval, at the CMSD's ``dt = 0.01 s`` within ~1e-13 of the adaptive costs
+(tested) at a fraction of the time; check it against the default at your ``dt``.
 """
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -32,49 +28,38 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
 
 from . import _status as st
-from ._objectives import failed
-from ._plant import CMSDParams
-from ._rollout import Rollout, _check_steps, rollout_model, rollout_plant
-from ._scenarios import Scenarios
+from ._model import PolynomialModel
+from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
+from ._scenarios import Scenarios, initial_state_grid, plant_dims
+from ._simulate import Integrator, resolve_integrator
 
 
-def _plant_options(solver, stepsize_controller, max_steps):
-    if solver is None and stepsize_controller is None and max_steps is None:
-        return dict(
-            solver=diffrax.Tsit5(),
-            stepsize_controller=diffrax.ConstantStepSize(),
-            max_steps=1,
-        )
-    out = dict(solver=solver, stepsize_controller=stepsize_controller)
-    if max_steps is not None:
-        out["max_steps"] = max_steps
-    return out
-
-
-def _check_scenarios(scenarios, dt):
+def check_scenarios(scenarios, dt):
     """Check `scenarios` (and that the true plant has a `dt`); return `dt` as an
     array (or `None`)."""
     if not isinstance(scenarios, Scenarios):
         raise ValueError(
             f"scenarios must be a jaxcmsd.Scenarios, got {type(scenarios).__name__}"
         )
-    if isinstance(scenarios.plant, CMSDParams) and dt is None:
+    if not isinstance(scenarios.plant, PolynomialModel) and dt is None:
         raise ValueError("dt (the sample time) is required to run the true plant")
     return None if dt is None else jnp.asarray(dt)
 
 
-def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, options):
-    if isinstance(plant, CMSDParams):
-        return rollout_plant(plant, controller, x0, n_steps, dt, Q=Q, R=R, tol=tol,
-                             **options)  # fmt: skip
-    return rollout_model(plant, controller, x0, n_steps, Q=Q, R=R, tol=tol)
+def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, integrator):
+    if isinstance(plant, PolynomialModel):
+        return rollout_model(plant, controller, x0, n_steps, Q=Q, R=R, tol=tol,
+                             escape_radius=integrator.escape_radius)  # fmt: skip
+    return plant_rollout(plant, controller, x0, n_steps, dt, Q, R, tol, integrator)
 
 
-def _vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options):
+def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
+    """Every scenario's closed loop, vmapped (not jitted: the building block of
+    `closed_loop_runs`, `sweep` and `tune_qr`)."""
     plant_axis = 0 if scenarios.per_scenario_plant else None
     return jax.vmap(
         lambda x0, plant: _one_run(
-            controller, x0, plant, n_steps, dt, Q, R, tol, options
+            controller, x0, plant, n_steps, dt, Q, R, tol, integrator
         ),  # fmt: skip
         in_axes=(0, plant_axis),
     )(scenarios.x0s, scenarios.plant)
@@ -89,9 +74,7 @@ def closed_loop_runs(
     Q=None,
     R=None,
     tol: float = 1e-3,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
+    integrator: Integrator | None = None,
 ) -> Rollout:
     """The closed loop of `controller` in every scenario, vmapped.
 
@@ -101,20 +84,20 @@ def closed_loop_runs(
     - `scenarios`: a [`jaxcmsd.Scenarios`][] of `B` runs.
     - `n_steps`: the horizon N (samples); `dt`: sample time (true plant only).
     - `Q`, `R`, `tol`: as [`jaxcmsd.rollout_plant`][].
-    - `solver`, `stepsize_controller`, `max_steps`: the plant's integrator (default:
-      fixed-step Tsit5, one step per sample; see the module docstring).
+    - `integrator`: how a true plant is integrated (default `Integrator()`; see the
+      module docstring); its `escape_radius` applies to model plants too.
 
     **Returns:** a batched [`jaxcmsd.Rollout`][]: states `(B, N+1, n)`, inputs
     `(B, N, m)`, cost `(B,)`, status `(B,)`. Differentiable in the controller, the
     initial states and the plants; failed runs are flagged, never raised.
     """
-    _check_steps(n_steps)
-    dt = _check_scenarios(scenarios, dt)
-    options = _plant_options(solver, stepsize_controller, max_steps)
-    return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
+    check_steps(n_steps)
+    dt = check_scenarios(scenarios, dt)
+    integrator = resolve_integrator(integrator)
+    return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator)
 
 
-_jit_runs = eqx.filter_jit(_vmapped_runs)
+_jit_runs = eqx.filter_jit(vmapped_runs)
 
 
 class SweepResult(eqx.Module):
@@ -132,7 +115,7 @@ class SweepResult(eqx.Module):
 
 
 def _summaries(controller, objective, scenarios, n_steps, dt, Q, R, tol, options):
-    runs = _vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
+    runs = vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
     value = None if objective is None else objective.per_run(runs)
     return SweepResult(runs.cost, value, runs.status, runs.states[:, -1])
 
@@ -195,7 +178,7 @@ def _pad(x0s, plant, batched: bool, pad: int):
     return grow(x0s), jax.tree.map(grow, plant) if batched else plant
 
 
-def _devices(devices) -> list:
+def devices_list(devices) -> list:
     """`None` (all of `jax.devices()`), `1` (no sharding) or a sequence of devices."""
     if devices is None:
         return list(jax.devices())
@@ -224,9 +207,7 @@ def sweep(
     tol: float = 1e-3,
     chunk_size: int = 256,
     devices=None,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
+    integrator: Integrator | None = None,
 ) -> SweepResult:
     """Run `controller` in every scenario; keep per-run summaries only.
 
@@ -242,8 +223,8 @@ def sweep(
 
     **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
     """
-    _check_steps(n_steps)
-    dt = _check_scenarios(scenarios, dt)
+    check_steps(n_steps)
+    dt = check_scenarios(scenarios, dt)
     if not isinstance(chunk_size, int) or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     if objective is not None and not hasattr(objective, "per_run"):
@@ -251,10 +232,10 @@ def sweep(
             "objective must have a per_run(runs) -> (B,) method (e.g. a "
             "ClosedLoopObjective)"
         )
-    devices = _devices(devices)
+    devices = devices_list(devices)
     mesh = Mesh(np.asarray(devices), ("scenarios",)) if len(devices) > 1 else None
-    options = _plant_options(solver, stepsize_controller, max_steps)
-    return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
+    integrator = resolve_integrator(integrator)
+    return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, integrator,
                   chunk_size, mesh)  # fmt: skip
 
 
@@ -267,7 +248,7 @@ def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> d
     (``{q: value}``), and the same for `value` when the sweep had an objective.
     """
     status = np.asarray(result.status)
-    bad = np.asarray(failed(status))
+    bad = np.asarray(st.run_failed(status))
     out = {
         "n": int(status.size),
         "success_rate": float(np.mean(status == st.SUCCESS)),
@@ -290,3 +271,69 @@ def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> d
             str(q): float(x) for q, x in zip(quantiles, np.quantile(v, quantiles))
         }
     return out
+
+
+class RegionOfAttraction(eqx.Module):
+    """Which initial states on a grid a closed loop brings to the origin.
+
+    **Fields:** `grid` `(G,)` the values of each of the two coordinates; `coords` the
+    two state indices (static); `status` `(G, G)` each run's status (first
+    coordinate along rows); `result` the `SweepResult` of the `G^2` runs.
+    """
+
+    grid: jnp.ndarray
+    coords: tuple[int, int] = eqx.field(static=True)
+    status: jnp.ndarray
+    result: SweepResult
+
+    @property
+    def fraction(self) -> float:
+        """The fraction of the grid that converged (status `SUCCESS`)."""
+        return float(np.mean(np.asarray(self.status) == st.SUCCESS))
+
+
+def region_of_attraction(
+    controller,
+    plant,
+    n_steps: int,
+    *,
+    extent: float,
+    n_grid: int,
+    coords=(0, 1),
+    dt=None,
+    tol: float = 1e-3,
+    chunk_size: int = 256,
+    devices=None,
+    integrator: Integrator | None = None,
+) -> RegionOfAttraction:
+    """The region of attraction of `controller` on `plant` over two chosen state
+    coordinates: every initial state of an `n_grid` x `n_grid` grid over
+    ``[-extent, extent]^2`` in coordinates `coords` (the others zero) is run for
+    `n_steps` samples by [`jaxcmsd.sweep`][]; a run converged if
+    ``max |X_N| <= tol``.
+
+    **Arguments:** `controller`; `plant` any [`jaxcmsd.AbstractSystem`][] (or a
+    `PolynomialModel`); `n_steps`; `extent`, `n_grid`, `coords` the grid (e.g.
+    ``(0, 2)`` for the CMSD's displacements); `dt`, `tol`, `chunk_size`, `devices`,
+    `integrator` as `sweep`.
+
+    **Returns:** a `RegionOfAttraction`.
+    """
+    n, _ = plant_dims(plant)
+    x0s = initial_state_grid(extent, n_grid, n_states=n, coords=coords)
+    dtype = jnp.result_type(
+        float, *jax.tree.leaves(eqx.filter(plant, eqx.is_inexact_array))
+    )
+    result = sweep(
+        controller,
+        Scenarios(x0s.astype(dtype), plant),
+        n_steps,
+        dt=dt,
+        tol=tol,
+        chunk_size=chunk_size,
+        devices=devices,
+        integrator=integrator,
+    )
+    grid = jnp.linspace(-extent, extent, n_grid, dtype=dtype)
+    status = result.status.reshape(n_grid, n_grid)
+    return RegionOfAttraction(grid, tuple(coords), status, result)

@@ -19,12 +19,13 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from . import _status as st
 from ._design import LQRDesign
-from ._objectives import failed
 from ._progress import ProgressBar
-from ._rollout import _check_steps
+from ._rollout import check_steps
 from ._scenarios import Scenarios
-from ._sweep import _check_scenarios, _devices, _plant_options, _vmapped_runs
+from ._simulate import Integrator, resolve_integrator
+from ._sweep import check_scenarios, devices_list, vmapped_runs
 from ._weights import CholeskyWeights, DiagonalWeights
 
 
@@ -82,7 +83,7 @@ class TuningResult:
 
 def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
     controller, ok = design.from_weights(weights)
-    runs = _vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    runs = vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
     loss = objective(runs)
     if jnp.shape(loss) != ():
         raise ValueError(
@@ -91,7 +92,7 @@ def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
     q, r = weights.matrices()
     aux = dict(
         ok=ok,
-        n_failed=jnp.sum(failed(runs.status)),
+        n_failed=jnp.sum(st.run_failed(runs.status)),
         Q=q,
         R=r,
         K=controller.gains[0],
@@ -117,13 +118,11 @@ def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, opt
     return loss, aux, grads
 
 
-def _run_statics(n_steps, dt, tol=1e-3, solver=None, stepsize_controller=None,
-                 max_steps=None) -> tuple:  # fmt: skip
-    """The trailing arguments `(n_steps, dt, tol, options)` of `_value_and_grad` and
-    `_held_out`, built one way so that callers with the same settings share their
-    compiled programs (the main job's test evaluations reuse `tune_qr`'s)."""
-    options = _plant_options(solver, stepsize_controller, max_steps)
-    return n_steps, None if dt is None else jnp.asarray(dt), tol, options
+def _run_statics(n_steps, dt, tol, integrator) -> tuple:
+    """The trailing arguments `(n_steps, dt, tol, integrator)` of `_value_and_grad`
+    and `_held_out`, built one way so that calls with the same settings share their
+    compiled programs (`evaluate_controller` and `tune_qr`'s held-out evaluation)."""
+    return n_steps, None if dt is None else jnp.asarray(dt), tol, integrator
 
 
 @eqx.filter_jit
@@ -134,8 +133,33 @@ def _held_out(controller, objective, scenarios, n_steps, dt, tol, options):
     inside the program). It takes a controller, not weights, so that one compiled
     program serves every design with gains of the same shapes (the main job
     evaluates K1 alone as ``(K1, 0)`` with it too)."""
-    runs = _vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    runs = vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
     return objective(runs), runs.status, jax.tree.map(lambda a: a[:1], runs)
+
+
+def evaluate_controller(
+    controller,
+    objective,
+    scenarios: Scenarios,
+    *,
+    n_steps: int,
+    dt=None,
+    tol: float = 1e-3,
+    integrator: Integrator | None = None,
+):
+    """A controller's objective over a set of scenarios, as `tune_qr` judges its
+    held-out set (the same compiled program, for the same settings).
+
+    **Arguments:** `controller` ``X -> U``; `objective` ``runs -> scalar``;
+    `scenarios`; `n_steps`, `dt`, `tol`, `integrator` as [`jaxcmsd.sweep`][].
+
+    **Returns:** `(value, status, first)`: the objective, every run's status `(B,)`
+    and the first run (a `Rollout` with a leading axis of 1, e.g. for a plot).
+    """
+    check_steps(n_steps)
+    dt = check_scenarios(scenarios, dt)
+    statics = _run_statics(n_steps, dt, tol, resolve_integrator(integrator))
+    return _held_out(controller, objective, scenarios, *statics)
 
 
 @eqx.filter_jit
@@ -152,7 +176,7 @@ def _update(optimizer, grads, opt_state, weights, value, value_fn):
 def _shard(scenarios: Scenarios, devices, name: str) -> Scenarios:
     """`scenarios` split over `devices` along the batch axis (GSPMD then partitions
     the vmapped runs; the objective's mean is an all-reduce)."""
-    devices = _devices(devices)
+    devices = devices_list(devices)
     if len(devices) == 1:
         return scenarios
     if scenarios.size % len(devices):
@@ -185,9 +209,7 @@ def tune_qr(
     progress: bool = True,
     devices=None,
     tol: float = 1e-3,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
+    integrator: Integrator | None = None,
 ) -> TuningResult:
     """Tune ``Q``, ``R`` by gradient descent on a closed-loop objective.
 
@@ -213,8 +235,8 @@ def tune_qr(
     - `progress`: show a progress bar (`False`: silent).
     - `devices`: shard each set of scenarios over these devices (`None`: all of
       `jax.devices()`; `1`: no sharding). The set sizes must divide evenly.
-    - `tol`, `solver`, `stepsize_controller`, `max_steps`: as
-      [`jaxcmsd.closed_loop_runs`][].
+    - `tol`, `integrator`: as [`jaxcmsd.closed_loop_runs`][] (for speed, pass
+      `Integrator.fixed_step()` where it is accurate enough).
 
     **Returns:** a `TuningResult` (best iterate, history).
 
@@ -238,7 +260,7 @@ def tune_qr(
         raise ValueError("optimizer must be an optax.GradientTransformation")
     if not callable(objective):
         raise ValueError("objective must be callable: runs -> scalar")
-    _check_steps(n_steps)
+    check_steps(n_steps)
     if not isinstance(iterations, int) or iterations < 0:
         raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
     if patience is not None and (not isinstance(patience, int) or patience < 1):
@@ -246,11 +268,11 @@ def tune_qr(
     if not min_delta >= 0:
         raise ValueError(f"min_delta must be >= 0, got {min_delta!r}")
     if test is not None:
-        _check_scenarios(test, dt)
-    dt = _check_scenarios(train, dt)
+        check_scenarios(test, dt)
+    dt = check_scenarios(train, dt)
     train = _shard(train, devices, "train")
     test = None if test is None else _shard(test, devices, "test")
-    statics = _run_statics(n_steps, dt, tol, solver, stepsize_controller, max_steps)
+    statics = _run_statics(n_steps, dt, tol, resolve_integrator(integrator))
 
     opt_state = optax.with_extra_args_support(optimizer).init(
         eqx.filter(weights, eqx.is_array)
@@ -273,7 +295,7 @@ def tune_qr(
             controller, ok = design.from_weights(weights)
             test_loss, status, _ = _held_out(controller, objective, test, *statics)
             row["test_loss"] = float(test_loss)
-            row["test_n_failed"] = int(np.sum(failed(np.asarray(status))))
+            row["test_n_failed"] = int(np.sum(st.run_failed(np.asarray(status))))
             accepted = bool(row["accepted"]) and bool(ok)
             monitored = row["test_loss"]
         else:

@@ -22,6 +22,15 @@ import numpy as np
 
 from ._linalg import cholesky
 
+#: The default input weight's scale: ``R = R_SCALE I`` beside ``Q = I`` (the paper's
+#: choice, docs/ERRATA.md note 5, and jaxcmsd's default cost weights everywhere).
+R_SCALE = 0.01
+
+
+def default_weights(n: int, m: int, dtype=None):
+    """The default cost weights ``(Q, R) = (I_n, 0.01 I_m)`` in `dtype`."""
+    return jnp.eye(n, dtype=dtype), R_SCALE * jnp.eye(m, dtype=dtype)
+
 
 def _float_param(x):
     """`x` as a floating array, not weakly typed (so that the optimizer's updates,
@@ -97,7 +106,7 @@ class DiagonalWeights(eqx.Module):
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "DiagonalWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
-        return cls(jnp.zeros(n, dtype), jnp.full(m, np.log(0.01), dtype))
+        return cls(jnp.zeros(n, dtype), jnp.full(m, np.log(R_SCALE), dtype))
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
@@ -160,7 +169,10 @@ class CholeskyWeights(eqx.Module):
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "CholeskyWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
-        return cls(jnp.zeros((n, n), dtype), jnp.diag(jnp.full(m, np.log(0.1), dtype)))
+        return cls(
+            jnp.zeros((n, n), dtype),
+            jnp.diag(jnp.full(m, np.log(np.sqrt(R_SCALE)), dtype)),
+        )
 
     def matrices(self):
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""

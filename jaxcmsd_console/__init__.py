@@ -1,8 +1,8 @@
 """The `jaxcmsd` console script: the one place that picks precision for the command
 line. The library (`jaxcmsd/`) never does; this wrapper, like a user's script, runs
 `jaxcmsd.cli.main` in 64-bit mode, because `reproduce` is float64 only (in float32
-the paper's own experiment cannot be identified, see `jaxcmsd.ReproduceConfig`) and
-the other commands' files are written in float64.
+the paper's own experiment cannot be identified, see `jaxcmsd.paper.ReproduceConfig`)
+and the other commands' files are written in float64.
 """
 
 import sys

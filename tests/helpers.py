@@ -82,3 +82,52 @@ def kron_power_numpy(x, i):
     for _ in range(i):
         out = np.kron(out, x)
     return out
+
+
+def scipy_closed_loop_rhs(rhs, gain_fn, x0, n_steps, dt, rtol=1e-11, atol=1e-13):
+    """The sampled-data closed loop of any NumPy right-hand side ``rhs(y, u)`` with
+    SciPy DOP853: ``u_k = gain_fn(x_k)`` held over each interval. Returns states
+    (N+1, n) and inputs (N, m)."""
+    xs, us = [np.asarray(x0, dtype=np.float64)], []
+    for _ in range(n_steps):
+        u = np.asarray(gain_fn(xs[-1]), dtype=np.float64)
+        sol = solve_ivp(
+            lambda t, y: rhs(y, u), (0.0, dt), xs[-1], method="DOP853",
+            rtol=rtol, atol=atol,
+        )  # fmt: skip
+        us.append(u)
+        xs.append(sol.y[:, -1])
+    return np.array(xs), np.array(us)
+
+
+def duffing_rhs_numpy(m, c, k, alpha):
+    return lambda y, u: np.array(
+        [y[1], (u[0] - c * y[1] - k * y[0] - alpha * y[0] ** 3) / m]
+    )
+
+
+def pendulum_rhs_numpy(m, length, g, b):
+    return lambda y, u: np.array(
+        [y[1], (u[0] - b * y[1] - m * g * length * np.sin(y[0])) / (m * length**2)]
+    )
+
+
+def chain_rhs_numpy(masses, k, mu, d):
+    """N masses in a line, spring j between mass j-1 (the wall for j = 0) and j,
+    restoring force k e - mu e^3 on the extension e, written out mass by mass."""
+    n = len(masses)
+
+    def rhs(y, u):
+        x, v = y[0::2], y[1::2]
+        out = np.zeros(2 * n)
+        for j in range(n):
+            e_left = x[j] - (x[j - 1] if j > 0 else 0.0)
+            f = -(k[j] * e_left - mu[j] * e_left**3)
+            if j + 1 < n:
+                e_right = x[j + 1] - x[j]
+                f += k[j + 1] * e_right - mu[j + 1] * e_right**3
+            out[2 * j] = v[j]
+            out[2 * j + 1] = (f - d[j] * v[j] + u[j]) / masses[j]
+        return out
+
+    return rhs

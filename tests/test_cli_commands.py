@@ -1,6 +1,7 @@
 """The pipeline subcommands `simulate -> identify -> design -> sweep / tune`, run
-in-process at tiny sizes and checked against the library called directly; and every
-user error is one line on stderr with exit code 2."""
+in-process at tiny sizes and checked against the library called directly, on the
+paper's CMSD and on other systems (`--system`, `--param`, `--coords`); and every user
+error is one line on stderr with exit code 2."""
 
 import contextlib
 import io
@@ -14,9 +15,11 @@ import numpy as np
 import pytest
 
 import jaxcmsd
-from jaxcmsd import _studies, cli
-from jaxcmsd._commands import COMMANDS
-from jaxcmsd._io import FORMAT_KEY
+import jaxcmsd.paper
+from jaxcmsd import cli
+from jaxcmsd.cli._commands import COMMANDS
+from jaxcmsd.io import FORMAT_KEY
+from jaxcmsd.systems import Duffing, MassSpringChain
 
 N_SAMPLES = 500
 CONVENTION = "table3"
@@ -83,14 +86,16 @@ def _plant():
 def test_simulate_paper_is_the_paper_experiment(chain):
     f, out = chain
     data = jaxcmsd.load_dataset(f["paper"])
-    want = jaxcmsd.paper_experiment(convention=CONVENTION, n_samples=N_SAMPLES)
+    want = jaxcmsd.paper.paper_experiment(convention=CONVENTION, n_samples=N_SAMPLES)
     assert data.states.shape == (N_SAMPLES + 1, 4) and data.states.dtype == np.float64
     np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
     np.testing.assert_array_equal(data.inputs, want.inputs)
     assert float(data.dt) == DT
     config = jaxcmsd.read_header(f["paper"]).config
     assert config["command"] == "simulate" and config["convention"] == CONVENTION
-    assert config["params"]["m2"] == 0.5 and config["x0"] == list(jaxcmsd.PAPER_X0)
+    assert config["params"]["m2"] == 0.5 and config["x0"] == list(
+        jaxcmsd.paper.PAPER_X0
+    )
     assert f"simulated {N_SAMPLES} samples" in out["simulate"][0]
 
 
@@ -98,7 +103,7 @@ def test_simulate_from_csv_is_run_experiment(chain):
     f, _ = chain
     data = jaxcmsd.load_dataset(f["data"])
     u = _multisine()
-    want = jaxcmsd.run_experiment(_plant(), np.asarray(jaxcmsd.PAPER_X0), u, DT)
+    want = jaxcmsd.run_experiment(_plant(), np.asarray(jaxcmsd.paper.PAPER_X0), u, DT)
     np.testing.assert_array_equal(data.inputs, u)  # 17 digits: exact
     np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
     assert jaxcmsd.read_header(f["data"]).config["inputs"] == str(f["inputs"])
@@ -108,10 +113,10 @@ def test_simulate_multisine_is_the_main_jobs_input(tmp_path):
     target = tmp_path / "ms.npz"
     _run(f"simulate --multisine --samples {N_SAMPLES} --seed 3 --out {target}")
     got = jaxcmsd.load_dataset(target)
-    design = _studies.multisine_design(N_SAMPLES, DT)
+    design = jaxcmsd.paper.multisine_design(N_SAMPLES, DT)
     u = jaxcmsd.multisine(jax.random.key(3), N_SAMPLES, DT, **design)
     want = jaxcmsd.run_experiment(
-        jaxcmsd.CMSDParams(), np.asarray(jaxcmsd.PAPER_X0), u, DT
+        jaxcmsd.CMSDParams(), np.asarray(jaxcmsd.paper.PAPER_X0), u, DT
     )
     np.testing.assert_array_equal(got.inputs, u)
     np.testing.assert_allclose(got.states, want.states, rtol=0, atol=1e-13)
@@ -209,7 +214,9 @@ def test_sweep_is_the_library_sweep(chain):
     report = json.loads(f["sweep"].read_text())
     controller = jaxcmsd.PolynomialController(jaxcmsd.load_gains(f["gains"]))
     x0s = jaxcmsd.initial_state_grid(1.0, 3)
-    result = jaxcmsd.sweep(controller, jaxcmsd.Scenarios(x0s, _plant()), STEPS, dt=DT)
+    # The CLI's default integrator: one fixed Tsit5 step per sample.
+    result = jaxcmsd.sweep(controller, jaxcmsd.Scenarios(x0s, _plant()), STEPS, dt=DT,
+                           integrator=jaxcmsd.Integrator.fixed_step())  # fmt: skip
     want = jaxcmsd.summarise(result)
     assert report["summary"]["counts"] == want["counts"]
     assert report["summary"]["n"] == 9 == sum(want["counts"].values())
@@ -248,7 +255,8 @@ def test_tune_reports_baseline_and_tuned(chain):
     _, k_test = jax.random.split(jax.random.key(0))
     test = jaxcmsd.Scenarios(jaxcmsd.sample_initial_states(k_test, 4, 1.0), _plant())
     controller = jaxcmsd.LQRDesign(model, 2)(np.eye(4), 0.01 * np.eye(2))
-    runs = jaxcmsd.closed_loop_runs(controller, test, STEPS, dt=DT)
+    fixed = jaxcmsd.Integrator.fixed_step()  # the CLI's default integrator
+    runs = jaxcmsd.closed_loop_runs(controller, test, STEPS, dt=DT, integrator=fixed)
     baseline = float(jaxcmsd.settling_cost(DT)(runs))
     assert report["baseline"]["test_loss"] == pytest.approx(baseline, rel=1e-9)
     assert report["history"]["test_loss"][0] == report["baseline"]["test_loss"]
@@ -264,6 +272,214 @@ def test_tune_reports_baseline_and_tuned(chain):
         np.testing.assert_array_equal(g, w)
     assert jaxcmsd.read_header(f["tuned_gains"]).config["objective"] == "settling"
     assert "held-out settling objective" in out["tune"][0]
+
+
+# --- Other systems: --system, --param, --coords -------------------------------------
+
+SMALL = 300  # samples of the other systems' experiments (few compiles, short runs)
+
+
+def _design(n_samples: int, m: int) -> dict:
+    """The CLI's multisine for m inputs: the main job's, with at most as many tones
+    per channel as give every channel distinct frequency lines."""
+    design = dict(jaxcmsd.paper.multisine_design(n_samples, DT))
+    lines = int(design["f_max"] * n_samples * DT)
+    design["n_tones"] = min(design["n_tones"], max(1, lines // m - 1))
+    return design
+
+
+def _multisine_for(n_samples: int, m: int, seed: int = 0):
+    design = _design(n_samples, m)
+    key = jax.random.key(seed)
+    return np.asarray(jaxcmsd.multisine(key, n_samples, DT, n_channels=m, **design))
+
+
+@pytest.fixture(scope="module")
+def duffing(tmp_path_factory):
+    """simulate -> identify -> design -> sweep on the Duffing oscillator."""
+    d = tmp_path_factory.mktemp("duffing")
+    f = {k: d / f"{k}.{e}" for k, e in (("data", "npz"), ("model", "npz"),
+         ("fit", "json"), ("gains", "npz"), ("sweep", "json"),
+         ("tuned", "json"))}  # fmt: skip
+    f["dir"] = d
+    out = {}
+    out["simulate"] = _run(
+        f"simulate --system duffing --multisine --samples {SMALL} --out {f['data']}"
+    )
+    out["identify"] = _run(
+        f"identify --data {f['data']} --structure unique:3:1 --out {f['model']} "
+        f"--report {f['fit']}"
+    )
+    out["design"] = _run(f"design --model {f['model']} --out {f['gains']}")
+    out["sweep"] = _run(
+        f"sweep --system duffing --gains {f['gains']} --grid 3 --extent 1 "
+        f"--steps {STEPS} --integrator adaptive --out {f['sweep']}"
+    )
+    out["tune"] = _run(
+        f"tune --system duffing --model {f['model']} --train 2 --test 2 "
+        f"--iterations 1 --steps 50 --extent 1 --out {f['tuned']}"
+    )
+    return f, out
+
+
+def test_duffing_simulate_is_run_experiment(duffing):
+    f, out = duffing
+    data = jaxcmsd.load_dataset(f["data"])
+    u = _multisine_for(SMALL, 1)
+    want = jaxcmsd.run_experiment(Duffing(), np.zeros(2), u, DT)  # x0 default: 0
+    assert data.states.shape == (SMALL + 1, 2) and data.inputs.shape == (SMALL, 1)
+    np.testing.assert_array_equal(data.inputs, u)
+    np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
+    config = jaxcmsd.read_header(f["data"]).config
+    assert config["system"] == "duffing" and "convention" not in config
+    assert config["inputs"] == {"multisine": _design(SMALL, 1), "seed": 0}
+    assert config["params"] == {"m": 1.0, "c": 0.2, "k": 1.0, "alpha": 0.5}
+    assert config["integrator"] == "adaptive"
+    assert "(dt = 0.01 s, duffing plant)" in out["simulate"][0]
+    # --integrator fixed: one Tsit5 step per sample instead of adaptive Dopri8.
+    target = f["dir"] / "fixed.npz"
+    _run(f"simulate --system duffing --integrator fixed --inputs {f['data']} "
+         f"--out {target}")  # fmt: skip
+    fixed = jaxcmsd.Integrator.fixed_step()
+    want = jaxcmsd.run_experiment(Duffing(), np.zeros(2), u, DT, integrator=fixed)
+    np.testing.assert_allclose(
+        jaxcmsd.load_dataset(target).states, want.states, rtol=0, atol=1e-14
+    )
+    assert jaxcmsd.read_header(target).config["integrator"] == "fixed"
+
+
+def test_duffing_identify_design_sweep(duffing):
+    f, out = duffing
+    report = json.loads(f["fit"].read_text())
+    assert report["states"] == ["x", "v"]  # the system's names, from the data
+    assert min(report["free_run"]["vaf"]) > 99
+    model = jaxcmsd.load_model(f["model"])
+    assert (model.n, model.m) == (2, 1)
+    gains = jaxcmsd.load_gains(f["gains"])
+    assert [g.shape for g in gains] == [(1, 2), (1, 4)]
+    k1 = jaxcmsd.lqr_gain(model.A[0], model.B[0], np.eye(2), 0.01 * np.eye(1))
+    np.testing.assert_allclose(gains[0], k1, rtol=1e-12)
+    # The sweep: the library's, with the adaptive integrator asked for.
+    sweep = json.loads(f["sweep"].read_text())
+    x0s = jaxcmsd.initial_state_grid(1.0, 3, n_states=2, coords=(0, 1))
+    result = jaxcmsd.sweep(
+        jaxcmsd.PolynomialController(gains),
+        jaxcmsd.Scenarios(x0s, Duffing()),
+        STEPS,
+        dt=DT,
+        integrator=jaxcmsd.Integrator(),
+    )
+    np.testing.assert_array_equal(sweep["runs"]["x0"], x0s)
+    np.testing.assert_allclose(sweep["runs"]["cost"], result.cost, rtol=1e-12)
+    assert sweep["summary"] == jaxcmsd.summarise(result)
+    assert sweep["summary"]["failure_rate"] == 0
+    config = sweep["config"]
+    assert config["system"] == "duffing" and config["coords"] == [0, 1]
+    assert config["integrator"] == "adaptive"
+    assert "9 runs of 100 steps" in out["sweep"][0]
+
+
+def test_duffing_tune(duffing):
+    f, out = duffing
+    report = json.loads(f["tuned"].read_text())
+    model = jaxcmsd.load_model(f["model"])
+    # The paper's weights with the Duffing's dimensions, Q = I2, R = 0.01 I1.
+    np.testing.assert_array_equal(report["baseline"]["Q"], np.eye(2))
+    np.testing.assert_allclose(report["baseline"]["R"], [[0.01]], rtol=1e-15)
+    assert np.shape(report["tuned"]["R"]) == (1, 1)
+    _, k_test = jax.random.split(jax.random.key(0))
+    x0s = jaxcmsd.sample_initial_states(k_test, 2, 1.0, n_states=2, coords=(0, 1))
+    controller = jaxcmsd.LQRDesign(model, 2)(np.eye(2), 0.01 * np.eye(1))
+    runs = jaxcmsd.closed_loop_runs(
+        controller,
+        jaxcmsd.Scenarios(x0s, Duffing()),
+        50,
+        dt=DT,
+        integrator=jaxcmsd.Integrator.fixed_step(),
+    )
+    objective = jaxcmsd.settling_cost(DT, Q=np.eye(2), R=0.01 * np.eye(1))
+    baseline = float(objective(runs))
+    assert report["baseline"]["test_loss"] == pytest.approx(baseline, rel=1e-9)
+    assert report["config"]["system"] == "duffing"
+    assert report["config"]["coords"] == [0, 1]
+    assert "held-out settling objective" in out["tune"][0]
+
+
+def test_chain_simulate_from_multisine_and_csv(tmp_path):
+    chain3 = MassSpringChain(3)
+    u = _multisine_for(SMALL, 3)
+    want = jaxcmsd.run_experiment(chain3, np.zeros(6), u, DT)
+    _run(f"simulate --system chain:3 --multisine --samples {SMALL} "
+         f"--out {tmp_path / 'ms.npz'}")  # fmt: skip
+    np.savetxt(tmp_path / "u.csv", u, delimiter=",", fmt="%.17g",
+               header="u1,u2,u3", comments="")  # fmt: skip
+    _run(f"simulate --system chain:3 --inputs {tmp_path / 'u.csv'} "
+         f"--out {tmp_path / 'csv.npz'}")  # fmt: skip
+    for name in ("ms.npz", "csv.npz"):
+        data = jaxcmsd.load_dataset(tmp_path / name)
+        assert data.states.shape == (SMALL + 1, 6) and data.inputs.shape == (SMALL, 3)
+        np.testing.assert_array_equal(data.inputs, u)
+        np.testing.assert_allclose(data.states, want.states, rtol=0, atol=1e-13)
+    config = jaxcmsd.read_header(tmp_path / "ms.npz").config
+    assert config["system"] == "chain:3"
+    # 9 frequency lines up to 3 Hz: 2 distinct tones for each of the 3 inputs.
+    assert config["inputs"]["multisine"]["n_tones"] == 2
+    assert config["params"]["masses"] == [1.0, 1.0, 1.0]
+
+
+def test_param_changes_the_simulated_plant(duffing, tmp_path):
+    f, _ = duffing
+    u = _multisine_for(SMALL, 1)
+    target = tmp_path / "stiff.npz"
+    _run(f"simulate --system duffing --param alpha=2 --param c=0.5 --multisine "
+         f"--samples {SMALL} --out {target}")  # fmt: skip
+    got = jaxcmsd.load_dataset(target)
+    want = jaxcmsd.run_experiment(Duffing(alpha=2.0, c=0.5), np.zeros(2), u, DT)
+    np.testing.assert_allclose(got.states, want.states, rtol=0, atol=1e-13)
+    default = jaxcmsd.load_dataset(f["data"])
+    assert np.max(np.abs(got.states - default.states)) > 1e-3
+    config = jaxcmsd.read_header(target).config
+    assert config["params"]["alpha"] == 2.0 and config["params"]["c"] == 0.5
+    assert config["param_overrides"] == {"alpha": 2.0, "c": 0.5}
+    # An array parameter: one value per mass.
+    _run(f"simulate --system chain:3 --param masses=1,2,3 --multisine "
+         f"--samples {SMALL} --out {tmp_path / 'c.npz'}")  # fmt: skip
+    got = jaxcmsd.load_dataset(tmp_path / "c.npz")
+    chain3 = MassSpringChain(3, masses=np.array([1.0, 2.0, 3.0]))
+    want = jaxcmsd.run_experiment(chain3, np.zeros(6), _multisine_for(SMALL, 3), DT)
+    np.testing.assert_allclose(got.states, want.states, rtol=0, atol=1e-13)
+    config = jaxcmsd.read_header(tmp_path / "c.npz").config
+    assert config["params"]["masses"] == [1.0, 2.0, 3.0]
+
+
+def test_param_applies_after_the_convention(chain, tmp_path):
+    """table3 is m2 = 0.5; --param m2=2 on top of it is the printed plant."""
+    f, _ = chain
+    target = tmp_path / "p.npz"
+    _run(f"simulate --paper --samples {N_SAMPLES} --convention table3 --param m2=2 "
+         f"--out {target}")  # fmt: skip
+    want = jaxcmsd.paper.paper_experiment(convention="printed", n_samples=N_SAMPLES)
+    got = jaxcmsd.load_dataset(target)
+    np.testing.assert_allclose(got.states, want.states, rtol=0, atol=1e-13)
+    table3 = jaxcmsd.load_dataset(f["paper"])
+    assert np.max(np.abs(got.states - table3.states)) > 1e-3
+    config = jaxcmsd.read_header(target).config
+    assert config["convention"] == "table3" and config["params"]["m2"] == 2.0
+
+
+def test_sweep_coords(chain, tmp_path):
+    f, _ = chain
+    _run(
+        f"sweep --gains {f['gains']} --grid 3 --coords 1,3 --extent 1 "
+        f"--steps {STEPS} --convention {CONVENTION} --out {tmp_path / 's.json'}"
+    )
+    report = json.loads((tmp_path / "s.json").read_text())
+    want = jaxcmsd.initial_state_grid(1.0, 3, coords=(1, 3))  # the velocities
+    np.testing.assert_array_equal(report["runs"]["x0"], want)
+    assert report["config"]["coords"] == [1, 3]
+    assert sum(report["summary"]["counts"].values()) == 9
+    # The default for the CMSD is its displacements (x1, x2).
+    assert json.loads(f["sweep"].read_text())["config"]["coords"] == [0, 2]
 
 
 @pytest.mark.parametrize("command", list(COMMANDS))
@@ -342,6 +558,48 @@ CASES = [
     ("simulate --inputs {b}/tampered.npz --out {o}", "checksum mismatch"),
     ("simulate --inputs {b}/huge.csv --samples 5 --out {o}", "only with --paper or"),
     ("simulate --inputs {b}/huge.csv --out {o}", r"the plant's run failed \(escaped"),
+    # simulate: --system and --param
+    (
+        "simulate --system spring --paper --out {o}",
+        "--system spring: expected cmsd, duffing, pendulum or chain:N",
+    ),
+    ("simulate --system chain:0 --multisine --out {o}", "chain:N with N >= 1"),
+    ("simulate --system chain:x --multisine --out {o}", "chain:N with N >= 1"),
+    ("simulate --system duffing --paper --out {o}", "--paper: the paper's input is"),
+    (
+        "simulate --system duffing --multisine --x0 0,0,0,0 --out {o}",
+        "--x0 0,0,0,0: expected 2 numbers",
+    ),
+    (
+        "simulate --system duffing --inputs {b}/wide_inputs.npz --out {o}",
+        r"shape \(N, 1\), got \(5, 3\) \(the duffing plant has 1 input\)",
+    ),
+    (
+        "simulate --system duffing --inputs {b}/three_columns.csv --out {o}",
+        r"line 1: expected one number \(u\), got 'u1,u2'",
+    ),
+    (
+        "simulate --system pendulum --param beta=1 --multisine --out {o}",
+        "--param beta=1: Pendulum has no parameter 'beta'",
+    ),
+    ("simulate --paper --param kk=1 --out {o}", "CMSDParams has no parameter 'kk'"),
+    ("simulate --paper --param k1 --out {o}", "--param k1: expected NAME=VALUE"),
+    ("simulate --paper --param k1=soft --out {o}", "--param k1=soft: expected a num"),
+    ("simulate --paper --param k1=inf --out {o}", "must be finite"),
+    ("simulate --paper --param m1=-1 --out {o}", "CMSDParams.m1 must be positive"),
+    ("simulate --paper --param n_states=3 --out {o}", "not a floating parameter"),
+    (
+        "simulate --system chain:3 --param masses=1,2 --multisine --out {o}",
+        "'masses' has 3 elements; give 1 or 3 numbers",
+    ),
+    (
+        "simulate --system chain:3 --param masses=0 --multisine --out {o}",
+        "masses must be positive",
+    ),
+    (
+        "simulate --system duffing --multisine --samples 20 --out {o}",
+        "--multisine: .*use more --samples",
+    ),
     # identify
     ("identify --data {d}/model.npz --out {o}", "holds a model, not a dataset"),
     ("identify --data {b}/foreign.npz --out {o}", "not a jaxcmsd file"),
@@ -366,6 +624,29 @@ CASES = [
     ("sweep --gains {d}/model.npz --grid 3 --out {o}", "holds a model, not gains"),
     ("sweep --gains {b}/old.npz --grid 3 --out {o}", "written by jaxcmsd 0.0.0, this"),
     ("sweep --gains {b}/small_gains.npz --grid 3 --out {o}", "the CMSD plant has n=4"),
+    (
+        "sweep --gains {d}/gains.npz --grid 3 --coords 0,4 --out {o}",
+        r"--coords 0,4: expected two distinct state indices in \[0, 4\)",
+    ),
+    ("sweep --gains {d}/gains.npz --grid 3 --coords 1,1 --out {o}", "two distinct"),
+    ("sweep --gains {d}/gains.npz --grid 3 --coords 0 --out {o}", "two distinct"),
+    (
+        "sweep --gains {d}/gains.npz --grid 3 --coords a,b --out {o}",
+        "expected two comma-separated state indices",
+    ),
+    (
+        "sweep --system duffing --gains {d}/gains.npz --grid 3 --coords 0,2 --out {o}",
+        r"\[0, 2\) \(the duffing plant has 2 states: x, v\)",
+    ),
+    (
+        "sweep --system duffing --gains {d}/gains.npz --grid 3 --out {o}",
+        "has n=4 states and m=2 inputs; the duffing plant has n=2 and m=1",
+    ),
+    (
+        "sweep --system chain:2 --gains {d}/gains.npz --grid 3 --convention table3 "
+        "--out {o}",
+        "--convention: only with --system cmsd",
+    ),
     # tune
     ("tune --model {d}/model.npz --train 0 --out {o}", "--train 0: must be >= 1"),
     ("tune --model {d}/model.npz --test 0 --out {o}", "--test 0: must be >= 1"),
@@ -374,6 +655,15 @@ CASES = [
     ("tune --model {d}/model.npz --objective fast --out {o}", "invalid choice"),
     ("tune --model {d}/data.npz --out {o}", "holds a dataset, not a model"),
     ("tune --model {d}/model.npz --gains-out {d} --out {o}", "--gains-out .*folder"),
+    ("tune --model {d}/model.npz --coords 0,7 --out {o}", r"--coords 0,7: .*\[0, 4\)"),
+    (
+        "tune --system pendulum --model {d}/model.npz --out {o}",
+        "the pendulum plant has n=2 and m=1",
+    ),
+    (
+        "tune --model {d}/model.npz --param alpha=1 --out {o}",
+        "CMSDParams has no parameter 'alpha'",
+    ),
 ]
 
 

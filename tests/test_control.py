@@ -312,7 +312,7 @@ def test_nonfinite_controller_output_is_flagged_not_propagated():
 
 def test_controller_shape_and_u_max_are_checked():
     params = jc.CMSDParams.paper("table3")
-    with pytest.raises(ValueError, match=r"must return an input of shape \(2,\)"):
+    with pytest.raises(ValueError, match=r"controller must return shape \(2,\)"):
         jc.rollout_plant(
             params, jc.LinearController(np.zeros((3, 4))), np.zeros(4), 5, 0.01
         )
@@ -337,38 +337,35 @@ def test_pseudo_inverse_keeps_accuracy_on_an_ill_conditioned_b0():
 
 
 def test_printed_k1_region_of_attraction_matches_the_independent_check():
-    # ERRATA / issue: the printed K1 alone stabilises about 96 % of [-4, 4]^2 (Table
+    # docs/ERRATA.md: the printed K1 alone stabilises about 96 % of [-4, 4]^2 (Table
     # III convention, converged = max |x| < 1e-3 at t = 30 s).
-    from jaxcmsd import _control_studies as cs
-
-    summary, _ = cs.region_of_attraction(
+    study = paper.region_of_attraction(
         {"printed K1": jc.LinearController(paper.K1)}, 21, 4.0, 3000, jnp.float64
     )
-    assert 0.93 <= summary["rows"][0]["fraction"] <= 0.99
+    assert 0.93 <= study.rows[0].fraction <= 0.99
 
 
 @pytest.fixture(scope="module")
 def designs():
-    from jaxcmsd import _control_studies as cs
-
     data = jc.paper_experiment(convention="table3")
     experiment_model, _ = jc.identify(data, jc.Structure.paper())
-    g = cs.gains(experiment_model, cs.multisine_models(3000, jnp.float64), jnp.float64)
-    return cs, g
+    return paper.gains(
+        experiment_model, paper.multisine_models(3000, jnp.float64), jnp.float64
+    )
 
 
 def test_printed_k1_with_our_k2_stabilises_the_true_plant(designs):
-    cs, g = designs
-    runs = cs.paper_loop(cs.designs_for(g), 3000, jnp.float64)[0]["runs"]
+    g = designs
+    runs = paper.paper_loop(paper.designs_for(g), 3000, jnp.float64).runs
     ours = runs["printed K1 + our K2"]
-    assert ours["status"] == "success"
-    assert abs(ours["cost"] - 55.08) < 0.05 and ours["final_max_abs_x"] < 1e-10
+    assert ours.status == "success"
+    assert abs(ours.cost - 55.08) < 0.05 and ours.final_max_abs_x < 1e-10
     # The K2 of the model identified on the paper's (not persistently exciting)
     # experiment is huge and does not stabilise it: the report's illustration.
-    assert runs["printed K1 + K2 of the paper-experiment model"]["status"] == "escaped"
-    assert g["k2_json"]["range_of_B0_residual"] < 1e-12
-    assert g["k2_json"]["from_paper_experiment"]["B0_condition_number"] > 1e5
-    assert g["k2_json"]["multisine_model"]["B0_condition_number"] < 1e3
+    assert runs["printed K1 + K2 of the paper-experiment model"].status == "escaped"
+    assert g.k2.range_of_b0_residual < 1e-12
+    assert g.k2.paper_experiment_model.condition_number > 1e5
+    assert g.k2.multisine_model.condition_number < 1e3
 
 
 def test_vmapped_control_programs_contain_no_lapack_call():

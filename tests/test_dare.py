@@ -640,6 +640,67 @@ def test_under_vmap_a_bad_member_is_flagged_and_the_others_are_exact():
     np.testing.assert_array_equal(grad[~good], 0)
 
 
+# --- return_status=True alone never raises ------------------------------------------
+# `throw` defaults to `not return_status`: asking for the status is asking for a
+# flag instead of an error (so a vmapped batch is not aborted by one member), while
+# an explicit throw=True still raises, and the plain call still raises.
+
+# The mode at 2 is unreachable from B and weighted by Q: not stabilisable.
+UNSTABILISABLE = (np.diag([2.0, 0.5]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))
+STABILISABLE = (np.array([[1.2, 1.0], [0.0, 0.5]]),) + UNSTABILISABLE[1:]
+NOT_STABILISING = r"no stabilising solution found \(is \(A, B\) stabilizable"
+FUNCTIONS = {"solve_dare": solve_dare, "dlqr": dlqr, "lqr_gain": lqr_gain}
+
+
+def _with_status(name):
+    """`FUNCTIONS[name]` with return_status=True only, as `(X or None, K or None,
+    ok)`."""
+
+    def call(a, b, q, r):
+        out = FUNCTIONS[name](a, b, q, r, return_status=True)
+        if name == "solve_dare":
+            return out[0], None, out[1]
+        if name == "dlqr":
+            return out[1], out[0], out[3]
+        return None, out[0], out[1]
+
+    return call
+
+
+@pytest.mark.parametrize("name", list(FUNCTIONS))
+def test_return_status_alone_flags_instead_of_raising(name):
+    call = _with_status(name)
+    for x, k, ok in (call(*UNSTABILISABLE), jax.jit(call)(*UNSTABILISABLE)):
+        assert ok.shape == () and not bool(ok)
+        for m in (x, k):
+            if m is not None:
+                assert np.all(np.isfinite(m)) and np.all(np.asarray(m) == 0)
+    # Under vmap the bad member is flagged and the good one is exact.
+    batch = [np.stack(z) for z in zip(STABILISABLE, UNSTABILISABLE)]
+    x, k, ok = jax.vmap(call)(*batch)
+    np.testing.assert_array_equal(ok, [True, False])
+    a, b, q, r = STABILISABLE
+    x_ref = solve_discrete_are(a, b, q, r)
+    k_ref = np.linalg.solve(r + b.T @ x_ref @ b, b.T @ x_ref @ a)
+    for m, ref in ((x, x_ref), (k, k_ref)):
+        if m is not None:
+            assert np.all(np.isfinite(m)) and np.all(np.asarray(m[1]) == 0)
+            assert _rel(m[0], ref) <= 1e-13, _rel(m[0], ref)
+
+
+@pytest.mark.parametrize("name", list(FUNCTIONS))
+def test_explicit_throw_and_the_default_call_still_raise(name):
+    fn = FUNCTIONS[name]
+    with pytest.raises(RUNTIME_ERRORS, match=f"{name}: {NOT_STABILISING}"):
+        fn(*UNSTABILISABLE, throw=True, return_status=True)
+    with pytest.raises(RUNTIME_ERRORS, match=f"{name}: {NOT_STABILISING}"):
+        fn(*UNSTABILISABLE)
+    # throw=False without the status: silent, the zero placeholder.
+    out = fn(*UNSTABILISABLE, throw=False)
+    first = out[0] if name == "dlqr" else out
+    assert np.all(np.asarray(first) == 0)
+
+
 # --- The paper's K1 -----------------------------------------------------------------
 
 

@@ -27,7 +27,7 @@ RUNTIME_ERRORS = (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError)
         (dict(dt=0.0), "dt must be positive, got 0.0"),
         (dict(dt=-0.01), "dt must be positive"),
         (dict(dt=jnp.ones(2)), "dt must be a scalar"),
-        (dict(params="not params"), "params must be a CMSDParams"),
+        (dict(params="not params"), "system must be a jaxcmsd.AbstractSystem"),
     ],
 )
 def test_shape_and_argument_errors_at_trace_time(kwargs, match):

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 import jaxcmsd as jc
-from jaxcmsd import _studies, paper
+from jaxcmsd import paper
+from jaxcmsd.paper import _studies
 
 
 @pytest.fixture(scope="module")
@@ -42,48 +43,42 @@ def test_b0_is_not_identified_from_the_paper_experiment(paper_ident):
 
 
 def test_table3_convention_reproduces_the_printed_second_mass_rows(paper_ident):
-    rows = {r["name"]: r for r in _studies.table3(paper_ident["table3"])["rows"]}
+    rows = {r.name: r for r in _studies.table3(paper_ident["table3"]).rows}
     for name in ("a41", "a43", "a44", "a11", "a21", "a23", "a33", "a34"):
-        np.testing.assert_allclose(
-            rows[name]["ours"][-1], rows[name]["paper"][-1], atol=6e-4
-        )
-    printed = {r["name"]: r for r in _studies.table3(paper_ident["printed"])["rows"]}
+        np.testing.assert_allclose(rows[name].ours[-1], rows[name].paper[-1], atol=6e-4)
+    printed = {r.name: r for r in _studies.table3(paper_ident["printed"]).rows}
     # With m2 = 2 as printed, a41 is four times smaller than the paper's 0.0196.
-    assert abs(printed["a41"]["ours"][-1] - 0.005) < 2e-4
-    assert abs(rows["a41"]["ours"][-1] - 0.0196) < 6e-4
+    assert abs(printed["a41"].ours[-1] - 0.005) < 2e-4
+    assert abs(rows["a41"].ours[-1] - 0.0196) < 6e-4
 
 
 def test_table2_one_step_and_free_run(paper_ident):
     for ident in paper_ident.values():
         t2 = _studies.table2(ident)
-        for state, row in t2["rows"].items():
-            assert row["one_step"]["mse"] < 1e-8
-            assert row["one_step"]["vaf"] > 99.9999
-            assert 99.8 < row["free_run"]["vaf"] < 99.999
+        for state, row in t2.rows.items():
+            assert row.one_step.mse < 1e-8
+            assert row.one_step.vaf > 99.9999
+            assert 99.8 < row.free_run.vaf < 99.999
             # ERRATA note 9: the printed x2 MSE with VAF 93.7 % needs var(x2) ~ 2e-8.
-            assert t2["state_variance"][state] > 1e-3
-        assert t2["free_run_status"] == jc.SUCCESS
+            assert t2.state_variance[state] > 1e-3
+        assert t2.free_run_status == jc.SUCCESS
 
 
 @pytest.fixture(scope="module")
 def beyond():
-    return _studies.beyond_paper("printed", 3000, jnp.float64, jax.random.key(0))[0]
+    return _studies.beyond_paper("printed", 3000, jnp.float64, jax.random.key(0))
 
 
 def test_degree3_on_multisine_meets_the_targets(beyond):
-    d3 = beyond["degree3_unique_B1"]
-    assert d3["n_params"] == 44 and d3["rank"] == 44
-    assert d3["condition"] < 1e4
+    d3 = beyond.degree3
+    assert d3.n_params == 44 and d3.rank == 44
+    assert d3.condition < 1e4
     for state in paper.STATE_NAMES:
-        assert d3["validation"][state]["free_run"]["vaf"] >= 99.999
-    assert d3["B0_relative_error"] <= 1e-3
-    ps = beyond["paper_structure"]
-    assert (
-        ps["rank"] == 18
-    )  # x1·x2 twice is the only defect left with independent inputs
-    assert (
-        min(ps["validation"][s]["free_run"]["vaf"] for s in paper.STATE_NAMES) < 99.99
-    )
+        assert d3.validation.states[state].free_run.vaf >= 99.999
+    assert d3.b0_relative_error <= 1e-3
+    ps = beyond.paper_structure
+    assert ps.rank == 18  # x1·x2 twice is the only defect left with independent inputs
+    assert min(ps.validation.states[s].free_run.vaf for s in paper.STATE_NAMES) < 99.99
 
 
 def test_noise_study_is_vmapped_and_reports_bias_and_spread():
@@ -96,12 +91,12 @@ def test_noise_study_is_vmapped_and_reports_bias_and_spread():
         forgettings=(1.0, 0.99),
         n_realisations=8,
     )
-    assert len(ns["rows"]) == 4
-    rows = {(r["noise_std"], r["forgetting"]): r for r in ns["rows"]}
-    assert all(r["realisations"] == 8 and r["failed"] == 0 for r in ns["rows"])
+    assert len(ns.rows) == 4
+    rows = {(r.noise_std, r.forgetting): r for r in ns.rows}
+    assert all(r.realisations == 8 and r.failed == 0 for r in ns.rows)
     # More noise, more spread; a shorter memory, more spread.
-    assert rows[(1e-3, 1.0)]["B0_spread_rel"] > rows[(1e-4, 1.0)]["B0_spread_rel"]
-    assert rows[(1e-4, 0.99)]["B0_spread_rel"] > rows[(1e-4, 1.0)]["B0_spread_rel"]
+    assert rows[(1e-3, 1.0)].b0_spread_rel > rows[(1e-4, 1.0)].b0_spread_rel
+    assert rows[(1e-4, 0.99)].b0_spread_rel > rows[(1e-4, 1.0)].b0_spread_rel
 
 
 def test_identify_rejects_a_mismatched_structure():

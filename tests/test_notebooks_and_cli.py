@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxcmsd import cli
-from jaxcmsd._io import _atomic_write, load_npz, save_json, save_npz
+from jaxcmsd.io import atomic_write, load_npz, save_json, save_npz
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -137,7 +137,7 @@ def test_interrupted_write_leaves_the_old_file_and_no_partial_one(tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        _atomic_write(target, crash)
+        atomic_write(target, crash)
     np.testing.assert_array_equal(load_npz(target)[0]["a"], np.ones(3))
     assert [p.name for p in tmp_path.iterdir()] == ["data.npz"]
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import jaxcmsd
-from jaxcmsd._io import FORMAT_KEY, save_npz
 from jaxcmsd._saved import _save
+from jaxcmsd.io import FORMAT_KEY, save_npz
 
 DTYPES = (np.float32, np.float64)
 

@@ -1,5 +1,6 @@
 """Monte-Carlo sweeps: chunked and sharded results equal the plain vmapped runs."""
 
+import functools
 import os
 import subprocess
 import sys
@@ -12,6 +13,13 @@ import pytest
 
 import jaxcmsd as jc
 from jaxcmsd import paper
+
+# The closed-loop studies here run the fixed-step integrator (the form sweeps and tuning
+# use for speed; its accuracy against the adaptive default is tested below).
+FIXED = jc.Integrator.fixed_step()
+closed_loop_runs = functools.partial(jc.closed_loop_runs, integrator=FIXED)
+sweep = functools.partial(jc.sweep, integrator=FIXED)
+tune_qr = functools.partial(jc.tune_qr, integrator=FIXED)
 
 PLANT = jc.CMSDParams.paper("table3")
 
@@ -27,12 +35,12 @@ def test_sweep_chunks_equal_vmapped_runs_and_summaries_match_numpy(controller):
         jc.sample_initial_states(key, 9, 2.0),
         jnp.array([[6.0, 0, 6.0, 0]]),  # escapes
     ])  # fmt: skip
-    plants = jc.sample_params(jax.random.key(3), 10, PLANT, 0.2)
+    plants = jc.sample_params(jax.random.key(3), 10, PLANT, 0.2, fields=("m1", "k1"))
     scenarios = jc.Scenarios(x0s, plants)
     objective = jc.settling_cost(paper.TE)
-    runs = jc.closed_loop_runs(controller, scenarios, 150, dt=paper.TE)
+    runs = closed_loop_runs(controller, scenarios, 150, dt=paper.TE)
     for chunk in (3, 64):  # padded chunks, one chunk
-        res = jc.sweep(controller, scenarios, 150, dt=paper.TE, objective=objective,
+        res = sweep(controller, scenarios, 150, dt=paper.TE, objective=objective,
                        chunk_size=chunk, devices=1)  # fmt: skip
         np.testing.assert_allclose(res.cost, runs.cost, rtol=1e-12)
         np.testing.assert_array_equal(res.status, runs.status)
@@ -49,13 +57,13 @@ def test_sweep_chunks_equal_vmapped_runs_and_summaries_match_numpy(controller):
     assert summary["cost_mean"] == pytest.approx(cost.mean(), rel=1e-12)
     assert summary["cost_quantiles"]["0.5"] == pytest.approx(np.median(cost), rel=1e-12)
     # A shared plant and a model as the plant work too.
-    shared = jc.sweep(controller, jc.Scenarios(x0s[:4], PLANT), 150, dt=paper.TE,
+    shared = sweep(controller, jc.Scenarios(x0s[:4], PLANT), 150, dt=paper.TE,
                       devices=1)  # fmt: skip
     single = jc.rollout_plant(PLANT, controller, x0s[2], 150, paper.TE)
     np.testing.assert_allclose(shared.cost[2], single.cost, rtol=1e-9)
     a1, a2, b0 = paper.table3_matrices(3000)
     model = jc.PolynomialModel([a1, a2], [b0])
-    on_model = jc.sweep(controller, jc.Scenarios(x0s[:4], model), 150, chunk_size=3)
+    on_model = sweep(controller, jc.Scenarios(x0s[:4], model), 150, chunk_size=3)
     ref = jc.rollout_model(model, controller, x0s[3], 150)
     np.testing.assert_allclose(on_model.cost[3], ref.cost, rtol=1e-12)
 
@@ -63,45 +71,49 @@ def test_sweep_chunks_equal_vmapped_runs_and_summaries_match_numpy(controller):
 def test_sweep_bad_arguments(controller):
     sc = jc.Scenarios(jnp.zeros((2, 4)), PLANT)
     with pytest.raises(ValueError, match="dt .* is required"):
-        jc.sweep(controller, sc, 10)
+        sweep(controller, sc, 10)
     with pytest.raises(ValueError, match="chunk_size must be a positive int"):
-        jc.sweep(controller, sc, 10, dt=paper.TE, chunk_size=0)
+        sweep(controller, sc, 10, dt=paper.TE, chunk_size=0)
     with pytest.raises(ValueError, match="scenarios must be a jaxcmsd.Scenarios"):
-        jc.sweep(controller, jnp.zeros((2, 4)), 10, dt=paper.TE)
+        sweep(controller, jnp.zeros((2, 4)), 10, dt=paper.TE)
     with pytest.raises(ValueError, match="per_run"):
-        jc.sweep(controller, sc, 10, dt=paper.TE, objective=lambda r: 0.0)
+        sweep(controller, sc, 10, dt=paper.TE, objective=lambda r: 0.0)
 
 
 _SHARDED = textwrap.dedent(
     """
     import jax, jax.numpy as jnp, numpy as np, optax
     jax.config.update("jax_enable_x64", True)
+    import functools
     import jaxcmsd as jc
     from jaxcmsd import paper
+    sweep = functools.partial(jc.sweep, integrator=jc.Integrator.fixed_step())
+    tune_qr = functools.partial(jc.tune_qr, integrator=jc.Integrator.fixed_step())
     assert len(jax.devices()) == 4, jax.devices()
     plant = jc.CMSDParams.paper("table3")
     ctrl = jc.LinearController(jnp.asarray(paper.K1), 5.0)
     x0s = jc.sample_initial_states(jax.random.key(0), 10)  # not a multiple of 4
-    sc = jc.Scenarios(x0s, jc.sample_params(jax.random.key(1), 10, plant))
+    sc = jc.Scenarios(x0s, jc.sample_params(jax.random.key(1), 10, plant,
+                                          fields=("m1", "m2", "k1", "k2")))
     obj = jc.settling_cost(paper.TE)
     kw = dict(dt=paper.TE, objective=obj, chunk_size=2)
-    a = jc.sweep(ctrl, sc, 100, devices=None, **kw)
-    b = jc.sweep(ctrl, sc, 100, devices=1, **kw)
+    a = sweep(ctrl, sc, 100, devices=None, **kw)
+    b = sweep(ctrl, sc, 100, devices=1, **kw)
     np.testing.assert_allclose(a.cost, b.cost, rtol=1e-13)
     np.testing.assert_allclose(a.value, b.value, rtol=1e-13)
     np.testing.assert_array_equal(a.status, b.status)
     # A controller with non-array parts (a plain function) shards too.
     k = jnp.asarray(paper.K1)
     fn = lambda x: jnp.clip(-k @ x, -5.0, 5.0)  # noqa: E731
-    c = jc.sweep(fn, sc, 100, devices=None, **kw)
+    c = sweep(fn, sc, 100, devices=None, **kw)
     np.testing.assert_allclose(c.cost, b.cost, rtol=1e-13)
     a1, a2, b0 = paper.table3_matrices(3000)
     design = jc.LQRDesign(jc.PolynomialModel([a1, a2], [b0]), 2, u_max=5.0)
     t = dict(n_steps=100, dt=paper.TE, iterations=2, progress=False)
     train = sc[:8]
-    r4 = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
+    r4 = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
                     devices=None, **t)
-    r1 = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
+    r1 = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
                     devices=1, **t)
     np.testing.assert_allclose(r4.history.loss, r1.history.loss, rtol=1e-11)
     np.testing.assert_allclose(r4.Q, r1.Q, rtol=1e-10)

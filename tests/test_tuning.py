@@ -1,6 +1,7 @@
 """Q/R parametrisations, the differentiable design map, closed-loop objectives that
 survive failed runs, and `tune_qr` (issue: gradient-based Q/R tuning)."""
 
+import functools
 import io
 
 import jax
@@ -11,7 +12,15 @@ import pytest
 from helpers import scipy_closed_loop
 
 import jaxcmsd as jc
+import jaxcmsd.systems
 from jaxcmsd import paper
+
+# The closed-loop studies here run the fixed-step integrator (the form sweeps and tuning
+# use for speed; its accuracy against the adaptive default is tested below).
+FIXED = jc.Integrator.fixed_step()
+closed_loop_runs = functools.partial(jc.closed_loop_runs, integrator=FIXED)
+sweep = functools.partial(jc.sweep, integrator=FIXED)
+tune_qr = functools.partial(jc.tune_qr, integrator=FIXED)
 
 PLANT = jc.CMSDParams.paper("table3")
 N_STEPS = 200  # 2 s: short, but the saturation at 5 N is active from +-2 m
@@ -106,7 +115,7 @@ def _settling_loss(design, scenarios):
     @jax.jit
     def loss(weights):
         ctrl, _ = design.from_weights(weights)
-        return objective(jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE))
+        return objective(closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE))
 
     return loss
 
@@ -146,13 +155,16 @@ def test_gradient_through_dare_gains_and_plant_matches_finite_differences(design
     assert checked >= 4
 
 
-def test_default_fixed_step_runs_match_adaptive_dopri8_and_scipy(design):
+def test_fixed_step_runs_match_the_adaptive_default_and_scipy(design):
     ctrl = design(np.eye(4), 0.01 * np.eye(2))
     scenarios = jc.Scenarios(X0S[:2], PLANT)
-    fast = jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE)
+    fast = closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE)
     accurate = jax.vmap(
         lambda x0: jc.rollout_plant(PLANT, ctrl, x0, N_STEPS, paper.TE)
     )(scenarios.x0s)
+    # The default integrator of closed_loop_runs is the adaptive one of rollout_plant.
+    default = jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE)
+    np.testing.assert_allclose(default.states, accurate.states, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(fast.cost, accurate.cost, rtol=1e-9)
     np.testing.assert_allclose(fast.states, accurate.states, atol=1e-9)
     # The one-step fast path is exactly diffeqsolve's single step.
@@ -178,7 +190,7 @@ def test_failed_runs_get_a_finite_penalty_and_no_nan_gradient(model):
 
     def parts(w):
         ctrl, _ = weak.from_weights(w)
-        runs = jc.closed_loop_runs(ctrl, scenarios, 400, dt=paper.TE)
+        runs = closed_loop_runs(ctrl, scenarios, 400, dt=paper.TE)
         return objective(runs), runs
 
     value, runs = jax.jit(parts)(w)
@@ -195,7 +207,7 @@ def test_failed_runs_get_a_finite_penalty_and_no_nan_gradient(model):
 
     def survivors(w):
         ctrl, _ = weak.from_weights(w)
-        runs = jc.closed_loop_runs(ctrl, good, 400, dt=paper.TE)
+        runs = closed_loop_runs(ctrl, good, 400, dt=paper.TE)
         return jnp.sum(objective.per_run(runs)) / len(bad)
 
     ref = jax.grad(survivors)(w)
@@ -241,7 +253,7 @@ def small_sets():
 
 def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, small_sets):
     train, test = small_sets
-    res = jc.tune_qr(
+    res = tune_qr(
         design, jc.settling_cost(paper.TE), jc.DiagonalWeights.paper(),
         optax.adam(0.1), train, test, n_steps=N_STEPS, dt=paper.TE, iterations=6,
         progress=False,
@@ -261,7 +273,7 @@ def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, smal
     )  # fmt: skip
     np.testing.assert_allclose(res.Q, h.Q[i])
     # The best controller's held-out value is the one recorded.
-    runs = jc.closed_loop_runs(res.controller, test, N_STEPS, dt=paper.TE)
+    runs = closed_loop_runs(res.controller, test, N_STEPS, dt=paper.TE)
     np.testing.assert_allclose(
         jc.settling_cost(paper.TE)(runs), res.best_loss, rtol=1e-10
     )
@@ -282,7 +294,7 @@ def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
     kw = dict(n_steps=N_STEPS, dt=paper.TE, iterations=20)
     # Gradient *ascent* (a negative step): every iterate is valid and worse than the
     # start, so patience ends the run exactly `patience` iterates after the best.
-    res = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.sgd(-0.02),
+    res = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.sgd(-0.02),
                      train, test, patience=2, progress=True, **kw)  # fmt: skip
     h = res.history
     assert res.stop_reason == "patience" and res.stopped_early
@@ -290,7 +302,7 @@ def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
     assert res.best_iteration == 0 and len(h.loss) == 0 + 2 + 1
     assert "loss=" in capsys.readouterr().err
     # min_delta: improvements smaller than it do not count.
-    res = jc.tune_qr(
+    res = tune_qr(
         design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train, test,
         patience=2, min_delta=1e9, progress=False, **kw,
     )  # fmt: skip
@@ -298,7 +310,7 @@ def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
     assert res.best_iteration == 0 and len(res.history.loss) == 3
     assert capsys.readouterr().err == ""  # progress=False is silent
     # Without a held-out set the training objective is monitored.
-    res = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1),
+    res = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1),
                      train, n_steps=N_STEPS, dt=paper.TE, iterations=1,
                      progress=False)  # fmt: skip
     assert np.all(np.isnan(res.history.test_loss))
@@ -308,7 +320,7 @@ def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
 def test_tune_qr_stops_at_a_rejected_iterate_and_keeps_the_best(design, small_sets):
     train, _ = small_sets
     obj = jc.settling_cost(paper.TE)
-    start = float(obj(jc.closed_loop_runs(design(*jc.DiagonalWeights.paper()
+    start = float(obj(closed_loop_runs(design(*jc.DiagonalWeights.paper()
                                                   .matrices()), train, N_STEPS,
                                           dt=paper.TE)))  # fmt: skip
 
@@ -317,7 +329,7 @@ def test_tune_qr_stops_at_a_rejected_iterate_and_keeps_the_best(design, small_se
         return jnp.where(v < 0.98 * start, jnp.nan, v)
 
     with pytest.warns(UserWarning, match="rejected"):
-        res = jc.tune_qr(design, fragile, jc.DiagonalWeights.paper(),
+        res = tune_qr(design, fragile, jc.DiagonalWeights.paper(),
                          optax.adam(0.1), train, n_steps=N_STEPS, dt=paper.TE,
                          iterations=20, progress=False)  # fmt: skip
     h = res.history
@@ -325,7 +337,7 @@ def test_tune_qr_stops_at_a_rejected_iterate_and_keeps_the_best(design, small_se
     assert not h.accepted[-1] and h.accepted[:-1].all()
     assert res.best_iteration == len(h.loss) - 2 and np.isfinite(res.best_loss)
     # An optimizer that takes extra arguments (value, grad, value_fn) works too.
-    res = jc.tune_qr(
+    res = tune_qr(
         design, obj, jc.DiagonalWeights.paper(), optax.lbfgs(), train,
         n_steps=N_STEPS, dt=paper.TE, iterations=2, progress=False,
     )  # fmt: skip
@@ -339,32 +351,39 @@ def test_tune_qr_bad_arguments(design, small_sets):
     args = dict(n_steps=N_STEPS, dt=paper.TE, iterations=1, progress=False)
     w = jc.DiagonalWeights.paper()
     with pytest.raises(ValueError, match="weights give Q"):
-        jc.tune_qr(design, obj, jc.DiagonalWeights(np.zeros(3), np.zeros(2)),
+        tune_qr(design, obj, jc.DiagonalWeights(np.zeros(3), np.zeros(2)),
                    optax.adam(0.1), train, **args)  # fmt: skip
     with pytest.raises(ValueError, match="optimizer must be an optax"):
-        jc.tune_qr(design, obj, w, "adam", train, **args)
+        tune_qr(design, obj, w, "adam", train, **args)
     with pytest.raises(ValueError, match="design must be a jaxcmsd.LQRDesign"):
-        jc.tune_qr(None, obj, w, optax.adam(0.1), train, **args)
+        tune_qr(None, obj, w, optax.adam(0.1), train, **args)
     with pytest.raises(ValueError, match="objective must return a scalar"):
-        jc.tune_qr(design, lambda runs: runs.cost, w, optax.adam(0.1), train, **args)
+        tune_qr(design, lambda runs: runs.cost, w, optax.adam(0.1), train, **args)
     with pytest.raises(ValueError, match="dt .* is required"):
-        jc.tune_qr(design, obj, w, optax.adam(0.1), train, n_steps=10, iterations=1)
+        tune_qr(design, obj, w, optax.adam(0.1), train, n_steps=10, iterations=1)
     with pytest.raises(ValueError, match="patience must be"):
-        jc.tune_qr(design, obj, w, optax.adam(0.1), train, patience=0, **args)
+        tune_qr(design, obj, w, optax.adam(0.1), train, patience=0, **args)
     with pytest.raises(ValueError, match=r"x0s must have shape \(B, 4\)"):
         jc.Scenarios(np.zeros((3, 3)), PLANT)
     with pytest.raises(ValueError, match="leading axis B = 3"):
         jc.Scenarios(np.zeros((3, 4)), jc.sample_params(jax.random.key(0), 5, PLANT))
-    with pytest.raises(ValueError, match="unknown CMSDParams fields"):
+    with pytest.raises(ValueError, match="CMSDParams has no parameter 'mass'"):
         jc.sample_params(jax.random.key(0), 5, PLANT, fields=("mass",))
 
 
 def test_sample_params_and_grids():
-    p = jc.sample_params(jax.random.key(3), 1000, PLANT, 0.2)
+    p = jc.sample_params(
+        jax.random.key(3), 1000, PLANT, 0.2, fields=("m1", "m2", "k1", "k2")
+    )
     for f in ("m1", "m2", "k1", "k2"):
         ratio = np.asarray(getattr(p, f)) / float(getattr(PLANT, f))
         assert 0.8 <= ratio.min() < 0.82 and 1.18 < ratio.max() <= 1.2
     np.testing.assert_allclose(p.mu1, float(PLANT.mu1))
+    # By default every floating parameter is perturbed.
+    every = jc.sample_params(jax.random.key(3), 1000, PLANT, 0.2)
+    for f in ("m1", "mu1", "delta2"):
+        ratio = np.asarray(getattr(every, f)) / float(getattr(PLANT, f))
+        assert 0.8 <= ratio.min() < 0.82 and 1.18 < ratio.max() <= 1.2
     g = jc.initial_state_grid(2.0, 3)
     np.testing.assert_allclose(g[:, [1, 3]], 0)
     assert g.shape == (9, 4) and float(g[0, 0]) == -2.0 and float(g[-1, 2]) == 2.0
@@ -383,7 +402,7 @@ def test_tuning_step_in_float32_keeps_the_dtype(model):
 
     def loss(w):
         ctrl, _ = design32.from_weights(w)
-        runs = jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=jnp.float32(paper.TE))
+        runs = closed_loop_runs(ctrl, scenarios, N_STEPS, dt=jnp.float32(paper.TE))
         assert runs.states.dtype == f32
         return jc.settling_cost(paper.TE)(runs)
 
@@ -396,3 +415,36 @@ def test_tuning_step_in_float32_keeps_the_dtype(model):
     )(jc.DiagonalWeights.paper())
     np.testing.assert_allclose(value, ref_value, rtol=1e-4)
     np.testing.assert_allclose(grad.log_q, ref_grad.log_q, rtol=2e-2, atol=1e-2)
+
+
+def test_a_failed_design_is_a_status_that_rollouts_sweeps_and_objectives_report():
+    # (A1, B0) not stabilisable: the unstable mode 1.2 is not reached by the input.
+    model = jc.PolynomialModel(
+        [jnp.diag(jnp.array([1.2, 0.5]))], [jnp.array([[0.0], [1.0]])]
+    )
+    design = jc.LQRDesign(model, 1, u_max=5.0)
+    failed = design(jnp.eye(2), 0.01 * jnp.eye(1))
+    assert int(failed.status) == jc.DESIGN_FAILED
+    ok_model = jc.PolynomialModel(
+        [jnp.diag(jnp.array([0.9, 0.5]))], [jnp.eye(2)[:, :1] + 0.1]
+    )
+    ok = jc.LQRDesign(ok_model, 1)(jnp.eye(2), 0.01 * jnp.eye(1))
+    assert int(ok.status) == jc.SUCCESS
+    # A negative R fails the design too (it returned a zero controller silently).
+    neg = jc.LQRDesign(ok_model, 1)(jnp.eye(2), -0.01 * jnp.eye(1))
+    assert int(neg.status) == jc.DESIGN_FAILED
+    x0 = jnp.array([0.5, 0.0])
+    run = jc.rollout_plant(jc.systems.Duffing(), failed, x0, 10, 0.05)
+    assert int(run.status) == jc.DESIGN_FAILED
+    np.testing.assert_array_equal(run.states, jnp.broadcast_to(x0, (11, 2)))
+    np.testing.assert_array_equal(run.inputs, 0.0)
+    on_model = jc.rollout_model(model, failed, x0, 10)
+    assert int(on_model.status) == jc.DESIGN_FAILED
+    sc = jc.Scenarios(jnp.stack([x0, -x0]), jc.systems.Duffing())
+    summary = jc.summarise(sweep(failed, sc, 10, dt=0.05))
+    assert summary["counts"] == {"design_failed": 2} and summary["failure_rate"] == 1.0
+    objective = jc.quadratic_cost(0.05, failure_penalty=123.0)
+    runs = closed_loop_runs(failed, sc, 10, dt=0.05)
+    assert float(objective(runs)) == 123.0
+    assert jc.status_name(jc.DESIGN_FAILED) == "design_failed"
+    assert bool(jc.run_failed(jnp.asarray(jc.DESIGN_FAILED)))

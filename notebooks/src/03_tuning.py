@@ -56,12 +56,15 @@ print(
 # %%
 n_steps = 1000
 objective = jc.settling_cost(paper.TE)
+# One Tsit5 step per sample: at Te = 0.01 s within ~1e-13 of the adaptive default,
+# and much cheaper with gradients (the integrator of sweeps and tuning).
+fast = jc.Integrator.fixed_step()
 k_train, k_test = jax.random.split(jax.random.key(1))
 train = jc.Scenarios(jc.sample_initial_states(k_train, 16), plant)
 test = jc.Scenarios(jc.sample_initial_states(k_test, 32), plant)
 result = jc.tune_qr(
     design, objective, paper_weights, optax.adam(0.1), train, test,
-    n_steps=n_steps, dt=paper.TE, iterations=8,
+    n_steps=n_steps, dt=paper.TE, iterations=8, integrator=fast,
 )  # fmt: skip
 h = result.history
 print(f"held-out: paper Q, R {h.test_loss[0]:.1f} -> tuned {result.best_loss:.1f} "
@@ -80,7 +83,7 @@ axes[0].legend()
 one = test[:1]
 for name, w in (("paper Q, R", paper_weights), ("tuned Q, R", result.weights)):
     ctrl, _ = design.from_weights(w)
-    run = jc.closed_loop_runs(ctrl, one, n_steps, dt=paper.TE)
+    run = jc.closed_loop_runs(ctrl, one, n_steps, dt=paper.TE, integrator=fast)
     t = np.arange(n_steps + 1) * paper.TE
     axes[1].plot(t, run.states[0, :, 0], label=f"x1, {name}")
 axes[1].set_xlabel("t (s)")
@@ -94,11 +97,14 @@ fig.tight_layout()
 # plant per initial state; the same tuning and sweep code runs unchanged.
 
 # %%
-plants = jc.sample_params(jax.random.key(2), 32, plant, spread=0.2)
+plants = jc.sample_params(
+    jax.random.key(2), 32, plant, spread=0.2, fields=("m1", "m2", "k1", "k2")
+)
 robust_test = jc.Scenarios(test.x0s, plants)
 for name, w in (("paper Q, R", paper_weights), ("tuned Q, R", result.weights)):
     ctrl, _ = design.from_weights(w)
-    res = jc.sweep(ctrl, robust_test, n_steps, dt=paper.TE, objective=objective)
+    res = jc.sweep(ctrl, robust_test, n_steps, dt=paper.TE, objective=objective,
+                   integrator=fast)  # fmt: skip
     s = jc.summarise(res)
     median = s["value_quantiles"]["0.5"]
     print(
@@ -116,7 +122,8 @@ for name, w in (("paper Q, R", paper_weights), ("tuned Q, R", result.weights)):
 # %%
 grid = jc.initial_state_grid(3.0, 9)
 ctrl, _ = design.from_weights(result.weights)
-res = jc.sweep(ctrl, jc.Scenarios(grid, plant), n_steps, dt=paper.TE, chunk_size=64)
+res = jc.sweep(ctrl, jc.Scenarios(grid, plant), n_steps, dt=paper.TE, chunk_size=64,
+               integrator=fast)  # fmt: skip
 s = jc.summarise(res)
 print("statuses:", s["counts"], " success rate:", round(s["success_rate"], 3))
 plt.figure(figsize=(4, 3.5))

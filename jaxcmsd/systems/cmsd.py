@@ -1,4 +1,4 @@
-"""The coupled mass-spring-damper (CMSD) plant: parameters and eq. (21).
+"""The coupled mass-spring-damper (CMSD) plant of the paper: parameters and eq. (21).
 
 State ``X = (x1, Omega1, x2, Omega2)`` (displacements and velocities of the two masses),
 input ``U = (u1, u2)`` (a force on each mass). The continuous dynamics are eq. (21):
@@ -11,32 +11,31 @@ force of spring 1 vanishes at |x1| = sqrt(k1/mu1) ~ 1.55 m and beyond it the mas
 away in finite time. jaxcmsd keeps that sign (it is what the paper simulates).
 """
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
-from ._custom_types import Input, ScalarLike, State
-from ._linalg import expm
+from .._custom_types import Input, ScalarLike, State
+from .._system import AbstractSystem
 
 Convention = Literal["printed", "table3"]
 
 _FIELDS = ("m1", "m2", "k1", "k2", "delta1", "delta2", "mu1", "mu2")
 
 
-class CMSDParams(eqx.Module):
-    """Physical parameters of the CMSD of eq. (21); defaults are Table I as printed.
+class CMSDParams(AbstractSystem):
+    """The CMSD of eq. (21); the default parameters are the paper's Table I as printed.
 
     Every field is a pytree leaf, so a batch of plants is a `CMSDParams` whose fields
     are arrays with a leading batch axis (use `jax.vmap(..., in_axes=(0, ...))`), and
     gradients with respect to any parameter are available.
 
-    **Mass convention (ERRATA note 4).** With Table I as printed (``m2 = 2``) the
-    identified coefficients of the second mass are four times smaller than the paper's
-    Table III (e.g. ``a41 ~ 0.005`` against the printed ``0.0196``). Table III is
-    reproduced when the second equation of (21) is *multiplied* by ``m2`` instead of
-    divided, which is the same as ``m2 = 0.5``. The default is the equations as printed;
+    **Mass convention (docs/ERRATA.md, note 4).** With Table I as printed
+    (``m2 = 2``) the identified coefficients of the second mass are four times
+    smaller than the paper's Table III (e.g. ``a41 ~ 0.005`` against the printed
+    ``0.0196``). Table III is reproduced when the second equation of (21) is
+    *multiplied* by ``m2`` instead of divided, which is the same as ``m2 = 0.5``. The default is the equations as printed;
     `CMSDParams.paper("table3")` gives the convention that reproduces Table III.
 
     **Fields** (all scalars, SI units): `m1`, `m2` masses (kg); `k1`, `k2` linear
@@ -53,9 +52,14 @@ class CMSDParams(eqx.Module):
     mu1: ScalarLike = 1.0 / 6.0
     mu2: ScalarLike = 0.1
 
+    n_states: ClassVar[int] = 4
+    n_inputs: ClassVar[int] = 2
+    state_names: ClassVar[tuple[str, ...]] = ("x1", "Ω1", "x2", "Ω2")
+    input_names: ClassVar[tuple[str, ...]] = ("u1", "u2")
+
     @classmethod
     def paper(cls, convention: Convention = "printed") -> "CMSDParams":
-        """Table I in one of the two mass conventions (ERRATA note 4).
+        """Table I in one of the two mass conventions (docs/ERRATA.md, note 4).
 
         **Arguments:**
 
@@ -75,10 +79,6 @@ class CMSDParams(eqx.Module):
             f"convention must be 'printed' or 'table3', got {convention!r}"
         )
 
-    def astype(self, dtype) -> "CMSDParams":
-        """The same parameters as arrays of `dtype`."""
-        return jax.tree.map(lambda p: jnp.asarray(p, dtype), self)
-
     def check(self) -> "CMSDParams":
         """Return `self` with a runtime check (`eqx.error_if`) that every field is
         finite and both masses are positive; works under `jit` and `vmap`."""
@@ -96,6 +96,10 @@ class CMSDParams(eqx.Module):
                 )
             out[name] = value
         return CMSDParams(**out)
+
+    def vector_field(self, t, x: State, u: Input) -> State:
+        """Eq. (21) in first-order form (the plant is autonomous: `t` is unused)."""
+        return cmsd_vector_field(self, x, u)
 
 
 def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
@@ -119,7 +123,7 @@ def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
 
 
 def linearised_plant(params: CMSDParams, dtype=None):
-    """The continuous-time linearisation of eq. (21) at the origin.
+    """The continuous-time linearisation of eq. (21) at the origin, in closed form.
 
     **Arguments:**
 
@@ -127,7 +131,8 @@ def linearised_plant(params: CMSDParams, dtype=None):
     - `dtype`: floating dtype of the result (default: JAX's default float).
 
     **Returns:** `(A, B)` of shapes `(4, 4)` and `(4, 2)` with
-    ``dX/dt = A X + B U + O(|X|^3)``.
+    ``dX/dt = A X + B U + O(|X|^3)`` (equal to `params.linearise()`, which
+    differentiates eq. (21) instead; tested).
     """
     p = params
     zero = jnp.zeros((), dtype)
@@ -144,43 +149,3 @@ def linearised_plant(params: CMSDParams, dtype=None):
     )
     b = jnp.array([[0.0, 0.0], [1.0 / p.m1, 0.0], [0.0, 0.0], [0.0, 1.0 / p.m2]]) + zero
     return a, b
-
-
-def zoh_discretise(a, b, dt):
-    """Exact zero-order-hold discretisation of ``dX/dt = A X + B U``.
-
-    Uses the block matrix exponential ``expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]``
-    (Van Loan), so that ``X_{k+1} = Ad X_k + Bd U_k`` holds exactly for inputs held
-    constant over each sample interval. The exponential is plain JAX (no LAPACK), so
-    `zoh_discretise` can be vmapped (e.g. over sampled plants) and differentiated.
-
-    **Arguments:**
-
-    - `a`: shape `(n, n)`; `b`: shape `(n, m)`; `dt`: sample time > 0.
-
-    **Returns:** `(Ad, Bd)` of shapes `(n, n)` and `(n, m)`.
-
-    **Raises:** `ValueError` if the shapes of `a` and `b` do not fit.
-    """
-    a = jnp.asarray(a)
-    b = jnp.asarray(b)
-    if (
-        a.ndim != 2
-        or a.shape[0] != a.shape[1]
-        or b.ndim != 2
-        or b.shape[0] != a.shape[0]
-    ):
-        raise ValueError(
-            f"zoh_discretise needs a of shape (n, n) and b of shape (n, m); got "
-            f"a {a.shape} and b {b.shape}"
-        )
-    return _zoh(a, b, jnp.asarray(dt))
-
-
-@eqx.filter_jit  # one compiled program per shape: eager calls are then cheap
-def _zoh(a, b, dt):
-    n, m = b.shape
-    top = jnp.concatenate([a, b], axis=1)
-    block = jnp.concatenate([top, jnp.zeros((m, n + m), top.dtype)], axis=0)
-    e = expm(block * dt)
-    return e[:n, :n], e[:n, n:]

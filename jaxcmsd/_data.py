@@ -1,16 +1,13 @@
-"""Identification experiments: a plant, an input, and the sampled states it produces."""
+"""Data: a sampled experiment (`Dataset`), measurement noise, and running any system
+on an input to produce one."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._plant import CMSDParams, Convention
-from ._signals import paper_input
 from ._simulate import simulate_plant
-
-#: The paper's initial state X0 = (x1, Omega1, x2, Omega2) (Section IV-A-2).
-PAPER_X0 = (0.7, 0.0, 0.1, 0.0)
+from ._system import AbstractSystem
 
 
 class Dataset(eqx.Module):
@@ -19,17 +16,17 @@ class Dataset(eqx.Module):
 
     **Fields:**
 
-    - `states`: measured states, shape `(N+1, 4)` (with measurement noise, if any).
-    - `inputs`: inputs, shape `(N, 2)`.
+    - `states`: measured states, shape `(N+1, n)` (with measurement noise, if any).
+    - `inputs`: inputs, shape `(N, m)`.
     - `dt`: sample time (s), scalar.
-    - `clean_states`: the noise-free states, shape `(N+1, 4)` (equal to `states` for
+    - `clean_states`: the noise-free states, shape `(N+1, n)` (equal to `states` for
       a noise-free experiment).
     """
 
-    states: Float[Array, "N+1 4"]
-    inputs: Float[Array, "N 2"]
+    states: Float[Array, "N+1 n"]
+    inputs: Float[Array, "N m"]
     dt: Float[Array, ""]
-    clean_states: Float[Array, "N+1 4"]
+    clean_states: Float[Array, "N+1 n"]
 
     def __init__(self, states, inputs, dt, clean_states=None):
         states = jnp.asarray(states)
@@ -68,7 +65,7 @@ class Dataset(eqx.Module):
 def add_measurement_noise(dataset: Dataset, std, key) -> Dataset:
     """Add white Gaussian measurement noise of standard deviation `std` to the states.
 
-    **Arguments:** `dataset`, a `Dataset`; `std` >= 0 (scalar, or shape `(4,)` per
+    **Arguments:** `dataset`, a `Dataset`; `std` >= 0 (scalar, or shape `(n,)` per
     state); `key`, a `jax.random` key.
 
     **Returns:** a `Dataset` whose `states` are noisy and `clean_states` are not.
@@ -85,7 +82,7 @@ def add_measurement_noise(dataset: Dataset, std, key) -> Dataset:
 
 
 def run_experiment(
-    params: CMSDParams,
+    params: AbstractSystem,
     x0,
     u,
     dt,
@@ -98,7 +95,8 @@ def run_experiment(
 
     **Arguments:**
 
-    - `params`: a `CMSDParams`; `x0`: shape `(4,)`; `u`: shape `(N, 2)`; `dt` > 0.
+    - `params`: any [`jaxcmsd.AbstractSystem`][]; `x0`: shape `(n,)`; `u`: shape
+      `(N, m)`; `dt` > 0.
     - `noise_std`: standard deviation of additive measurement noise on the states.
     - `key`: a `jax.random` key, required when `noise_std` is not zero.
     - `simulate_kwargs`: passed to [`jaxcmsd.simulate_plant`][] (solver, tolerances).
@@ -115,41 +113,3 @@ def run_experiment(
     if key is None:
         raise ValueError("key is required when noise_std is not zero")
     return add_measurement_noise(data, noise_std, key)
-
-
-def paper_experiment(
-    params: CMSDParams | None = None,
-    *,
-    convention: Convention = "printed",
-    n_samples: int = 3000,
-    dt: float = 0.01,
-    x0=PAPER_X0,
-    noise_std=0.0,
-    key=None,
-    dtype=None,
-    **simulate_kwargs,
-) -> Dataset:
-    """The paper's identification experiment (Section IV-A-3).
-
-    Inputs ``u1 = sin(k pi Te)/3``, ``u2 = sin(k pi Te)/5``, ``Te = 0.01 s``,
-    ``N = 3000``, from ``X0 = (0.7, 0, 0.1, 0)``. Note that ``u2 = 0.6 u1``: this
-    experiment is not persistently exciting (ERRATA note 7).
-
-    **Arguments:**
-
-    - `params`: the plant; default `CMSDParams.paper(convention)`.
-    - `convention`: `"printed"` (default) or `"table3"` (ERRATA note 4); ignored when
-      `params` is given.
-    - `n_samples`, `dt`, `x0`: the experiment, defaulting to the paper's.
-    - `noise_std`, `key`: optional additive measurement noise.
-    - `dtype`: floating dtype (default: JAX's default float).
-    - `simulate_kwargs`: passed to [`jaxcmsd.simulate_plant`][].
-
-    **Returns:** a `Dataset` with `.states` `(N+1, 4)`, `.inputs` `(N, 2)`, `.dt`.
-    """
-    params = CMSDParams.paper(convention) if params is None else params
-    u = paper_input(n_samples, dt, dtype)
-    x0 = jnp.asarray(x0, u.dtype)
-    return run_experiment(
-        params, x0, u, dt, noise_std=noise_std, key=key, **simulate_kwargs
-    )

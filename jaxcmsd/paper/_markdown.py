@@ -1,7 +1,9 @@
 """`report.md`: the numbers of `report.json` as tables a reader can check, paper
 beside ours, with the disagreements stated."""
 
-from . import paper
+from ._constants import STATE_NAMES, TABLE3_ITERATIONS
+
+__all__ = ["report_markdown"]
 
 
 def _g(x, digits=4) -> str:
@@ -70,7 +72,7 @@ def _table3_section(t3) -> str:
         )
     head = (
         ["coefficient"]
-        + [f"paper k={k}" for k in paper.TABLE3_ITERATIONS]
+        + [f"paper k={k}" for k in TABLE3_ITERATIONS]
         + [f"ours k={k}" for k in ks]
     )
     printed = ", ".join(
@@ -109,7 +111,7 @@ def _beyond_section(b) -> str:
         v = e["validation"]
         rows.append(
             [key, e["n_params"], e["rank"], _g(e["condition"])]
-            + [_g(v[s]["free_run"]["vaf"], 8) for s in paper.STATE_NAMES]
+            + [_g(v[s]["free_run"]["vaf"], 8) for s in STATE_NAMES]
             + [_g(e["B0_relative_error"], 3)]
         )
     ex = b["excitation"]
@@ -121,7 +123,7 @@ def _beyond_section(b) -> str:
         "exact ZOH discretisation of the linearised plant.\n\n"
         + _table(
             ["structure", "params/state", "rank", "condition"]
-            + [f"free-run VAF {s} %" for s in paper.STATE_NAMES]
+            + [f"free-run VAF {s} %" for s in STATE_NAMES]
             + ["B0 rel. error"],
             rows,
         )

@@ -1,4 +1,5 @@
-"""Safe files: atomic writes, NumPy archives without pickle, JSON.
+"""Safe files: atomic writes, NumPy archives without pickle, JSON (public:
+`jaxcmsd.io`, for applications that write their own files the same way).
 
 Every file is written to a temporary name in the destination folder and moved into
 place with `os.replace`, so an interrupted run never leaves a half-written file under
@@ -14,10 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ._version import __version__
+
 FORMAT_KEY = "__jaxcmsd__"
 
 
-def _atomic_write(path: Path, write) -> Path:
+def atomic_write(path: Path, write) -> Path:
+    """Write a file by `write(f)` (binary) to a temporary name beside `path`, fsync,
+    then move it into place (`os.replace`): never a half-written file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -40,14 +45,12 @@ def save_npz(path, arrays: dict, meta: dict | None = None) -> Path:
     `meta` (JSON-serialisable) is stored as a JSON string under ``__jaxcmsd__``
     together with the library version, so the file loads without pickle.
     """
-    from . import __version__
-
     if FORMAT_KEY in arrays:
         raise ValueError(f"{FORMAT_KEY!r} is a reserved array name")
     header = json.dumps({"version": __version__, "meta": meta or {}})
     payload = {k: np.asarray(v) for k, v in arrays.items()}
     payload[FORMAT_KEY] = np.asarray(header)
-    return _atomic_write(path, lambda f: np.savez_compressed(f, **payload))
+    return atomic_write(path, lambda f: np.savez_compressed(f, **payload))
 
 
 def load_npz(path) -> tuple[dict, dict]:
@@ -91,4 +94,4 @@ def load_npz(path) -> tuple[dict, dict]:
 def save_json(path, obj) -> Path:
     """Write `obj` as indented JSON, atomically (NaN/inf are refused)."""
     text = json.dumps(obj, indent=2, allow_nan=False, sort_keys=False) + "\n"
-    return _atomic_write(path, lambda f: f.write(text.encode()))
+    return atomic_write(path, lambda f: f.write(text.encode()))

@@ -1,16 +1,50 @@
-"""The paper's printed constants, kept apart from the algorithms.
+"""The paper's numbers, in one place: its printed constants and the settings of the
+reproduction's studies, kept apart from the algorithms.
 
-Everything here is transcribed from the paper as printed, errors included; the report
-sets our numbers beside these. See ERRATA notes 3, 4, 9 and 10 for what is wrong.
+The printed constants are transcribed from the paper as printed, errors included; the
+report sets our numbers beside them, and docs/ERRATA.md (notes 3, 4, 9 and 10) says
+what is wrong with them. The settings below them are the reproduction's own choices,
+each stated once here and used by every study.
 """
 
 import numpy as np
+
+__all__ = [
+    "A2_COLUMNS",
+    "CONTROL_CONVENTION",
+    "K1",
+    "K2",
+    "MULTISINE",
+    "N_SAMPLES",
+    "P0",
+    "PERTURBED_FIELDS",
+    "Q_PAPER",
+    "R_PAPER",
+    "STATE_NAMES",
+    "TABLE2",
+    "TABLE3_A",
+    "TABLE3_B0",
+    "TABLE3_B1_AS_PRINTED",
+    "TABLE3_ITERATIONS",
+    "TE",
+    "TUNING_EXTENT",
+    "TUNING_HORIZON_S",
+    "TUNING_SPREAD",
+    "TUNING_U_MAX",
+    "X0",
+    "table3_matrices",
+]
+
+# --- Printed in the paper -------------------------------------------------------
 
 #: Sample time Te (s), number of samples and initial state of Section IV-A-2/3.
 TE = 0.01
 N_SAMPLES = 3000
 X0 = (0.7, 0.0, 0.1, 0.0)
 STATE_NAMES = ("x1", "Ω1", "x2", "Ω2")
+
+#: The RLS prior of the paper's identification: ``P0 = 1e6 I``, ``theta0 = 0``.
+P0 = 1e6
 
 #: Table II, (MSE, VAF %) per state, as printed.
 TABLE2 = {
@@ -78,8 +112,8 @@ TABLE3_B0 = {
 
 #: Table III, B1 part, *as printed*: the rows are garbled (b^2_23 appears twice, most
 #: entries are missing), so they are kept as a list of (printed label, values) and
-#: never assembled into a matrix (ERRATA note 10). Label "b1_rc" multiplies u1·X_c in
-#: row r, "b2_rc" multiplies u2·X_c.
+#: never assembled into a matrix (docs/ERRATA.md, note 10). Label "b1_rc" multiplies
+#: u1·X_c in row r, "b2_rc" multiplies u2·X_c.
 TABLE3_B1_AS_PRINTED = (
     ("b1_11", (1.4001e-6, 1.2392e-6, 1.1519e-6)),
     ("b1_12", (6.3145e-6, 6.4188e-6, 6.5700e-6)),
@@ -137,3 +171,32 @@ def table3_matrices(k: int = 3000):
             a2[r - 1, col] = TABLE3_A.get(f"a{r}{c}", (0.0, 0.0, 0.0))[j]
     b0 = np.array([[TABLE3_B0[f"b0_{r}{c}"][j] for c in (1, 2)] for r in range(1, 5)])
     return a1, a2, b0
+
+
+# --- The reproduction's settings (not printed) -------------------------------------
+
+#: The LQR weights that reproduce the printed K1, ``Q = I4``, ``R = 0.01 I2``: the
+#: paper does not give them, only ``Q/R = 100`` matters (docs/ERRATA.md, note 5).
+Q_PAPER = np.eye(4)
+R_PAPER = 0.01 * np.eye(2)
+
+#: The plant convention of every closed loop (control and tuning studies): the one
+#: Table III was identified on (docs/ERRATA.md, note 4), so that the printed gains act
+#: on the plant they were made for.
+CONTROL_CONVENTION = "table3"
+
+#: The persistently exciting input used beyond the paper: a random-phase multisine
+#: per channel (chosen so that both mass conventions stay well inside the springs'
+#: wells: max |x| < 0.9 m).
+MULTISINE = dict(n_tones=39, f_max=3.0, amplitude=0.5)
+
+#: The tuning study: inputs saturated at ``|u_i| <= TUNING_U_MAX`` (N), initial
+#: displacements uniform in ``+-TUNING_EXTENT`` (m) at rest, a horizon of
+#: ``TUNING_HORIZON_S`` (s); its robust objective draws the plant parameters
+#: `PERTURBED_FIELDS` (both masses, both linear stiffnesses) within
+#: ``+-TUNING_SPREAD`` of nominal.
+TUNING_U_MAX = 5.0
+TUNING_EXTENT = 2.0
+TUNING_HORIZON_S = 10.0
+TUNING_SPREAD = 0.2
+PERTURBED_FIELDS = ("m1", "m2", "k1", "k2")

@@ -1,5 +1,6 @@
-"""The `jaxcmsd reproduce` pipeline: run the paper's study stage by stage and write
-the data, the figures and `report.json` into one folder."""
+"""The reproduction pipeline (``jaxcmsd reproduce``): run the paper's studies stage by
+stage, turn their typed results into ``report.json``, and write the data, the figures,
+``report.json`` and ``report.md`` into one folder."""
 
 import dataclasses
 import platform
@@ -7,13 +8,19 @@ import sys
 import time
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _studies, paper
-from ._io import _atomic_write, save_json, save_npz
-from ._plant import CMSDParams
+import jaxcmsd as jc
+from jaxcmsd.io import atomic_write, save_json, save_npz
+from jaxcmsd.systems import CMSDParams
+
+from . import _control_studies as cs, _studies, _tuning_study as tst
+from ._constants import CONTROL_CONVENTION
+
+__all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,6 +76,26 @@ class ReproduceConfig:
             )
 
 
+def _is_result(x) -> bool:
+    """A study's result: a plain dataclass instance (not a pytree like eqx.Module)."""
+    return dataclasses.is_dataclass(x) and not isinstance(x, (type, eqx.Module))
+
+
+def _block_until_ready(out):
+    """Wait for every array in `out`, also inside the studies' dataclasses (which
+    `jax.block_until_ready` sees as leaves), so that a stage's time is its own."""
+
+    def arrays(x):
+        if not _is_result(x):
+            return x
+        return [
+            jax.tree.map(arrays, getattr(x, f.name), is_leaf=_is_result)
+            for f in dataclasses.fields(x)
+        ]
+
+    jax.block_until_ready(jax.tree.map(arrays, out, is_leaf=_is_result))
+
+
 class _Stages:
     """Prints each stage as it starts and ends, with its time; keeps the timings."""
 
@@ -80,22 +107,20 @@ class _Stages:
         print(f"[jaxcmsd] {name} ...", end="", flush=True, file=self.stream)
         start = time.perf_counter()
         out = fn(*args, **kwargs)
-        out = jax.block_until_ready(out)
+        _block_until_ready(out)
         elapsed = time.perf_counter() - start
         self.timings[name] = round(elapsed, 3)
         print(f" done in {elapsed:.2f} s", flush=True, file=self.stream)
         return out
 
 
-def _versions():
+def _versions() -> dict:
     import diffrax
     import equinox
     import optax
 
-    from . import __version__
-
     return {
-        "jaxcmsd": __version__,
+        "jaxcmsd": jc.__version__,
         "python": platform.python_version(),
         "jax": jax.__version__,
         "diffrax": diffrax.__version__,
@@ -111,10 +136,95 @@ def _params_json(params: CMSDParams) -> dict:
     return {f.name: float(getattr(params, f.name)) for f in dataclasses.fields(params)}
 
 
+def experiment_file(convention: str) -> str:
+    """The file name of the paper's experiment in `convention`."""
+    return f"paper_experiment_{convention}.npz"
+
+
+def _experiment_json(ident: _studies.PaperIdentification) -> dict:
+    states = np.asarray(ident.dataset.states)
+    return {
+        "params": _params_json(CMSDParams.paper(ident.convention)),
+        "file": experiment_file(ident.convention),
+        "max_abs_state": np.max(np.abs(states), axis=0).tolist(),
+        "final_state": states[-1].tolist(),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class Reproduction:
+    """Everything a reproduction computed, as the studies' typed results.
+
+    **Fields:** `config`; `identifications` (mass convention -> the paper's
+    experiment and its identification); `beyond_paper`; `noise_study`;
+    `multisine_models` (of the control study); `gains`; `closed_loop`;
+    `region_of_attraction`; `tuning`; `figures` (report name -> file name);
+    `timings` (stage -> seconds); `versions`. `to_json()` is ``report.json``.
+    """
+
+    config: ReproduceConfig
+    identifications: dict[str, _studies.PaperIdentification]
+    beyond_paper: _studies.BeyondPaper
+    noise_study: _studies.NoiseStudy
+    multisine_models: cs.MultisineModels
+    gains: cs.Gains
+    closed_loop: cs.PaperLoop
+    region_of_attraction: cs.RegionOfAttractionStudy
+    tuning: tst.TuningComparison
+    figures: dict[str, str]
+    timings: dict[str, float]
+    versions: dict[str, str]
+
+    def to_json(self) -> dict:
+        """The report, as written to ``report.json``."""
+        idents = self.identifications
+        diagnostics = {c: i.diagnostics.to_json() for c, i in idents.items()}
+        diagnostics["explanation"] = _DIAGNOSTICS_EXPLANATION
+        return {
+            "experiment": {c: _experiment_json(i) for c, i in idents.items()},
+            "table2": {c: _studies.table2(i).to_json() for c, i in idents.items()},
+            "table3": {c: _studies.table3(i).to_json() for c, i in idents.items()},
+            "diagnostics": diagnostics,
+            "beyond_paper": self.beyond_paper.to_json(),
+            "noise_study": self.noise_study.to_json(),
+            "K1": self.gains.k1.to_json(),
+            "K2": self.gains.k2.to_json(),
+            "closed_loop": self.closed_loop.to_json(),
+            "region_of_attraction": self.region_of_attraction.to_json(),
+            "tuning": [o.to_json() for o in self.tuning.objectives],
+            "tuning_setup": {
+                **self.tuning.setup.to_json(),
+                "finding": self.tuning.finding,
+            },
+            "figures": dict(self.figures),
+            "timings": dict(self.timings),
+            "versions": dict(self.versions),
+            "config": dataclasses.asdict(self.config),
+        }
+
+
+#: The designs of the paper's closed loop (Figures 4-5) and of the region of
+#: attraction, among `designs_for`'s.
+_LOOP_DESIGNS = (
+    "printed K1",
+    "printed K1 + printed K2",
+    "printed K1 + our K2",
+    "printed K1 + K2 of the paper-experiment model",
+)
+_ROA_DESIGNS = (
+    "printed K1",
+    "printed K1 + printed K2",
+    "paper-structure model: K1 + K2",
+    "degree-3 model: K1",
+    "degree-3 model: K1 + K2 + K3",
+)
+
+
 def reproduce(
     out_dir, config: ReproduceConfig = ReproduceConfig(), stream=None
-) -> dict:
-    """Run the pipeline and write its files into `out_dir`; return the report dict.
+) -> Reproduction:
+    """Run the pipeline and write its files into `out_dir`; return its results
+    (`Reproduction.to_json()` is what ``report.json`` holds).
 
     Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
     ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
@@ -136,7 +246,7 @@ def reproduce(
     n = config.n_samples
 
     # 1. The paper's experiment and identification, in both mass conventions.
-    idents, experiment = {}, {}
+    idents = {}
     for convention in ("printed", "table3"):
         ident = stages.run(
             f"paper experiment + RLS, paper structure ({convention} convention)",
@@ -147,27 +257,17 @@ def reproduce(
         )
         idents[convention] = ident
         data = ident.dataset
-        params = CMSDParams.paper(convention)
-        fname = f"paper_experiment_{convention}.npz"
         save_npz(
-            out / fname,
+            out / experiment_file(convention),
             {"states": data.states, "inputs": data.inputs, "dt": data.dt},
-            meta={"convention": convention, "params": _params_json(params)},
+            meta={
+                "convention": convention,
+                "params": _params_json(CMSDParams.paper(convention)),
+            },
         )
-        states = np.asarray(data.states)
-        experiment[convention] = {
-            "params": _params_json(params),
-            "file": fname,
-            "max_abs_state": np.max(np.abs(states), axis=0).tolist(),
-            "final_state": states[-1].tolist(),
-        }
-    table2 = {c: _studies.table2(i) for c, i in idents.items()}
-    table3 = {c: _studies.table3(i) for c, i in idents.items()}
-    diagnostics = {c: i.diagnostics.to_json() for c, i in idents.items()}
-    diagnostics["explanation"] = _DIAGNOSTICS_EXPLANATION
 
     # 2. Beyond the paper: persistently exciting input, degree-3 structure, noise.
-    beyond, _, models = stages.run(
+    beyond = stages.run(
         "multisine identification, degree 3 vs paper structure",
         _studies.beyond_paper,
         "printed",
@@ -186,8 +286,6 @@ def reproduce(
     )
 
     # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
-    from . import _control_studies as cs
-
     ms_models = stages.run(
         "multisine identification on the Table III plant: paper structure, degree 3",
         cs.multisine_models,
@@ -197,59 +295,37 @@ def reproduce(
     gains = stages.run(
         "design: dlqr K1 (eq. (18)), Kronecker gains K2, K3 (eq. (20))",
         cs.gains,
-        idents[cs.CONVENTION].model,
+        idents[CONTROL_CONVENTION].model,
         ms_models,
         dtype,
     )
     designs = cs.designs_for(gains)
-    loop_designs = {
-        k: designs[k]
-        for k in (
-            "printed K1",
-            "printed K1 + printed K2",
-            "printed K1 + our K2",
-            "printed K1 + K2 of the paper-experiment model",
-        )
-    }
-    closed_loop, loop_runs = stages.run(
+    closed_loop = stages.run(
         "the paper's closed loop on the true plant",
         cs.paper_loop,
-        loop_designs,
+        {k: designs[k] for k in _LOOP_DESIGNS},
         config.control_steps,
         dtype,
     )
-    roa_designs = {
-        k: designs[k]
-        for k in (
-            "printed K1",
-            "printed K1 + printed K2",
-            "paper-structure model: K1 + K2",
-            "degree-3 model: K1",
-            "degree-3 model: K1 + K2 + K3",
-        )
-    }
-    roa, (roa_grid, roa_maps) = stages.run(
+    region = stages.run(
         f"region of attraction ({config.roa_grid}x{config.roa_grid} grid x "
-        f"{len(roa_designs)} designs, vmapped)",
+        f"{len(_ROA_DESIGNS)} designs, vmapped)",
         cs.region_of_attraction,
-        roa_designs,
+        {k: designs[k] for k in _ROA_DESIGNS},
         config.roa_grid,
         config.roa_extent,
         config.control_steps,
         dtype,
     )
-    roa["finding"] = cs.roa_finding(roa)
 
     # 4. Tuning Q, R by gradient descent against the paper's weights.
-    from . import _tuning_study as tst
-
-    tuning, tuning_setup, tuning_figs = stages.run(
+    tuning = stages.run(
         f"tuning Q, R by Adam on the true plant (3 objectives x "
         f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
         f"{config.tuning_test} validation + test states, {config.tuning_iterations} "
         "steps)",
         tst.tuning_comparison,
-        ms_models["paper_structure"],
+        ms_models.paper_structure,
         n_train=config.tuning_train,
         n_test=config.tuning_test,
         iterations=config.tuning_iterations,
@@ -260,100 +336,41 @@ def reproduce(
     )
 
     # 5. Figures.
-    from ._plots import (
-        plot_closed_loop_states,
-        plot_control_signals,
-        plot_identification,
-        plot_open_loop,
-        plot_region_of_attraction,
-        plot_tuning_history,
+    from ._figures import write_figures
+
+    figures = stages.run(
+        "figures",
+        write_figures,
+        out,
+        identifications=idents,
+        beyond=beyond,
+        closed_loop=closed_loop,
+        region=region,
+        tuning=tuning,
+        control_steps=config.control_steps,
     )
-
-    paper_ident = idents["printed"]
-    data = paper_ident.dataset
-    runs = {
-        "paper structure, RLS on the paper's input": paper_ident.model.simulate(
-            data.states[0], data.inputs, return_status=True
-        )[0],
-        "degree 3, RLS on a multisine": models["degree3_unique_B1"].simulate(
-            data.states[0], data.inputs, return_status=True
-        )[0],
-    }
-
-    def figures():
-        plot_open_loop(
-            {f"{c} convention": i.dataset for c, i in idents.items()},
-            out / "fig_open_loop.png",
-        )
-        for state, fname, label in ((0, "fig2_x1.png", "x1"), (2, "fig3_x2.png", "x2")):
-            plot_identification(
-                data.ts,
-                data.states,
-                runs,
-                state,
-                out / fname,
-                f"Open loop {label}: plant vs free-run models (printed convention)",
-            )
-
-        loop_ts = np.arange(config.control_steps + 1) * paper.TE
-        # Failed runs (they escape: |u| ~ 1e10) would flatten the others' curves;
-        # they are in the report's table.
-        shown = {k: r for k, r in loop_runs.items() if int(r.status) == 0}
-        plot_control_signals(loop_ts, shown, out / "fig4_control.png")
-        plot_closed_loop_states(loop_ts, shown, out / "fig5_closed_loop.png")
-        plot_region_of_attraction(
-            roa_grid,
-            roa_maps,
-            out / "fig_region_of_attraction.png",
-            horizon_s=config.control_steps * paper.TE,
-        )
-        plot_tuning_history(tuning_figs["histories"], out / "fig_tuning_history.png")
-        traj = tuning_figs["trajectories"]
-        n_traj = next(iter(traj.values())).inputs.shape[1]
-        plot_closed_loop_states(
-            np.arange(n_traj + 1) * paper.TE,
-            {k: jax.tree.map(lambda a: a[0], r) for k, r in traj.items()},
-            out / "fig_tuning_trajectories.png",
-            "Settling objective: paper vs tuned Q, R (a test-set initial state)",
-        )
-
-    stages.run("figures", figures)
     stages.timings["total"] = round(time.perf_counter() - start, 3)
-    report = {
-        "experiment": experiment,
-        "table2": table2,
-        "table3": table3,
-        "diagnostics": diagnostics,
-        "beyond_paper": beyond,
-        "noise_study": noise,
-        "K1": gains["json"],
-        "K2": gains["k2_json"],
-        "closed_loop": closed_loop,
-        "region_of_attraction": roa,
-        "tuning": tuning,
-        "tuning_setup": {**tuning_setup, "finding": tst.tuning_finding(tuning)},
-        "figures": {
-            "open_loop": "fig_open_loop.png",
-            "fig2_x1": "fig2_x1.png",
-            "fig3_x2": "fig3_x2.png",
-            "fig4_control": "fig4_control.png",
-            "fig5_closed_loop": "fig5_closed_loop.png",
-            "region_of_attraction": "fig_region_of_attraction.png",
-            "tuning_history": "fig_tuning_history.png",
-            "tuning_trajectories": "fig_tuning_trajectories.png",
-        },
-        "timings": stages.timings,
-        "versions": _versions(),
-        "config": dataclasses.asdict(config),
-    }
+    result = Reproduction(
+        config=config,
+        identifications=idents,
+        beyond_paper=beyond,
+        noise_study=noise,
+        multisine_models=ms_models,
+        gains=gains,
+        closed_loop=closed_loop,
+        region_of_attraction=region,
+        tuning=tuning,
+        figures=dict(figures),
+        timings=dict(stages.timings),
+        versions=_versions(),
+    )
+    report = result.to_json()
     save_json(out / "report.json", report)
     from ._markdown import report_markdown
 
-    _atomic_write(
-        out / "report.md", lambda f: f.write(report_markdown(report).encode())
-    )
+    atomic_write(out / "report.md", lambda f: f.write(report_markdown(report).encode()))
     print(f"[jaxcmsd] wrote {out / 'report.json'} and {out / 'report.md'}", file=stream)
-    return report
+    return result
 
 
 _DIAGNOSTICS_EXPLANATION = (

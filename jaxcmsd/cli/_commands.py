@@ -1,18 +1,22 @@
 """The command line's pipeline subcommands: `simulate`, `identify`, `design`, `sweep`
 and `tune`, each from files to files.
 
-The files are the saved results of `jaxcmsd._saved` (a dataset, a model, gains), so
-that one command's output is the next one's input:
+The files are the saved results of `jaxcmsd.save_dataset`, `jaxcmsd.save_model` and
+`jaxcmsd.save_gains`, so that one command's output is the next one's input:
 
     simulate -> data.npz -> identify -> model.npz -> design -> gains.npz -> sweep
                                         model.npz -> tune -> tuned.json (+ gains.npz)
 
-Each saved result records in its header the command and the options that produced
-it. Every mistake in the arguments or the input files raises `_UserError`, which the
-command line turns into one line on stderr and exit code 2; the checks come before
-any computation, so a mistake costs no compile time.
+The true plant of `simulate`, `sweep` and `tune` is any shipped system (``--system``,
+default the paper's CMSD) with parameters set by ``--param``; shapes (inputs, states,
+models, gains) come from it. Each saved result records in its header the command and
+the options that produced it. Every mistake in the arguments or the input files
+raises `UserError` (`jaxcmsd.cli._args`), which the command line turns into one line
+on stderr and exit code 2; the checks come before any computation, so a mistake costs
+no compile time.
 
-The parsers (options, defaults, help) are in `jaxcmsd.cli`.
+The parsers (options, defaults, help) are in `jaxcmsd.cli`. Only the public API of
+jaxcmsd is used here.
 """
 
 import csv
@@ -26,113 +30,24 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _status as st
-from ._controllers import PolynomialController
-from ._design import LQRDesign
-from ._diagnostics import regressor_diagnostics
-from ._experiments import Dataset
-from ._identify import evaluate_model, identify
-from ._io import FORMAT_KEY, save_json
-from ._objectives import quadratic_cost, settling_cost
-from ._plant import _FIELDS, CMSDParams
-from ._saved import (
-    load_dataset,
-    load_gains,
-    load_model,
-    read_header,
-    save_dataset,
-    save_gains,
-    save_model,
+import jaxcmsd as jc
+from jaxcmsd.io import FORMAT_KEY, save_json
+
+from . import _args
+from ._args import (
+    UserError,
+    at_least as _at_least,
+    floats as _floats,
+    load as _load,
+    out_path as _out,
+    positive as _positive,
+    save as _save,
+    u_max as _u_max,
 )
-from ._scenarios import Scenarios, initial_state_grid, sample_initial_states
-from ._signals import multisine, paper_input
-from ._simulate import simulate_plant
-from ._structure import Structure
-from ._studies import multisine_design
-from ._sweep import summarise, sweep
-from ._tuning import tune_qr
-from ._weights import DiagonalWeights
 
-_STATE_NAMES = ("x1", "Omega1", "x2", "Omega2")
-
-
-class _UserError(Exception):
-    """A mistake in the command line or its inputs: one line, non-zero exit."""
-
-
-# --- Checking arguments ------------------------------------------------------------
-
-
-def _floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
-    """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
-    try:
-        values = np.array([float(v) for v in text.split(",")], np.float64)
-    except ValueError:
-        raise _UserError(
-            f"{flag} {text}: expected comma-separated numbers, e.g. 1,0.5"
-        ) from None
-    if size is not None and values.size != size:
-        raise _UserError(f"{flag} {text}: expected {size} numbers, got {values.size}")
-    if not np.all(np.isfinite(values)):
-        raise _UserError(f"{flag} {text}: the numbers must be finite")
-    return values
-
-
-def _positive(value, flag: str):
-    if not np.isfinite(value) or value <= 0:
-        raise _UserError(f"{flag} {value}: must be a finite number > 0")
-    return value
-
-
-def _at_least(value: int, low: int, flag: str) -> int:
-    if value < low:
-        raise _UserError(f"{flag} {value}: must be >= {low}")
-    return value
-
-
-def _u_max(value):
-    if value is not None and (not np.isfinite(value) or value < 0):
-        raise _UserError(f"--u-max {value}: must be a finite number >= 0")
-    return value
-
-
-def _out(path, flag: str = "--out") -> Path:
-    path = Path(path)
-    if path.is_dir():
-        raise _UserError(f"{flag} {path}: is a folder; give a file name")
-    return path
-
-
-def _load(loader, path, flag: str):
-    """`loader(path)` with its errors (missing, foreign, tampered, wrong kind, other
-    version, malformed) as one-line user errors naming the option."""
-    try:
-        return loader(path)
-    except (OSError, ValueError) as e:
-        raise _UserError(f"{flag} {e}") from None
-
-
-def _save(saver, path, flag: str, *args, **kwargs) -> None:
-    try:
-        saver(path, *args, **kwargs)
-    except OSError as e:
-        raise _UserError(f"{flag} {path}: cannot write ({e.strerror or e})") from None
-
-
-def _plant(convention: str) -> CMSDParams:
-    return CMSDParams.paper(convention)  # argparse has checked the choice
-
-
-def _params_json(params: CMSDParams) -> dict:
-    return {f: float(getattr(params, f)) for f in _FIELDS}
-
-
-def _require_cmsd(n: int, m: int, flag: str, path) -> None:
-    if (n, m) != (4, 2):
-        raise _UserError(
-            f"{flag} {path}: has n={n} states and m={m} inputs; the CMSD plant has "
-            "n=4 and m=2"
-        )
+#: The paper's initial state X0 (`jaxcmsd.paper.PAPER_X0`), the default of
+#: ``simulate --x0`` for the CMSD.
+_CMSD_X0 = "0.7,0,0.1,0"
 
 
 def _jsonable(x):
@@ -159,13 +74,19 @@ def _row(values) -> str:
 # --- simulate --------------------------------------------------------------------
 
 
-def _read_csv_inputs(path: Path) -> np.ndarray:
+def _numbers(m: int) -> str:
+    return {1: "one number", 2: "two numbers"}.get(m, f"{m} numbers")
+
+
+def _read_csv_inputs(path: Path, names: tuple[str, ...]) -> np.ndarray:
+    m = len(names)
+    columns = ",".join(names)
     rows = []
     try:
         with open(path, newline="", encoding="utf-8") as f:
             lines = list(enumerate(csv.reader(f), start=1))
     except UnicodeDecodeError:
-        raise _UserError(f"--inputs {path}: not a UTF-8 text (CSV) file") from None
+        raise UserError(f"--inputs {path}: not a UTF-8 text (CSV) file") from None
     for number, cells in lines:
         cells = [c.strip() for c in cells]
         if not any(cells) or cells[0].startswith("#"):
@@ -173,20 +94,21 @@ def _read_csv_inputs(path: Path) -> np.ndarray:
         try:
             values = [float(c) for c in cells]
         except ValueError:
-            if not rows and len(cells) == 2:
+            if not rows and len(cells) == m:
                 continue  # a header line, e.g. "u1,u2"
-            raise _UserError(
-                f"--inputs {path} line {number}: expected two numbers (u1,u2), got "
-                f"{','.join(cells)!r}"
+            raise UserError(
+                f"--inputs {path} line {number}: expected {_numbers(m)} ({columns}), "
+                f"got {','.join(cells)!r}"
             ) from None
-        if len(values) != 2:
-            raise _UserError(
-                f"--inputs {path} line {number}: expected 2 columns (u1,u2), got "
-                f"{len(values)}"
+        if len(values) != m:
+            raise UserError(
+                f"--inputs {path} line {number}: expected {m} column{'s' * (m != 1)} "
+                f"({columns}), "
+                f"got {len(values)}"
             )
         rows.append(values)
     if not rows:
-        raise _UserError(f"--inputs {path}: no input rows")
+        raise UserError(f"--inputs {path}: no input rows")
     return np.asarray(rows, np.float64)
 
 
@@ -202,142 +124,195 @@ def _read_npz_inputs(path: Path) -> np.ndarray:
             elif "inputs" in names:
                 inputs = f["inputs"]
             else:
-                raise _UserError(
+                raise UserError(
                     f"--inputs {path}: no array named 'inputs' (it holds {names})"
                 )
     except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as e:
-        raise _UserError(f"--inputs {path}: not a readable .npz file ({e})") from None
+        raise UserError(f"--inputs {path}: not a readable .npz file ({e})") from None
     if inputs is None:  # a saved dataset: its checksum is verified
-        inputs = _load(load_dataset, path, "--inputs").inputs
+        inputs = _load(jc.load_dataset, path, "--inputs").inputs
     inputs = np.asarray(inputs)
     if inputs.dtype.kind not in "fiu":
-        raise _UserError(
+        raise UserError(
             f"--inputs {path}: 'inputs' must be numeric, not {inputs.dtype}"
         )
     return inputs.astype(np.float64)
 
 
-def _read_inputs(path) -> np.ndarray:
+def _read_inputs(path, plant: _args.Plant) -> np.ndarray:
     path = Path(path)
+    m = plant.m
     if not path.is_file():
-        raise _UserError(f"--inputs {path}: no such file")
+        raise UserError(f"--inputs {path}: no such file")
     if path.suffix.lower() == ".csv":
-        u = _read_csv_inputs(path)
+        u = _read_csv_inputs(path, tuple(plant.system.input_names))
     elif path.suffix.lower() == ".npz":
         u = _read_npz_inputs(path)
     else:
-        raise _UserError(f"--inputs {path}: expected a .csv or .npz file")
-    if u.ndim != 2 or u.shape[1] != 2 or u.shape[0] < 1:
-        raise _UserError(
-            f"--inputs {path}: inputs must have shape (N, 2), got {u.shape}"
+        raise UserError(f"--inputs {path}: expected a .csv or .npz file")
+    if u.ndim != 2 or u.shape[1] != m or u.shape[0] < 1:
+        raise UserError(
+            f"--inputs {path}: inputs must have shape (N, {m}), got {u.shape} "
+            f"({plant.label} has {m} input{'s' * (m != 1)})"
         )
     if not np.all(np.isfinite(u)):
-        raise _UserError(f"--inputs {path}: the inputs must be finite")
+        raise UserError(f"--inputs {path}: the inputs must be finite")
     return u
 
 
+def _multisine_design(n: int, dt: float, m: int) -> dict:
+    """The main job's multisine (`jaxcmsd.paper.multisine_design`), with fewer tones
+    per channel when `m` channels would not find distinct frequency lines (the same
+    design for the CMSD's two inputs)."""
+    from jaxcmsd.paper import multisine_design
+
+    design = dict(multisine_design(n, dt))
+    lines = int(design["f_max"] * n * dt)
+    design["n_tones"] = min(design["n_tones"], max(1, lines // m - 1))
+    return design
+
+
 def simulate_command(args) -> int:
-    """`jaxcmsd simulate`: run the plant of eq. (21) on an input, save the dataset."""
+    """`jaxcmsd simulate`: run the true plant (eq. (21) by default) on an input, save
+    the dataset."""
     out = _out(args.out)
     dt = _positive(args.dt, "--dt")
-    x0 = _floats(args.x0, "--x0", 4)
-    params = _plant(args.convention)
+    plant = _args.plant(args)
+    x0_text = args.x0
+    if x0_text is None:
+        x0_text = _CMSD_X0 if plant.is_cmsd else ",".join(["0"] * plant.n)
+    x0 = _floats(x0_text, "--x0", plant.n)
     if args.paper or args.multisine:
         n = _at_least(3000 if args.samples is None else args.samples, 1, "--samples")
     if args.seed is not None and not args.multisine:
-        raise _UserError("--seed: only with --multisine")
+        raise UserError("--seed: only with --multisine")
     if args.paper:
-        u = np.asarray(paper_input(n, dt, jnp.float64))
+        if not plant.is_cmsd:
+            raise UserError(
+                f"--paper: the paper's input is for --system cmsd; for {plant.spec} "
+                "use --multisine or --inputs"
+            )
+        u = np.asarray(jc.paper_input(n, dt, jnp.float64))
         source = "paper"
     elif args.multisine:
         seed = 0 if args.seed is None else args.seed
-        design = multisine_design(n, dt)
-        u = np.asarray(
-            multisine(jax.random.key(seed), n, dt, dtype=jnp.float64, **design)
-        )
+        design = _multisine_design(n, dt, plant.m)
+        try:
+            u = jc.multisine(
+                jax.random.key(seed),
+                n,
+                dt,
+                n_channels=plant.m,
+                dtype=jnp.float64,
+                **design,
+            )
+        except ValueError as e:
+            raise UserError(f"--multisine: {e} (use more --samples)") from None
+        u = np.asarray(u)
         source = {"multisine": design, "seed": seed}
     else:
         if args.samples is not None:
-            raise _UserError(
+            raise UserError(
                 "--samples: only with --paper or --multisine (the input file sets N)"
             )
-        u = _read_inputs(args.inputs)
+        u = _read_inputs(args.inputs, plant)
         source = str(args.inputs)
-    states, status = simulate_plant(params, jnp.asarray(x0), u, dt, return_status=True)
-    if int(status) == st.ESCAPED:
-        raise _UserError(
-            "the plant's run failed (escaped): the masses ran away past the "
-            "softening springs' range (|x1| ~ 1.55 m); use a smaller input or --x0"
+    states, status = jc.simulate_plant(
+        plant.system,
+        jnp.asarray(x0),
+        u,
+        dt,
+        integrator=_args.integrator(args.integrator),
+        return_status=True,
+    )
+    if int(status) == jc.ESCAPED:
+        why = (
+            "the masses ran away past the softening springs' range (|x1| ~ 1.55 m)"
+            if plant.is_cmsd
+            else f"a state left the escape box (max |x_i| > {jc.ESCAPE_RADIUS:g})"
         )
-    if int(status) != st.SUCCESS:
-        raise _UserError(f"the plant's run failed ({st.status_name(int(status))})")
-    data = Dataset(states, u, dt)
+        raise UserError(
+            f"the plant's run failed (escaped): {why}; use a smaller input or --x0"
+        )
+    if int(status) != jc.SUCCESS:
+        raise UserError(f"the plant's run failed ({jc.status_name(int(status))})")
+    data = jc.Dataset(states, u, dt)
     config = {
         "command": "simulate",
+        "system": plant.spec,
         "inputs": source,
         "n_samples": int(u.shape[0]),
         "dt": dt,
         "x0": x0.tolist(),
-        "convention": args.convention,
-        "params": _params_json(params),
+        **({"convention": args.convention or "printed"} if plant.is_cmsd else {}),
+        "params": plant.params_json(),
+        "param_overrides": plant.overrides,
+        "integrator": args.integrator,
     }
-    _save(save_dataset, out, "--out", data, config)
-    print(
-        f"simulated {u.shape[0]} samples (dt = {dt} s, {args.convention} plant) "
-        f"-> {out}"
-    )
+    _save(jc.save_dataset, out, "--out", data, config)
+    label = (args.convention or "printed") if plant.is_cmsd else plant.spec
+    print(f"simulated {u.shape[0]} samples (dt = {dt} s, {label} plant) -> {out}")
     return 0
 
 
 # --- identify --------------------------------------------------------------------
 
 
-def _structure(spec: str, n: int, m: int) -> Structure:
+def _structure(spec: str, n: int, m: int) -> jc.Structure:
     if spec == "paper":
         if (n, m) != (4, 2):
-            raise _UserError(
+            raise UserError(
                 f"--structure paper: needs n=4 states and m=2 inputs, the data have "
                 f"n={n} and m={m}"
             )
-        return Structure.paper()
+        return jc.Structure.paper()
     parts = spec.split(":")
     try:
         if parts[0] != "unique" or len(parts) != 3:
             raise ValueError
         degree, input_degree = int(parts[1]), int(parts[2])
     except ValueError:
-        raise _UserError(
+        raise UserError(
             f"--structure {spec!r}: expected 'paper' or 'unique:DEGREE:INPUT_DEGREE' "
             "(e.g. unique:3:1)"
         ) from None
     if degree < 1 or input_degree < 0:
-        raise _UserError(
-            f"--structure {spec!r}: need DEGREE >= 1 and INPUT_DEGREE >= 0"
-        )
-    return Structure.unique(n, m, degree, input_degree)
+        raise UserError(f"--structure {spec!r}: need DEGREE >= 1 and INPUT_DEGREE >= 0")
+    return jc.Structure.unique(n, m, degree, input_degree)
+
+
+def _state_names(config: dict, n: int) -> tuple[str, ...]:
+    """The state names of the system that `simulate` recorded in a dataset's header
+    (a dataset from elsewhere: the CMSD's for n = 4, else x1..xn)."""
+    spec = (config or {}).get("system", "cmsd" if n == 4 else None)
+    try:
+        names = _args.state_names(_args.parse_system(spec)) if spec else ()
+    except (UserError, TypeError, AttributeError, ValueError):
+        names = ()
+    return tuple(names) if len(names) == n else tuple(f"x{i + 1}" for i in range(n))
 
 
 def identify_command(args) -> int:
     """`jaxcmsd identify`: RLS (eq. (7)) on a saved dataset, save the model."""
     out = _out(args.out)
     report = None if args.report is None else _out(args.report, "--report")
-    data = _load(load_dataset, args.data, "--data")
+    data = _load(jc.load_dataset, args.data, "--data")
     n, m = data.states.shape[1], data.inputs.shape[1]
     structure = _structure(args.structure, n, m)
     for name in ("states", "inputs"):
         if not np.all(np.isfinite(np.asarray(getattr(data, name)))):
-            raise _UserError(f"--data {args.data}: its {name} are not all finite")
-    model, result = identify(data, structure, throw=False)
+            raise UserError(f"--data {args.data}: its {name} are not all finite")
+    model, result = jc.identify(data, structure, throw=False)
     if not bool(result.ok):
-        raise _UserError(
+        raise UserError(
             f"--data {args.data}: RLS failed (the regressors are too ill-conditioned "
             f"for structure {args.structure!r}; try a lower degree)"
         )
-    fit = evaluate_model(model, data)
-    diag = regressor_diagnostics(
+    fit = jc.evaluate_model(model, data)
+    diag = jc.regressor_diagnostics(
         structure.regressors(data.states, data.inputs), structure.column_names()
     )
-    data_header = read_header(args.data)
+    data_header = jc.read_header(args.data)
     config = {
         "command": "identify",
         "data": str(args.data),
@@ -346,9 +321,9 @@ def identify_command(args) -> int:
         "structure": args.structure,
         "n_params": structure.n_params,
     }
-    _save(save_model, out, "--out", model, config)
-    names = _STATE_NAMES if n == 4 else tuple(f"x{i + 1}" for i in range(n))
-    status = st.status_name(int(fit.free_run_status))
+    _save(jc.save_model, out, "--out", model, config)
+    names = _state_names(data_header.config, n)
+    status = jc.status_name(int(fit.free_run_status))
     print(
         f"identified {structure.n_params} parameters per state ({args.structure}) "
         f"from {data.n_samples} samples -> {out}"
@@ -400,28 +375,28 @@ def design_command(args) -> int:
     """`jaxcmsd design`: the paper's design (DLQR K1, eq. (18); K2.. by eq. (20))."""
     out = _out(args.out)
     degree = _at_least(args.degree, 1, "--degree")
-    model = _load(load_model, args.model, "--model")
+    model = _load(jc.load_model, args.model, "--model")
     n, m = model.n, model.m
     q = np.ones(n) if args.q_diag is None else _floats(args.q_diag, "--q-diag", n)
     r = np.full(m, 0.01) if args.r_diag is None else _floats(args.r_diag, "--r-diag", m)
     if np.any(q < 0):
-        raise _UserError(f"--q-diag {args.q_diag}: the weights must be >= 0")
+        raise UserError(f"--q-diag {args.q_diag}: the weights must be >= 0")
     if np.any(r <= 0):
-        raise _UserError(f"--r-diag {args.r_diag}: the weights must be > 0")
+        raise UserError(f"--r-diag {args.r_diag}: the weights must be > 0")
     dtype = model.B[0].dtype
     Q, R = jnp.diag(jnp.asarray(q, dtype)), jnp.diag(jnp.asarray(r, dtype))
-    gains, ok = LQRDesign(model, degree).gains(Q, R)
+    gains, ok = jc.LQRDesign(model, degree).gains(Q, R)
     if not bool(ok):
-        raise _UserError(
+        raise UserError(
             f"--model {args.model}: the DARE of (A1, B0) has no stabilising solution "
             "for these weights (is (A1, B0) stabilisable?)"
         )
     if not all(np.all(np.isfinite(np.asarray(k))) for k in gains):
-        raise _UserError(
+        raise UserError(
             f"--model {args.model}: the higher gains are not finite (B0 does not have "
             "full column rank); use --degree 1"
         )
-    model_header = read_header(args.model)
+    model_header = jc.read_header(args.model)
     config = {
         "command": "design",
         "model": str(args.model),
@@ -430,7 +405,7 @@ def design_command(args) -> int:
         "r_diag": r.tolist(),
         "degree": degree,
     }
-    _save(save_gains, out, "--out", gains, config)
+    _save(jc.save_gains, out, "--out", gains, config)
     closed = np.asarray(model.A[0] - model.B[0] @ gains[0])
     radius = float(np.max(np.abs(np.linalg.eigvals(closed))))
     print(f"designed K1..K{degree} -> {out}")
@@ -447,15 +422,27 @@ def design_command(args) -> int:
 # --- sweep -----------------------------------------------------------------------
 
 
-def _initial_states(args, dtype):
+def _initial_states(args, plant: _args.Plant, coords, dtype):
     extent = _positive(args.extent, "--extent")
+    grid = dict(n_states=plant.n, coords=coords)
     if args.grid is not None:
         n = _at_least(args.grid, 1, "--grid")
-        return initial_state_grid(extent, n, dtype), {"grid": n, "extent": extent}
+        x0s = jc.initial_state_grid(extent, n, dtype, **grid)
+        return x0s, {"grid": n, "extent": extent}
     n = _at_least(args.random, 1, "--random")
     key = jax.random.key(args.seed)
-    x0s = sample_initial_states(key, n, extent, dtype)
+    x0s = jc.sample_initial_states(key, n, extent, dtype, **grid)
     return x0s, {"random": n, "extent": extent, "seed": args.seed}
+
+
+def _plant_config(args, plant: _args.Plant) -> dict:
+    """What the header records of the true plant."""
+    return {
+        "system": plant.spec,
+        **({"convention": args.convention or "printed"} if plant.is_cmsd else {}),
+        "params": plant.params_json(),
+        "param_overrides": plant.overrides,
+    }
 
 
 def sweep_command(args) -> int:
@@ -464,31 +451,39 @@ def sweep_command(args) -> int:
     n_steps = _at_least(args.steps, 1, "--steps")
     dt = _positive(args.dt, "--dt")
     u_max = _u_max(args.u_max)
-    gains = _load(load_gains, args.gains, "--gains")
+    plant = _args.plant(args)
+    coords = _args.coords(args.coords, plant)
+    gains = _load(jc.load_gains, args.gains, "--gains")
     m, n = gains[0].shape
-    _require_cmsd(n, m, "--gains", args.gains)
-    x0s, where = _initial_states(args, gains[0].dtype)
-    params = _plant(args.convention)
-    controller = PolynomialController(gains, u_max)
-    result = sweep(controller, Scenarios(x0s, params), n_steps, dt=dt)
-    summary = summarise(result)
+    plant.require(n, m, "--gains", args.gains)
+    x0s, where = _initial_states(args, plant, coords, gains[0].dtype)
+    controller = jc.PolynomialController(gains, u_max)
+    result = jc.sweep(
+        controller,
+        jc.Scenarios(x0s, plant.system),
+        n_steps,
+        dt=dt,
+        integrator=_args.integrator(args.integrator),
+    )
+    summary = jc.summarise(result)
     config = {
         "command": "sweep",
         "gains": str(args.gains),
-        "gains_sha256": read_header(args.gains).sha256,
-        "convention": args.convention,
-        "params": _params_json(params),
+        "gains_sha256": jc.read_header(args.gains).sha256,
+        **_plant_config(args, plant),
         "initial_states": where,
+        "coords": list(coords),
         "n_steps": n_steps,
         "dt": dt,
         "u_max": u_max,
+        "integrator": args.integrator,
     }
     body = {
         "config": config,
         "summary": summary,
         "runs": {
             "x0": x0s,
-            "status": [str(s) for s in st.status_name(np.asarray(result.status))],
+            "status": [str(s) for s in jc.status_name(np.asarray(result.status))],
             "cost": result.cost,
             "final_state": result.final_states,
         },
@@ -510,7 +505,7 @@ def sweep_command(args) -> int:
 
 # --- tune ------------------------------------------------------------------------
 
-_OBJECTIVES = {"quadratic": quadratic_cost, "settling": settling_cost}
+_OBJECTIVES = {"quadratic": jc.quadratic_cost, "settling": jc.settling_cost}
 
 
 def tune_command(args) -> int:
@@ -526,24 +521,34 @@ def tune_command(args) -> int:
     dt = _positive(args.dt, "--dt")
     extent = _positive(args.extent, "--extent")
     u_max = _u_max(args.u_max)
+    plant = _args.plant(args)
+    coords = _args.coords(args.coords, plant)
     # tune_qr shards each set of initial states over every device.
     devices = len(jax.devices())
     for flag, size in (("--train", n_train), ("--test", n_test)):
         if size % devices:
-            raise _UserError(
+            raise UserError(
                 f"{flag} {size}: must be a multiple of the {devices} devices"
             )
-    model = _load(load_model, args.model, "--model")
-    _require_cmsd(model.n, model.m, "--model", args.model)
+    model = _load(jc.load_model, args.model, "--model")
+    plant.require(model.n, model.m, "--model", args.model)
+    n, m = model.n, model.m
     dtype = model.B[0].dtype
-    params = _plant(args.convention)
+    grid = dict(n_states=n, coords=coords)
     k_train, k_test = jax.random.split(jax.random.key(args.seed))
-    train = Scenarios(sample_initial_states(k_train, n_train, extent, dtype), params)
-    test = Scenarios(sample_initial_states(k_test, n_test, extent, dtype), params)
-    design = LQRDesign(model, degree, u_max)
-    objective = _OBJECTIVES[args.objective](dt)
-    start = DiagonalWeights.paper(dtype=dtype)
-    result = tune_qr(
+    train = jc.Scenarios(
+        jc.sample_initial_states(k_train, n_train, extent, dtype, **grid), plant.system
+    )
+    test = jc.Scenarios(
+        jc.sample_initial_states(k_test, n_test, extent, dtype, **grid), plant.system
+    )
+    design = jc.LQRDesign(model, degree, u_max)
+    # The stage cost X^T X + 0.01 U^T U, with the plant's dimensions.
+    objective = _OBJECTIVES[args.objective](
+        dt, Q=jnp.eye(n, dtype=dtype), R=0.01 * jnp.eye(m, dtype=dtype)
+    )
+    start = jc.DiagonalWeights.paper(n, m, dtype=dtype)
+    result = jc.tune_qr(
         design,
         objective,
         start,
@@ -554,25 +559,27 @@ def tune_command(args) -> int:
         dt=dt,
         iterations=iterations,
         progress=True,
+        integrator=_args.integrator(args.integrator),
     )
     h = result.history
     config = {
         "command": "tune",
         "model": str(args.model),
-        "model_sha256": read_header(args.model).sha256,
+        "model_sha256": jc.read_header(args.model).sha256,
         "objective": args.objective,
         "degree": degree,
         "train": n_train,
         "test": n_test,
         "extent": extent,
+        "coords": list(coords),
         "seed": args.seed,
         "iterations": iterations,
         "learning_rate": lr,
         "n_steps": n_steps,
         "dt": dt,
         "u_max": u_max,
-        "convention": args.convention,
-        "params": _params_json(params),
+        "integrator": args.integrator,
+        **_plant_config(args, plant),
     }
     q0, r0 = start.matrices()
     body = {
@@ -603,7 +610,7 @@ def tune_command(args) -> int:
         },
     }
     if gains_out is not None:
-        _save(save_gains, gains_out, "--gains-out", result.gains, config)
+        _save(jc.save_gains, gains_out, "--gains-out", result.gains, config)
     _save(save_json, out, "--out", _jsonable(body))
     print(
         f"held-out {args.objective} objective: paper weights {h.test_loss[0]:.6g} "

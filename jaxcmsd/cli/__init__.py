@@ -1,19 +1,24 @@
-"""The `jaxcmsd` command line.
+"""The `jaxcmsd` command line, an application of the library (it uses only its
+public API: `jaxcmsd`, `jaxcmsd.systems`, `jaxcmsd.io`, `jaxcmsd.paper`).
 
-``jaxcmsd reproduce`` runs the paper's study end to end; the pipeline subcommands
-(implemented in `jaxcmsd._commands`) each do one step, from files to files:
+``jaxcmsd reproduce`` runs the paper's study end to end (`jaxcmsd.paper.reproduce`);
+the pipeline subcommands (implemented in `jaxcmsd.cli._commands`) each do one step,
+from files to files, on the paper's CMSD or any shipped system (``--system``):
 
-    jaxcmsd simulate --paper --out data.npz
+    jaxcmsd simulate --multisine --out data.npz
     jaxcmsd identify --data data.npz --out model.npz --report fit.json
     jaxcmsd design --model model.npz --out gains.npz
     jaxcmsd sweep --gains gains.npz --grid 21 --extent 2 --out sweep.json
     jaxcmsd tune --model model.npz --out tuned.json --gains-out tuned_gains.npz
+
+    jaxcmsd simulate --system duffing --param alpha=1 --multisine --out d.npz
 """
 
 import argparse
 import sys
 
-from ._commands import COMMANDS, _UserError
+from ._args import SYSTEMS
+from ._commands import COMMANDS, UserError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,8 +38,8 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxcmsd",
-        description="Identify and control the coupled mass-spring-damper with "
-        "Kronecker-power polynomial models (JAX).",
+        description="Identify and control nonlinear systems (by default the paper's "
+        "coupled mass-spring-damper) with Kronecker-power polynomial models (JAX).",
     )
     sub = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_Parser
@@ -71,11 +76,27 @@ def _parser() -> argparse.ArgumentParser:
 # Options that several pipeline commands share, added by `_shared`.
 _SHARED = {
     "--dt": dict(type=float, default=0.01, help="sample time Te in s (default 0.01)"),
+    "--system": dict(
+        default="cmsd",
+        metavar="SYSTEM",
+        help=f"the true plant: {SYSTEMS} (default cmsd, the paper's coupled "
+        "mass-spring-damper of eq. (21); duffing, pendulum: jaxcmsd.systems.Duffing, "
+        "Pendulum; chain:N: MassSpringChain(N), N masses) with its default "
+        "parameters; the shapes of inputs, states, models and gains follow it",
+    ),
+    "--param": dict(
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a parameter of the system, by jaxcmsd.replace_params (repeatable; "
+        "after --convention), e.g. --param k1=0.5, --param alpha=-0.1, or for an "
+        "array parameter one value or one per element: --param masses=1,2,3",
+    ),
     "--convention": dict(
         choices=("printed", "table3"),
-        default="printed",
-        help="mass convention of the true plant (ERRATA note 4): 'printed' (m2 = 2, "
-        "default) or 'table3' (m2 = 0.5, reproduces Table III)",
+        default=None,
+        help="--system cmsd only: mass convention of the true plant (ERRATA note 4): "
+        "'printed' (m2 = 2, default) or 'table3' (m2 = 0.5, reproduces Table III)",
     ),
     "--steps": dict(type=int, default=1000, help="horizon in samples (default 1000)"),
     "--u-max": dict(
@@ -86,14 +107,36 @@ _SHARED = {
     "--extent": dict(
         type=float,
         default=2.0,
-        help="initial displacements x1, x2 in [-EXTENT, EXTENT] m (default 2)",
+        help="initial values of the two --coords states in [-EXTENT, EXTENT] (the "
+        "others zero; default 2)",
+    ),
+    "--coords": dict(
+        default=None,
+        metavar="I,J",
+        help="the two state indices (from 0) that the initial states vary, the others "
+        "zero (default 0,2, the displacements x1, x2, for cmsd; 0,1 otherwise)",
+    ),
+    "--integrator": dict(
+        choices=("fixed", "adaptive"),
+        default="fixed",
+        help="how the true plant is integrated (default %(default)s): 'fixed', one "
+        "Tsit5 step per sample (jaxcmsd.Integrator.fixed_step(): fast, at the CMSD's "
+        "dt = 0.01 s within ~1e-13 of the adaptive costs, but not error-controlled: "
+        "check it at other dt) or 'adaptive' (jaxcmsd.Integrator(): Dopri8, "
+        "tolerances by dtype)",
     ),
 }
 
 
-def _shared(parser, *flags: str) -> None:
+def _shared(parser, *flags: str, **defaults) -> None:
+    """Add the shared options `flags`; `defaults` (by dest, e.g. ``integrator=``)
+    replace their defaults."""
     for flag in flags:
-        parser.add_argument(flag, **_SHARED[flag])
+        options = dict(_SHARED[flag])
+        dest = flag.lstrip("-").replace("-", "_")
+        if dest in defaults:
+            options["default"] = defaults[dest]
+        parser.add_argument(flag, **options)
 
 
 def _command(sub, name: str, help_: str, description: str) -> _Parser:
@@ -111,18 +154,21 @@ def _add_pipeline(sub) -> None:
         sub,
         "simulate",
         "simulate the plant on an input and save the dataset",
-        "Simulate the CMSD of eq. (21) (diffrax, zero-order hold) from X0 on an input\n"
-        "sequence and save the dataset (states (N+1, 4), inputs (N, 2), dt).\n\n"
-        "The input is the paper's (--paper: u1 = sin(k pi Te)/3, u2 = sin(k pi Te)/5;\n"
-        "u2 = 0.6 u1, not persistently exciting, ERRATA note 7), a multisine\n"
-        "(--multisine: random phases from --seed, 39 tones per channel up to 3 Hz,\n"
-        "peak 0.5; what the main job identifies beyond the paper) or a file\n"
-        "(--inputs):\n"
-        "  .csv  two columns u1,u2, one row per sample; an optional header line\n"
-        "        (e.g. 'u1,u2') and lines starting with '#' are skipped\n"
-        "  .npz  an array named 'inputs' of shape (N, 2), or a saved dataset\n"
+        "Simulate the true plant (diffrax, zero-order hold; by default the CMSD of\n"
+        "eq. (21), or --system) from X0 on an input sequence and save the dataset\n"
+        "(states (N+1, n), inputs (N, m), dt; the CMSD has n = 4, m = 2).\n\n"
+        "The input is the paper's (--paper, cmsd only: u1 = sin(k pi Te)/3,\n"
+        "u2 = sin(k pi Te)/5; u2 = 0.6 u1, not persistently exciting, ERRATA note 7),\n"
+        "a multisine (--multisine: one channel per input, random phases from --seed,\n"
+        "up to 39 tones per channel up to 3 Hz, peak 0.5; what the main job\n"
+        "identifies beyond the paper) or a file (--inputs):\n"
+        "  .csv  m columns (u1,u2 for the CMSD), one row per sample; an optional\n"
+        "        header line (e.g. 'u1,u2') and lines starting with '#' are skipped\n"
+        "  .npz  an array named 'inputs' of shape (N, m), or a saved dataset\n"
         "        (whose inputs are used)\n\n"
-        "example: jaxcmsd simulate --multisine --samples 3000 --out data.npz",
+        "examples: jaxcmsd simulate --multisine --samples 3000 --out data.npz\n"
+        "          jaxcmsd simulate --system duffing --param alpha=1 --multisine "
+        "--out d.npz",
     )
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--inputs", metavar="FILE", help="input file (.csv or .npz)")
@@ -145,11 +191,13 @@ def _add_pipeline(sub) -> None:
     _shared(p, "--dt")
     p.add_argument(
         "--x0",
-        default="0.7,0,0.1,0",
-        help="initial state x1,Omega1,x2,Omega2 (default the paper's 0.7,0,0.1,0; "
-        "write --x0=-0.5,0,0,0 when the first value is negative)",
+        default=None,
+        help="initial state, n comma-separated numbers (for cmsd x1,Omega1,x2,Omega2, "
+        "default the paper's 0.7,0,0.1,0; other systems: default zero; write "
+        "--x0=-0.5,0,0,0 when the first value is negative)",
     )
-    _shared(p, "--convention")
+    _shared(p, "--system", "--param", "--convention")
+    _shared(p, "--integrator", integrator="adaptive")
     p.add_argument(
         "--out", required=True, metavar="FILE", help="dataset to write (.npz)"
     )
@@ -215,7 +263,8 @@ def _add_pipeline(sub) -> None:
         "sweep",
         "run saved gains in closed loop from many initial states",
         "Run the controller U = sat(-sum_j K_j X^[j]) of saved gains in closed loop\n"
-        "with the true plant (eq. (21)) from initial displacements (x1, 0, x2, 0)\n"
+        "with the true plant (eq. (21), or --system) from initial states that vary\n"
+        "two coordinates (--coords; for the CMSD the displacements, (x1, 0, x2, 0))\n"
         "on a grid or drawn at random, and write the per-run status, cost\n"
         "(sum_k X_k^T X_k + 0.01 U_k^T U_k) and final state with a summary (success\n"
         "and failure rates, counts per status, cost quantiles) as JSON. A run\n"
@@ -229,7 +278,8 @@ def _add_pipeline(sub) -> None:
         "--grid",
         type=int,
         metavar="N",
-        help="an N x N grid over [-EXTENT, EXTENT]^2 (x1 along rows)",
+        help="an N x N grid over [-EXTENT, EXTENT]^2 (the first --coords state "
+        "along rows)",
     )
     where.add_argument(
         "--random",
@@ -238,17 +288,19 @@ def _add_pipeline(sub) -> None:
         help="N initial states drawn uniformly (jax.random.key(SEED))",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of --random (default 0)")
-    _shared(p, "--extent", "--steps", "--dt", "--u-max", "--convention")
+    _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
+    _shared(p, "--system", "--param", "--convention", "--integrator")
     p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
 
     p = _command(
         sub,
         "tune",
         "tune the LQR weights Q, R against a closed-loop objective",
-        "Tune diagonal Q and R (from the paper's Q = I4, R = 0.01 I2) by Adam on a\n"
-        "closed-loop objective of the true plant (jaxcmsd.tune_qr), through the\n"
-        "paper's design on a saved model. The training and held-out initial states\n"
-        "(x1, 0, x2, 0) are drawn uniformly with keys\n"
+        "Tune diagonal Q and R (from the paper's Q = I_n, R = 0.01 I_m) by Adam on\n"
+        "a closed-loop objective of the true plant (eq. (21), or --system;\n"
+        "jaxcmsd.tune_qr), through the paper's design on a saved model. The\n"
+        "training and held-out initial states (two --coords states, the others\n"
+        "zero; for the CMSD (x1, 0, x2, 0)) are drawn uniformly with keys\n"
         "jax.random.split(jax.random.key(SEED)); the iterate with the lowest\n"
         "held-out objective is kept. Writes the baseline (paper weights) and tuned\n"
         "held-out objective, Q, R, the gains and the history as JSON. With several\n"
@@ -289,7 +341,8 @@ def _add_pipeline(sub) -> None:
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the initial states (default 0)"
     )
-    _shared(p, "--extent", "--steps", "--dt", "--u-max", "--convention")
+    _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
+    _shared(p, "--system", "--param", "--convention", "--integrator")
     p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
     p.add_argument(
         "--gains-out",
@@ -302,11 +355,11 @@ def _add_pipeline(sub) -> None:
 def _reproduce(args) -> int:
     from pathlib import Path
 
-    from ._report import ReproduceConfig, reproduce
+    from jaxcmsd.paper import ReproduceConfig, reproduce
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        raise _UserError(f"--out {out}: exists and is not a folder")
+        raise UserError(f"--out {out}: exists and is not a folder")
     sizes = {
         name: getattr(args, name)
         for name in (
@@ -321,7 +374,7 @@ def _reproduce(args) -> int:
     try:
         config = ReproduceConfig(quick=args.quick, **sizes)
     except ValueError as e:
-        raise _UserError(str(e)) from e
+        raise UserError(str(e)) from e
     reproduce(out, config)
     return 0
 
@@ -332,13 +385,6 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     try:
         return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
-    except _UserError as e:
+    except UserError as e:
         print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    # `python -m jaxcmsd.cli` behaves as the console script (64-bit mode).
-    from jaxcmsd_console import main as console_main
-
-    sys.exit(console_main())

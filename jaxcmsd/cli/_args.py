@@ -1,0 +1,287 @@
+"""Checking the command line's arguments: numbers, files, the true plant
+(``--system``, ``--param``, ``--convention``), the grid coordinates (``--coords``) and
+the integrator (``--integrator``).
+
+Every mistake raises `UserError`, which `jaxcmsd.cli.main` turns into one line on
+stderr and exit code 2; the checks come before any computation, so a mistake costs no
+compile time. Only the public API of jaxcmsd is used here.
+"""
+
+import dataclasses
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxcmsd as jc
+from jaxcmsd.systems import CMSDParams, Duffing, MassSpringChain, Pendulum
+
+
+class UserError(Exception):
+    """A mistake in the command line or its inputs: one line, non-zero exit."""
+
+
+# --- Numbers and files -------------------------------------------------------------
+
+
+def floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
+    """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
+    try:
+        values = np.array([float(v) for v in text.split(",")], np.float64)
+    except ValueError:
+        raise UserError(
+            f"{flag} {text}: expected comma-separated numbers, e.g. 1,0.5"
+        ) from None
+    if size is not None and values.size != size:
+        raise UserError(f"{flag} {text}: expected {size} numbers, got {values.size}")
+    if not np.all(np.isfinite(values)):
+        raise UserError(f"{flag} {text}: the numbers must be finite")
+    return values
+
+
+def positive(value, flag: str):
+    if not np.isfinite(value) or value <= 0:
+        raise UserError(f"{flag} {value}: must be a finite number > 0")
+    return value
+
+
+def at_least(value: int, low: int, flag: str) -> int:
+    if value < low:
+        raise UserError(f"{flag} {value}: must be >= {low}")
+    return value
+
+
+def u_max(value):
+    if value is not None and (not np.isfinite(value) or value < 0):
+        raise UserError(f"--u-max {value}: must be a finite number >= 0")
+    return value
+
+
+def out_path(path, flag: str = "--out") -> Path:
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag} {path}: is a folder; give a file name")
+    return path
+
+
+def load(loader, path, flag: str):
+    """`loader(path)` with its errors (missing, foreign, tampered, wrong kind, other
+    version, malformed) as one-line user errors naming the option."""
+    try:
+        return loader(path)
+    except (OSError, ValueError) as e:
+        raise UserError(f"{flag} {e}") from None
+
+
+def save(saver, path, flag: str, *args, **kwargs) -> None:
+    try:
+        saver(path, *args, **kwargs)
+    except OSError as e:
+        raise UserError(f"{flag} {path}: cannot write ({e.strerror or e})") from None
+
+
+# --- The true plant: --system, --convention, --param --------------------------------
+
+SYSTEMS = "cmsd, duffing, pendulum or chain:N"
+
+#: The CMSD's state names in ASCII (what the command line has always printed).
+CMSD_STATE_NAMES = ("x1", "Omega1", "x2", "Omega2")
+
+
+@dataclasses.dataclass(frozen=True)
+class Plant:
+    """The true plant of a command: the system (parameters applied), its
+    ``--system`` spec, a label for messages and the ``--param`` values given."""
+
+    system: jc.AbstractSystem
+    spec: str
+    overrides: dict
+
+    @property
+    def is_cmsd(self) -> bool:
+        return self.spec == "cmsd"
+
+    @property
+    def label(self) -> str:
+        """How messages name the plant, e.g. ``"the CMSD plant"``."""
+        return "the CMSD plant" if self.is_cmsd else f"the {self.spec} plant"
+
+    @property
+    def n(self) -> int:
+        return self.system.n_states
+
+    @property
+    def m(self) -> int:
+        return self.system.n_inputs
+
+    def require(self, n: int, m: int, flag: str, path) -> None:
+        """A user error unless a loaded model or gains fit the plant's (n, m)."""
+        if (n, m) != (self.n, self.m):
+            raise UserError(
+                f"{flag} {path}: has n={n} states and m={m} inputs; {self.label} has "
+                f"n={self.n} and m={self.m} (choose the plant with --system)"
+            )
+
+    def params_json(self) -> dict:
+        """The floating parameters, as numbers (scalars) or lists (arrays)."""
+        return params_json(self.system)
+
+
+def parse_system(spec: str) -> jc.AbstractSystem:
+    """The system named by a ``--system`` spec, with its default parameters."""
+    if spec == "cmsd":
+        return CMSDParams()
+    if spec == "duffing":
+        return Duffing()
+    if spec == "pendulum":
+        return Pendulum()
+    head, _, tail = spec.partition(":")
+    if head == "chain":
+        try:
+            n_masses = int(tail)
+        except ValueError:
+            n_masses = 0
+        if n_masses < 1:
+            raise UserError(
+                f"--system {spec}: expected chain:N with N >= 1 masses, e.g. chain:3"
+            )
+        return MassSpringChain(n_masses)
+    raise UserError(f"--system {spec}: expected {SYSTEMS}")
+
+
+def _floating_fields(system) -> list[str]:
+    names = []
+    for field in dataclasses.fields(system):
+        value = getattr(system, field.name)
+        if isinstance(value, float) or eqx.is_inexact_array(value):
+            names.append(field.name)
+    return names
+
+
+def params_json(system) -> dict:
+    out = {}
+    for name in _floating_fields(system):
+        value = np.asarray(getattr(system, name), np.float64)
+        out[name] = float(value) if value.ndim == 0 else value.tolist()
+    return out
+
+
+def _param_value(system, name: str, text: str, item: str):
+    """The new value of parameter `name`: a number, or for an array parameter one
+    number (broadcast) or one per element."""
+    try:
+        current = jc.get_param(system, name)
+    except ValueError as e:
+        known = ", ".join(_floating_fields(system))
+        raise UserError(f"--param {item}: {e} (its parameters: {known})") from None
+    if isinstance(current, bool) or not (
+        isinstance(current, float) or eqx.is_inexact_array(current)
+    ):
+        known = ", ".join(_floating_fields(system))
+        raise UserError(
+            f"--param {item}: {name!r} is not a floating parameter of "
+            f"{type(system).__name__} (its parameters: {known})"
+        )
+    shape = np.shape(current)
+    size = int(np.prod(shape))
+    try:
+        values = np.array([float(v) for v in text.split(",")], np.float64)
+    except ValueError:
+        raise UserError(
+            f"--param {item}: expected a number (or comma-separated numbers for an "
+            "array parameter)"
+        ) from None
+    if not np.all(np.isfinite(values)):
+        raise UserError(f"--param {item}: the value must be finite")
+    if values.size not in {1, size}:
+        raise UserError(
+            f"--param {item}: {name!r} has {size} elements; give 1 or {size} numbers"
+        )
+    if not shape:
+        return float(values[0])
+    return jnp.asarray(
+        np.broadcast_to(values, shape).copy(), jnp.asarray(current).dtype
+    )
+
+
+def _eager_check(system) -> None:
+    """The system's own run-time checks (e.g. positive masses), run now, eagerly, so
+    that a bad parameter is a user error rather than a failure inside a compiled run."""
+    try:
+        jax.block_until_ready(jax.tree.map(jnp.asarray, system).check())
+    except Exception as e:  # equinox.EquinoxRuntimeError: find its own message
+        lines = [ln for ln in str(e).splitlines() if "EquinoxRuntimeError: " in ln]
+        message = lines[-1].split("EquinoxRuntimeError: ", 1)[1] if lines else str(e)
+        raise UserError(f"--param: {message.strip()}") from None
+
+
+def plant(args) -> Plant:
+    """The true plant of `args.system`, `args.convention` (cmsd only) and
+    `args.param` (``NAME=VALUE`` items, applied by `jaxcmsd.replace_params` after the
+    convention)."""
+    spec = args.system.strip().lower()
+    system = parse_system(spec)
+    if isinstance(system, MassSpringChain):
+        spec = f"chain:{system.n_masses}"  # e.g. "chain: 3" -> "chain:3"
+    if spec == "cmsd":
+        system = CMSDParams.paper(args.convention or "printed")
+    elif args.convention is not None:
+        raise UserError(
+            f"--convention: only with --system cmsd (the mass convention of the "
+            f"paper's plant), not {spec}"
+        )
+    overrides = {}
+    for item in args.param or ():
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or not name or not text.strip():
+            raise UserError(f"--param {item}: expected NAME=VALUE, e.g. k1=0.5")
+        value = _param_value(system, name, text.strip(), item)
+        system = jc.replace_params(system, {name: value})
+        overrides[name] = np.asarray(value, np.float64).tolist()
+    if overrides:
+        _eager_check(system)
+    return Plant(system, spec, overrides)
+
+
+def state_names(system) -> tuple[str, ...]:
+    if isinstance(system, CMSDParams):
+        return CMSD_STATE_NAMES
+    return tuple(system.state_names)
+
+
+# --- --coords and --integrator ------------------------------------------------------
+
+
+def default_coords(p: Plant) -> tuple[int, int]:
+    """The CMSD's displacements ``(x1, x2)``; the first two states otherwise."""
+    return (0, 2) if p.is_cmsd else (0, 1)
+
+
+def coords(text: str | None, p: Plant) -> tuple[int, int]:
+    """The two state indices of ``--coords I,J`` (distinct, in ``[0, n)``)."""
+    if text is None:
+        return default_coords(p)
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise UserError(
+            f"--coords {text}: expected two comma-separated state indices I,J, e.g. 0,1"
+        ) from None
+    if (
+        len(values) != 2
+        or values[0] == values[1]
+        or not all(0 <= v < p.n for v in values)
+    ):
+        raise UserError(
+            f"--coords {text}: expected two distinct state indices in [0, {p.n}) "
+            f"({p.label} has {p.n} states: {', '.join(state_names(p.system))})"
+        )
+    return values
+
+
+def integrator(name: str) -> jc.Integrator:
+    """``fixed``: one Tsit5 step per sample; ``adaptive``: the library's default."""
+    return jc.Integrator.fixed_step() if name == "fixed" else jc.Integrator()

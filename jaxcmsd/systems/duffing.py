@@ -1,0 +1,34 @@
+"""The Duffing oscillator: one mass, linear and cubic stiffness, damping, a force."""
+
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from .._custom_types import ScalarLike
+from .._system import AbstractSystem
+
+
+class Duffing(AbstractSystem):
+    """``m x'' + c x' + k x + alpha x^3 = u``, state ``(x, x')``, input ``(u,)``.
+
+    `alpha > 0` hardens the spring (bounded free motion for any energy); `alpha < 0`
+    softens it: the restoring force vanishes at ``|x| = sqrt(-k / alpha)`` and beyond
+    it the mass runs away, like the CMSD's springs.
+
+    **Fields** (scalars): `m` mass (> 0), `c` damping, `k` linear stiffness,
+    `alpha` cubic stiffness.
+    """
+
+    m: ScalarLike = 1.0
+    c: ScalarLike = 0.2
+    k: ScalarLike = 1.0
+    alpha: ScalarLike = 0.5
+
+    n_states: ClassVar[int] = 2
+    n_inputs: ClassVar[int] = 1
+    state_names: ClassVar[tuple[str, ...]] = ("x", "v")
+    input_names: ClassVar[tuple[str, ...]] = ("u",)
+
+    def vector_field(self, t, x, u):
+        force = u[0] - self.c * x[1] - self.k * x[0] - self.alpha * x[0] ** 3
+        return jnp.stack([x[1], force / self.m])

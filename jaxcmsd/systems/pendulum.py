@@ -1,0 +1,41 @@
+"""A damped pendulum with a torque input."""
+
+from typing import ClassVar
+
+import jax.numpy as jnp
+
+from .._custom_types import ScalarLike
+from .._system import AbstractSystem
+
+
+class Pendulum(AbstractSystem):
+    """``m l^2 theta'' = -b theta' - m g l sin(theta) + tau``, state
+    ``(theta, theta')`` with ``theta = 0`` hanging down, input ``(tau,)``.
+
+    Not polynomial: a Kronecker model can only approximate ``sin(theta)``, so
+    identified models and the gains designed on them are accurate near the origin
+    only. Measured with the default parameters, ``dt = 0.05 s``, 2000-sample
+    multisine torques and a degree-3 model with ``B_1`` (`Structure.unique(2, 1, 3,
+    1)`), judged in free run on a second multisine: the unexplained variance of
+    the free run is about 2e-6 % for swings up to 0.5 rad, 0.017 % up to 1.2 rad,
+    and at 2.5 rad the model's free run escapes (degree 5: 7e-4 % at 1.2 rad, and
+    it escapes at 2.5 rad too). `tests/test_pipeline.py` checks this trend.
+
+    **Fields** (scalars): `m` mass (> 0), `l` length (> 0), `g` gravity, `b`
+    viscous damping.
+    """
+
+    m: ScalarLike = 1.0
+    l: ScalarLike = 1.0  # noqa: E741 - the pendulum's length
+    g: ScalarLike = 9.81
+    b: ScalarLike = 0.5
+
+    n_states: ClassVar[int] = 2
+    n_inputs: ClassVar[int] = 1
+    state_names: ClassVar[tuple[str, ...]] = ("theta", "omega")
+    input_names: ClassVar[tuple[str, ...]] = ("tau",)
+
+    def vector_field(self, t, x, u):
+        inertia = self.m * self.l**2
+        torque = u[0] - self.b * x[1] - self.m * self.g * self.l * jnp.sin(x[0])
+        return jnp.stack([x[1], torque / inertia])
