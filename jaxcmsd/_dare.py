@@ -2,7 +2,7 @@
 
     X = A^T X A - (A^T X B + S)(R + B^T X B)^-1 (B^T X A + S^T) + Q
 
-(ERRATA note 1 gives the paper's eq. (19) with ``S = 0``: ``P = A1^T P A1 -
+(docs/ERRATA.md note 1 gives the paper's eq. (19) with ``S = 0``: ``P = A1^T P A1 -
 A1^T P B0 (R + B0^T P B0)^-1 B0^T P A1 + Q``.)
 
 **Forward.** The cross term is removed by the standard change of variables
@@ -357,7 +357,7 @@ def solve_dare(
 
     for which ``A - B K``, ``K = (R + B^T X B)^-1 (B^T X A + S^T)``, is stable: the
     ``P`` of eq. (18)-(19) (with ``A = A1``, ``B = B0``, ``S = 0``; eq. (19) as
-    corrected in ERRATA note 1), as `scipy.linalg.solve_discrete_are(A, B, Q, R,
+    corrected in docs/ERRATA.md note 1), as `scipy.linalg.solve_discrete_are(A, B, Q, R,
     s=S)`. Forward by structure-preserving doubling; gradients by implicit
     differentiation (a Stein equation in ``A - B K``), so `jax.grad` never unrolls
     the iteration. jit-, vmap- and grad-able; float32 and float64 (the inputs' dtype

@@ -3,10 +3,10 @@
 
 The paper's experiment drives both inputs with the same sine (u2 = 0.6 u1), and its
 structure holds x1 x2 twice (A2 columns 3 and 9): its 19-column regressor has rank 13
-(ERRATA note 7). Least squares then returns *one* of infinitely many parameter vectors
-that fit the data equally well; the split of the input gain between the u1 and u2
-columns (B0) is fixed by the prior (P0, theta0), not by the data, so an LQR designed on
-that B0 rests on numbers the experiment never measured.
+(docs/ERRATA.md, note 7). Least squares then returns *one* of infinitely many parameter
+vectors that fit the data equally well; the split of the input gain between the u1 and
+u2 columns (B0) is fixed by the prior (P0, theta0), not by the data, so an LQR designed
+on that B0 rests on numbers the experiment never measured.
 """
 
 import dataclasses

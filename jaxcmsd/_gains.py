@@ -1,4 +1,5 @@
-"""Higher-order Kronecker feedback gains K_j (eq. (12), (13), (20); ERRATA note 2).
+"""Higher-order Kronecker feedback gains K_j (eq. (12), (13), (20); docs/ERRATA.md,
+note 2).
 
 **Derivation.** Take the model of eq. (1)-(3),
 ``X+ = sum_{i>=1} A_i X^[i] + sum_{i>=0} B_i (I_m (x) X^[i]) U``, and the polynomial

@@ -1,11 +1,11 @@
 """Kronecker powers (eq. (4)), the eq. (13) identity, and unique monomials.
 
-``X^[0] = 1`` and ``X^[i] = X^[i-1] (x) X``: entry ``(a_1 - 1) n^(i-1) + ... + a_i``
-of ``X^[i]`` (1-based) is ``x_{a_1} ... x_{a_i}``, so column ``(a-1) n + b`` of A2
-multiplies ``x_a x_b`` (ERRATA note 3). ``X^[i]`` repeats monomials: it has ``n^i``
-entries but only ``C(n+i-1, i)`` distinct ones. The maps here move between the two
-bases so that a model can be *estimated* on unique monomials (no duplicate
-regressor columns) and still be *expressed* as the A_i, B_i matrices of eq. (2)-(3).
+``X^[0] = 1`` and ``X^[i] = X^[i-1] (x) X``: entry ``(a_1 - 1) n^(i-1) + ... + a_i`` of
+``X^[i]`` (1-based) is ``x_{a_1} ... x_{a_i}``, so column ``(a-1) n + b`` of A2
+multiplies ``x_a x_b`` (docs/ERRATA.md, note 3). ``X^[i]`` repeats monomials: it has
+``n^i`` entries but only ``C(n+i-1, i)`` distinct ones. The maps here move between the
+two bases so that a model can be *estimated* on unique monomials (no duplicate regressor
+columns) and still be *expressed* as the A_i, B_i matrices of eq. (2)-(3).
 """
 
 import functools
@@ -53,7 +53,7 @@ def input_kron(u, x, i: int):
 
 def kron_gain_lift(k, n: int, i: int):
     """``K (x) I_{n^i}``: the matrix of the eq. (13) identity
-    ``(I_m (x) X^[i]) K X^[j] = (K (x) I_{n^i}) X^[i+j]`` (ERRATA note 2).
+    ``(I_m (x) X^[i]) K X^[j] = (K (x) I_{n^i}) X^[i+j]`` (docs/ERRATA.md, note 2).
 
     **Arguments:** `k` shape `(m, n^j)`; `n` the state dimension; `i` >= 0.
 

@@ -4,7 +4,8 @@ For the linear part of the model, ``X_{k+1} = A1 X_k + B0 U_k`` (eq. (14)), the 
 ``U_k = -K1 X_k`` (eq. (15)) gives the closed loop ``X_{k+1} = (A1 - B0 K1) X_k``
 (eq. (16)); the ``K1`` minimising the cost of eq. (17) is eq. (18),
 ``K1 = (R + B0^T P B0)^-1 B0^T P A1``, with ``P`` the stabilising solution of the
-DARE of eq. (19) (as corrected in ERRATA note 1), which `jaxcmsd.solve_dare` finds.
+DARE of eq. (19) (as corrected in docs/ERRATA.md, note 1), which `jaxcmsd.solve_dare`
+finds.
 """
 
 import equinox as eqx
@@ -73,7 +74,7 @@ def dlqr(
 
         K = (R + B^T X B)^-1 (B^T X A + S^T)          (eq. (18))
 
-    and ``X`` the stabilising solution of the DARE (eq. (19), ERRATA note 1), so
+    and ``X`` the stabilising solution of the DARE (eq. (19), docs/ERRATA.md note 1), so
     that the closed loop ``A - B K`` (eq. (16)) is stable. For the paper's K1:
     ``dlqr(A1, B0, Q, R)``.
 

@@ -2,7 +2,7 @@
 
 The paper excites the CMSD with ``u1 = sin(k pi Te)/3`` and ``u2 = sin(k pi Te)/5``, so
 ``u2 = 0.6 u1`` at every sample: the two input channels are collinear and B0 cannot be
-identified (ERRATA note 7). `multisine` and `prbs` give independent channels.
+identified (docs/ERRATA.md, note 7). `multisine` and `prbs` give independent channels.
 """
 
 import jax

@@ -83,8 +83,8 @@ class Structure(eqx.Module):
     @classmethod
     def paper(cls) -> "Structure":
         """The structure of eq. (22): A1 full, A2 on columns 1-4 and 9 (1-based:
-        x1 x1, x1 Omega1, x1 x2, x1 Omega2 and x2 x1, ERRATA note 3), B0 and B1 full;
-        ``4 + 5 + 2 + 8 = 19`` parameters per state.
+        x1 x1, x1 Omega1, x1 x2, x1 Omega2 and x2 x1, docs/ERRATA.md note 3), B0 and B1
+        full; ``4 + 5 + 2 + 8 = 19`` parameters per state.
 
         The paper prints a 0 for A2's (3, 9) entry but no row can have a different
         structure here (all states share one regressor), so ``a_39`` is estimated

@@ -1,12 +1,13 @@
 """Gradient-based tuning of the LQR weights ``Q``, ``R`` (eq. (17)) against a
 closed-loop objective on the true plant.
 
-The paper chooses ``Q = I4``, ``R = 0.01 I2`` by hand (ERRATA note 5). `tune_qr`
-instead minimises what the user asks of the closed loop: the objective of the closed
-loop designed from ``(Q, R)`` by `jaxcmsd.LQRDesign` (DLQR ``K_1``, eq. (18)-(19), and
-the Kronecker gains of eq. (20)), averaged over a training set of scenarios, by any
-optax optimizer. The gradient is exact: through the sampled-data rollout (diffrax,
-reverse mode), eq. (20), eq. (18) and the implicit gradient of the DARE.
+The paper chooses ``Q = I4``, ``R = 0.01 I2`` by hand (docs/ERRATA.md, note 5).
+`tune_qr` instead minimises what the user asks of the closed loop: the objective of the
+closed loop designed from ``(Q, R)`` by `jaxcmsd.LQRDesign` (DLQR ``K_1``, eq.
+(18)-(19), and the Kronecker gains of eq. (20)), averaged over a training set of
+scenarios, by any optax optimizer. The gradient is exact: through the sampled-data
+rollout (diffrax, reverse mode), eq. (20), eq. (18) and the implicit gradient of the
+DARE.
 """
 
 import dataclasses

@@ -11,8 +11,8 @@ optax optimizer updates:
 
 Both are positive *definite*: a semi-definite ``Q`` (a state not weighted at all) is
 the limit ``log_q -> -inf``, approached but not represented. The paper picks
-``Q = I4``, ``R = 0.01 I2`` by hand (ERRATA note 5); `DiagonalWeights.paper()` and
-`CholeskyWeights.paper()` start there.
+``Q = I4``, ``R = 0.01 I2`` by hand (docs/ERRATA.md, note 5);
+`DiagonalWeights.paper()` and `CholeskyWeights.paper()` start there.
 """
 
 import equinox as eqx
@@ -104,7 +104,7 @@ class DiagonalWeights(eqx.Module):
 
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "DiagonalWeights":
-        """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
+        """``Q = I_n``, ``R = 0.01 I_m`` (docs/ERRATA.md, note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return cls(jnp.zeros(n, dtype), jnp.full(m, np.log(R_SCALE), dtype))
 
@@ -167,7 +167,7 @@ class CholeskyWeights(eqx.Module):
 
     @classmethod
     def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "CholeskyWeights":
-        """``Q = I_n``, ``R = 0.01 I_m`` (ERRATA note 5)."""
+        """``Q = I_n``, ``R = 0.01 I_m`` (docs/ERRATA.md, note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return cls(
             jnp.zeros((n, n), dtype),

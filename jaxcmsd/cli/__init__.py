@@ -95,7 +95,8 @@ _SHARED = {
     "--convention": dict(
         choices=("printed", "table3"),
         default=None,
-        help="--system cmsd only: mass convention of the true plant (ERRATA note 4): "
+        help="--system cmsd only: mass convention of the true plant "
+        "(docs/ERRATA.md, note 4): "
         "'printed' (m2 = 2, default) or 'table3' (m2 = 0.5, reproduces Table III)",
     ),
     "--steps": dict(type=int, default=1000, help="horizon in samples (default 1000)"),
@@ -158,7 +159,8 @@ def _add_pipeline(sub) -> None:
         "eq. (21), or --system) from X0 on an input sequence and save the dataset\n"
         "(states (N+1, n), inputs (N, m), dt; the CMSD has n = 4, m = 2).\n\n"
         "The input is the paper's (--paper, cmsd only: u1 = sin(k pi Te)/3,\n"
-        "u2 = sin(k pi Te)/5; u2 = 0.6 u1, not persistently exciting, ERRATA note 7),\n"
+        "u2 = sin(k pi Te)/5; u2 = 0.6 u1, not persistently exciting,\n"
+        "docs/ERRATA.md note 7),\n"
         "a multisine (--multisine: one channel per input, random phases from --seed,\n"
         "up to 39 tones per channel up to 3 Hz, peak 0.5; what the main job\n"
         "identifies beyond the paper) or a file (--inputs):\n"

@@ -337,7 +337,7 @@ def identify_command(args) -> int:
         print(f"the free run did not finish: {status} (metrics on the held states)")
     if not diag.full_rank:
         # The fit can look perfect and the model still be wrong off the data (the
-        # paper's own input has u2 = 0.6 u1: ERRATA note 7); say so, on stderr.
+        # paper's own input has u2 = 0.6 u1: docs/ERRATA.md note 7); say so, on stderr.
         relations = [g.relation for g in diag.collinear_groups]
         example = f"; e.g. {relations[0]}" if relations else ""
         print(

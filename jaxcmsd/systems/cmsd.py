@@ -35,8 +35,9 @@ class CMSDParams(AbstractSystem):
     (``m2 = 2``) the identified coefficients of the second mass are four times
     smaller than the paper's Table III (e.g. ``a41 ~ 0.005`` against the printed
     ``0.0196``). Table III is reproduced when the second equation of (21) is
-    *multiplied* by ``m2`` instead of divided, which is the same as ``m2 = 0.5``. The default is the equations as printed;
-    `CMSDParams.paper("table3")` gives the convention that reproduces Table III.
+    *multiplied* by ``m2`` instead of divided, which is the same as ``m2 = 0.5``.
+    The default is the equations as printed; `CMSDParams.paper("table3")` gives the
+    convention that reproduces Table III.
 
     **Fields** (all scalars, SI units): `m1`, `m2` masses (kg); `k1`, `k2` linear
     spring constants (N/m); `delta1`, `delta2` damping (N s/m); `mu1`, `mu2` cubic
