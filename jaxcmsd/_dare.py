@@ -85,7 +85,7 @@ _MESSAGES = (
     "throw=True) to get ok=False instead of an error",
 )
 (
-    _OK,
+    OK,
     _A_NONFINITE,
     _B_NONFINITE,
     _Q_NONFINITE,
@@ -97,10 +97,10 @@ _MESSAGES = (
     _NOT_CONVERGED,
 ) = range(len(_MESSAGES))
 
-_DEFAULT_MAX_STEPS = 64
+DEFAULT_MAX_STEPS = 64
 
 
-def _sym(x):
+def sym(x):
     return 0.5 * (x + jnp.swapaxes(x, -1, -2))
 
 
@@ -133,8 +133,8 @@ def _sda(a, g, h, max_steps):
         k, a, g, h, delta, _ = carry
         v = solve(eye + mm(g, h), jnp.concatenate([a, g], axis=-1))
         v1, v2 = v[:, :n], v[:, n:]
-        h_new = _sym(h + mm(mm(a.T, h), v1))
-        g_new = _sym(g + mm(mm(a, v2), a.T))
+        h_new = sym(h + mm(mm(a.T, h), v1))
+        g_new = sym(g + mm(mm(a, v2), a.T))
         a_new = mm(a, v1)
         scale = _size(h_new)
         change = _size(h_new - h)
@@ -167,13 +167,13 @@ def _stein(f, c, max_steps):
         scale = _size(y)
         rel = jnp.where(scale > 0, _size(inc) / jnp.where(scale > 0, scale, 1), 0)
         rel = jnp.where(jnp.isfinite(rel), rel, 0)  # stop; the caller masks it
-        return k + 1, mm(f, f), _sym(y), rel
+        return k + 1, mm(f, f), sym(y), rel
 
     init = (jnp.zeros((), jnp.int32), f, c, jnp.asarray(jnp.inf, c.dtype))
     return lax.while_loop(cond, body, init)[2]
 
 
-def _gain(a, b, r, s, x):
+def gain_from_solution(a, b, r, s, x):
     """``K = (R + B^T X B)^-1 (B^T X A + S^T)``, eq. (18) with the cross term."""
     bx = mm(b.T, x)
     return solve(r + mm(bx, b), mm(bx, a) + s.T)
@@ -189,7 +189,7 @@ def _forward(a, b, q, r, s, max_steps):
     def asymmetric(m):
         return jnp.max(jnp.abs(m - m.T)) > sqrt_eps * jnp.max(jnp.abs(m))
 
-    low = cholesky(_sym(r))
+    low = cholesky(sym(r))
     r_spd = jnp.all(jnp.isfinite(low)) & ~asymmetric(r)
     input_code = jnp.select(
         [
@@ -210,23 +210,23 @@ def _forward(a, b, q, r, s, max_steps):
             _Q_ASYMMETRIC,
             _R_NOT_SPD,
         ],
-        _OK,
+        OK,
     )
-    inputs_ok = input_code == _OK
+    inputs_ok = input_code == OK
     # A bad member is replaced by the trivial problem (solution 0), which the
     # doubling finishes in one step, so that under vmap it holds nobody up.
     a, b, q, r, s = (jnp.where(inputs_ok, m, 0) for m in (a, b, q, r, s))
     r = jnp.where(inputs_ok, r, jnp.eye(r.shape[0], dtype=dtype))
     low = jnp.where(inputs_ok, low, jnp.eye(r.shape[0], dtype=dtype))
-    q, r = _sym(q), _sym(r)
+    q, r = sym(q), sym(r)
 
     rinv_st = cho_solve(low, s.T)  # R^-1 S^T
     a_s = a - b @ rinv_st
-    q_s = _sym(q - s @ rinv_st)
+    q_s = sym(q - s @ rinv_st)
     half = solve_lower(low, b.T)  # L^-1 B^T, so G = B R^-1 B^T = half^T half
     x, converged, diverged = _sda(a_s, half.T @ half, q_s, max_steps)
 
-    k = _gain(a, b, r, s, x)
+    k = gain_from_solution(a, b, r, s, x)
     ac = a - b @ k
     # A margin of a few rounding units: a mode on the unit circle that Q does not see
     # is left there by the doubling, and Gelfand's estimate of it is 1 +- 1 ulp.
@@ -236,9 +236,9 @@ def _forward(a, b, q, r, s, max_steps):
     code = jnp.select(
         [~inputs_ok, diverged | ~finite, ~converged, ~stable],
         [input_code, _NOT_STABILISING, _NOT_CONVERGED, _NOT_STABILISING],
-        _OK,
+        OK,
     )
-    ok = code == _OK
+    ok = code == OK
     x, k, ac = (jnp.where(ok, m, 0) for m in (x, k, ac))
     return x, code.astype(jnp.int32), (x, k, ac, ok)
 
@@ -253,7 +253,7 @@ def _checked_forward(a, b, q, r, s, max_steps, throw, name):
 
 
 @ft.partial(jax.custom_vjp, nondiff_argnums=(5, 6, 7))
-def _dare(a, b, q, r, s, max_steps, throw, name):
+def dare_solution(a, b, q, r, s, max_steps, throw, name):
     x, code, _ = _checked_forward(a, b, q, r, s, max_steps, throw, name)
     return x, code
 
@@ -265,7 +265,7 @@ def _dare_fwd(a, b, q, r, s, max_steps, throw, name):
 
 def _dare_bwd(max_steps, throw, name, residuals, cotangents):
     x, k, ac, ok = residuals
-    x_bar = jnp.where(ok, _sym(cotangents[0]), 0)
+    x_bar = jnp.where(ok, sym(cotangents[0]), 0)
     # Failed members have A_c = 0 (the Stein solve is then one step) and get zero
     # gradients.
     y = _stein(ac, x_bar, max_steps)
@@ -273,7 +273,7 @@ def _dare_bwd(max_steps, throw, name, residuals, cotangents):
     return 2 * xacy, -2 * xacy @ k.T, y, k @ y @ k.T, -2 * y @ k.T
 
 
-_dare.defvjp(_dare_fwd, _dare_bwd)
+dare_solution.defvjp(_dare_fwd, _dare_bwd)
 
 
 def _check_shapes(name, a, b, q, r, s):
@@ -300,7 +300,7 @@ def _check_shapes(name, a, b, q, r, s):
         )
 
 
-def _prepare(name, a, b, q, r, s):
+def prepare(name, a, b, q, r, s):
     """Arrays in one floating dtype (the callers'), shapes checked at trace time."""
     arrays = [jnp.asarray(m) for m in (a, b, q, r)]
     if s is not None:
@@ -318,7 +318,7 @@ def _prepare(name, a, b, q, r, s):
     return a, b, q, r, s
 
 
-def _should_throw(throw, return_status):
+def should_throw(throw, return_status):
     """The plain `bool` that the compiled program is specialised on: `throw` if it
     was given, else `not return_status` (the default `None`), so that
     `return_status=True` alone never raises."""
@@ -329,13 +329,13 @@ def _should_throw(throw, return_status):
 
 def _raise_if_failed(x, code, name):
     messages = [m.replace("solve_dare", name) for m in _MESSAGES]
-    return eqx.branched_error_if(x, code != _OK, code, messages)
+    return eqx.branched_error_if(x, code != OK, code, messages)
 
 
 @eqx.filter_jit
 def _solve_dare(a, b, q, r, s, max_steps, throw, name):
-    a, b, q, r, s = _prepare(name, a, b, q, r, s)
-    return _dare(a, b, q, r, s, max_steps, throw, name)
+    a, b, q, r, s = prepare(name, a, b, q, r, s)
+    return dare_solution(a, b, q, r, s, max_steps, throw, name)
 
 
 def solve_dare(
@@ -347,7 +347,7 @@ def solve_dare(
     *,
     throw: bool | None = None,
     return_status: bool = False,
-    max_steps: int = _DEFAULT_MAX_STEPS,
+    max_steps: int = DEFAULT_MAX_STEPS,
 ):
     """Solve the discrete algebraic Riccati equation for its stabilising solution.
 
@@ -413,8 +413,8 @@ def solve_dare(
     """
     if int(max_steps) < 1:
         raise ValueError(f"solve_dare: max_steps must be >= 1, got {max_steps}")
-    throw = _should_throw(throw, return_status)
+    throw = should_throw(throw, return_status)
     x, code = _solve_dare(A, B, Q, R, S, int(max_steps), throw, "solve_dare")
     if return_status:
-        return x, code == _OK
+        return x, code == OK
     return x

@@ -14,13 +14,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._dare import (
-    _DEFAULT_MAX_STEPS,
-    _OK,
-    _dare,
-    _gain,
-    _prepare,
-    _should_throw,
-    _sym,
+    DEFAULT_MAX_STEPS,
+    OK,
+    dare_solution,
+    gain_from_solution,
+    prepare,
+    should_throw,
+    sym,
 )
 
 
@@ -40,14 +40,14 @@ def _eigvals(ac):
 
 @eqx.filter_jit
 def _dlqr(a, b, q, r, s, max_steps, throw, eigenvalues, name):
-    a, b, q, r, s = _prepare(name, a, b, q, r, s)
-    x, code = _dare(a, b, q, r, s, max_steps, throw, name)
-    ok = code == _OK
+    a, b, q, r, s = prepare(name, a, b, q, r, s)
+    x, code = dare_solution(a, b, q, r, s, max_steps, throw, name)
+    ok = code == OK
     # K from the (differentiable) DARE solution; a failed member gets K = 0,
     # computed from benign inputs so that no NaN reaches its (masked) gradient.
     eye = jnp.eye(r.shape[0], dtype=r.dtype)
     a_, b_, s_ = (jnp.where(ok, m, 0) for m in (a, b, s))
-    k = jnp.where(ok, _gain(a_, b_, jnp.where(ok, _sym(r), eye), s_, x), 0)
+    k = jnp.where(ok, gain_from_solution(a_, b_, jnp.where(ok, sym(r), eye), s_, x), 0)
     if not eigenvalues:
         return k, x, None, ok
     ac = jnp.where(ok, a_ - b_ @ k, 0)
@@ -64,7 +64,7 @@ def dlqr(
     *,
     throw: bool | None = None,
     return_status: bool = False,
-    max_steps: int = _DEFAULT_MAX_STEPS,
+    max_steps: int = DEFAULT_MAX_STEPS,
 ):
     """Discrete-time LQR gain, as MATLAB's and python-control's `dlqr`.
 
@@ -108,7 +108,7 @@ def dlqr(
     """
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")
-    throw = _should_throw(throw, return_status)
+    throw = should_throw(throw, return_status)
     k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, True, "dlqr")
     return (k, x, e, ok) if return_status else (k, x, e)
 
@@ -122,7 +122,7 @@ def lqr_gain(
     *,
     throw: bool | None = None,
     return_status: bool = False,
-    max_steps: int = _DEFAULT_MAX_STEPS,
+    max_steps: int = DEFAULT_MAX_STEPS,
 ):
     """The DLQR gain ``K`` of eq. (18) alone: `dlqr` without the eigenvalues, so
     without a host callback (the form for jitted, vmapped and differentiated code).
@@ -140,6 +140,6 @@ def lqr_gain(
     """
     if int(max_steps) < 1:
         raise ValueError(f"lqr_gain: max_steps must be >= 1, got {max_steps}")
-    throw = _should_throw(throw, return_status)
+    throw = should_throw(throw, return_status)
     k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, False, "lqr_gain")
     return (k, ok) if return_status else k

@@ -3,12 +3,21 @@ initial state, for Monte-Carlo sweeps and for the training and held-out sets of
 `jaxcmsd.tune_qr`. Any [`jaxcmsd.AbstractSystem`][] (or an identified
 `jaxcmsd.PolynomialModel`) can be the plant."""
 
+import dataclasses
+from collections.abc import Mapping
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ._model import PolynomialModel
-from ._system import AbstractSystem, get_param, replace_params
+from ._system import (
+    AbstractSystem,
+    as_parameters,
+    batch_axes,
+    get_param,
+    replace_params,
+)
 
 
 def plant_dims(plant) -> tuple[int, int]:
@@ -22,73 +31,107 @@ def plant_dims(plant) -> tuple[int, int]:
     )
 
 
-def _plant_batched(plant, size: int) -> bool:
+def map_batch(f, plant):
+    """`f` applied to the batched leaves of a per-scenario plant (its floating
+    arrays), the rest kept."""
+    return jax.tree.map(lambda p: f(p) if eqx.is_inexact_array(p) else p, plant)
+
+
+def _shape_ok(fn, plant, shape) -> bool:
+    try:
+        return jax.eval_shape(fn, plant).shape == shape
+    except Exception:  # e.g. batched parameters that do not broadcast
+        return False
+
+
+def _plant_batched(plant, size: int, per_scenario_plant) -> bool:
     """Whether `plant` is one plant per scenario (a leading axis `size` on every
-    array leaf) rather than one plant for all."""
+    floating parameter) or one plant for all; inferred where only one reading fits,
+    an error where both do (or neither)."""
     if isinstance(plant, PolynomialModel):
-        return plant.A[0].ndim == 3
+        batched = plant.A[0].ndim == 3
+        if per_scenario_plant is not None and per_scenario_plant != batched:
+            raise ValueError(
+                f"per_scenario_plant={per_scenario_plant}, but the model's A_1 has "
+                f"shape {plant.A[0].shape}"
+            )
+        return batched
     n, m = plant_dims(plant)
     x, u = jnp.zeros((n,)), jnp.zeros((m,))
-    try:
-        out = jax.eval_shape(lambda s: s.vector_field(0.0, x, u), plant)
-        if out.shape == (n,):
-            return False
-    except Exception:  # e.g. batched parameters that do not broadcast
-        pass
-    shapes = [jnp.shape(leaf) for leaf in jax.tree.leaves(plant)]
-    error = (
-        f"plant: a {type(plant).__name__} whose vector field does not return shape "
-        f"({n},) for one state must be one plant per scenario, with a leading axis "
-        f"B = {size} (that of x0s) on every parameter; got parameter shapes {shapes}"
+    shapes = [p.shape for p in jax.tree.leaves(plant) if eqx.is_inexact_array(p)]
+    one = per_scenario_plant is not True and _shape_ok(
+        lambda s: s.vector_field(0.0, x, u), plant, (n,)
     )
-    if not shapes or not all(s[:1] == (size,) for s in shapes):
-        raise ValueError(error)
-    try:
-        out = jax.eval_shape(jax.vmap(lambda s: s.vector_field(0.0, x, u)), plant)
-    except Exception as e:
-        raise ValueError(f"{error} ({e})") from e
-    if out.shape != (size, n):
-        raise ValueError(error)
-    return True
+    many = (
+        per_scenario_plant is not False
+        and bool(shapes)
+        and all(s[:1] == (size,) for s in shapes)
+        and _shape_ok(
+            lambda s: jax.vmap(
+                lambda s: s.vector_field(0.0, x, u), in_axes=(batch_axes(s),)
+            )(s),  # fmt: skip
+            plant,
+            (size, n),
+        )
+    )
+    name = type(plant).__name__
+    if one and many:
+        raise ValueError(
+            f"plant: this {name} can be read as one plant for all {size} scenarios or "
+            f"as one plant per scenario (parameter shapes {shapes}); say which with "
+            "Scenarios(x0s, plant, per_scenario_plant=True or False)"
+        )
+    if not (one or many):
+        expected = {
+            None: "one plant (its vector field returning shape "
+            f"({n},) for one state) or one per scenario (a leading axis B = {size} on "
+            "every floating parameter)",
+            True: f"one plant per scenario (a leading axis B = {size} on every "
+            "floating parameter)",
+            False: f"one plant (its vector field returning shape ({n},) for one state)",
+        }[per_scenario_plant]
+        raise ValueError(
+            f"plant: a {name} with parameter shapes {shapes} is not {expected}"
+        )
+    return many
 
 
 class Scenarios(eqx.Module):
     """A batch of `B` closed-loop scenarios.
 
-    **Fields:**
+    **Arguments and fields:**
 
     - `x0s`: initial states, shape `(B, n)`.
     - `plant`: any [`jaxcmsd.AbstractSystem`][] (a true plant) or a
       [`jaxcmsd.PolynomialModel`][] (an identified model, eq. (1)-(3)), either one for
-      every scenario or one per scenario (every parameter with a leading axis `B`,
-      e.g. from [`jaxcmsd.sample_params`][]; model matrices with a leading axis
-      `B`).
-    - `per_scenario_plant`: whether `plant` is batched (static, inferred: a system
-      is one plant for all when its vector field returns shape `(n,)` for one state).
+      every scenario or one per scenario (every floating parameter with a leading
+      axis `B`, e.g. from [`jaxcmsd.sample_params`][]; model matrices with a leading
+      axis `B`).
+    - `per_scenario_plant`: whether `plant` is batched (static). Inferred when only
+      one reading fits the shapes; where both do (e.g. a vector field that
+      broadcasts, with `B` equal to a parameter's length), pass it.
 
-    **Raises:** `ValueError` if the shapes do not fit.
+    **Raises:** `ValueError` if the shapes do not fit, or fit both readings and
+    `per_scenario_plant` is not given.
     """
 
     x0s: jnp.ndarray
     plant: AbstractSystem | PolynomialModel
     per_scenario_plant: bool = eqx.field(static=True)
 
-    def __init__(self, x0s, plant):
+    def __init__(self, x0s, plant, per_scenario_plant: bool | None = None):
         x0s = jnp.asarray(x0s)
         n, _ = plant_dims(plant)
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
+        if per_scenario_plant is not None and not isinstance(per_scenario_plant, bool):
+            raise ValueError(
+                f"per_scenario_plant must be None, True or False, got "
+                f"{per_scenario_plant!r}"
+            )
         if isinstance(plant, AbstractSystem):
-            # Parameters become arrays: new values never trigger a recompile.
-            plant = jax.tree.map(jnp.asarray, plant)
-        batched = _plant_batched(plant, x0s.shape[0])
-        if batched:
-            sizes = {leaf.shape[0] for leaf in jax.tree.leaves(plant)}
-            if sizes != {x0s.shape[0]}:
-                raise ValueError(
-                    f"a per-scenario plant must have leading axis B = {x0s.shape[0]} "
-                    f"(that of x0s), got {sorted(sizes)}"
-                )
+            plant = as_parameters(plant)  # new values never trigger a recompile
+        batched = _plant_batched(plant, x0s.shape[0], per_scenario_plant)
         self.x0s, self.plant, self.per_scenario_plant = x0s, plant, batched
 
     @property
@@ -102,87 +145,108 @@ class Scenarios(eqx.Module):
     def __getitem__(self, index) -> "Scenarios":
         """A sub-batch (`index` a slice or an integer array)."""
         plant = (
-            jax.tree.map(lambda p: p[index], self.plant)
+            map_batch(lambda p: p[index], self.plant)
             if self.per_scenario_plant
             else self.plant
         )
-        return Scenarios(self.x0s[index], plant)
+        return Scenarios(self.x0s[index], plant, self.per_scenario_plant)
 
 
 def _check_coords(n_states, coords):
     if not isinstance(n_states, int) or n_states < 1:
         raise ValueError(f"n_states must be a positive int, got {n_states!r}")
-    coords = tuple(coords)
+    coords = tuple(range(n_states)) if coords is None else tuple(coords)
     if (
-        len(coords) != 2
-        or len(set(coords)) != 2
+        not coords
+        or len(set(coords)) != len(coords)
         or any(not isinstance(c, int) or not 0 <= c < n_states for c in coords)
     ):
         raise ValueError(
-            f"coords must be two distinct state indices in [0, {n_states}), got "
-            f"{coords}"
+            f"coords must be distinct state indices in [0, {n_states}), got {coords}"
         )
     return coords
 
 
-def _embed(a, b, n_states, coords):
-    """States that are zero except coordinates `coords`, which are `a` and `b`."""
-    x = jnp.zeros((a.shape[0], n_states), a.dtype)
-    return x.at[:, coords[0]].set(a).at[:, coords[1]].set(b)
+def _embed(values, n_states, coords):
+    """States `(P, n_states)` that are zero except `coords`, which are `values`
+    `(P, len(coords))`."""
+    x = jnp.zeros((values.shape[0], n_states), values.dtype)
+    return x.at[:, jnp.asarray(coords)].set(values)
 
 
-def _check_extent(extent):
-    if not extent > 0 or extent == float("inf"):
-        raise ValueError(f"extent must be positive and finite, got {extent}")
+def _check_extent(extent, k: int):
+    e = jnp.asarray(extent, float)
+    if e.shape not in ((), (k,)) or not bool(jnp.all((e > 0) & jnp.isfinite(e))):
+        raise ValueError(
+            f"extent must be positive and finite, a scalar or one per coordinate "
+            f"({k},), got {extent}"
+        )
+    return jnp.broadcast_to(e, (k,))
 
 
 def initial_state_grid(
-    extent: float, n_grid: int, dtype=None, *, n_states: int = 4, coords=(0, 2)
+    extent, n_grid: int, dtype=None, *, n_states: int = 4, coords=(0, 2)
 ):
-    """Initial states on an `n_grid` x `n_grid` grid over ``[-extent, extent]^2`` in
-    two state coordinates, the others zero (the first coordinate varies along rows).
+    """Initial states on a grid of `n_grid` points per coordinate over the box
+    ``[-extent, extent]`` in the state coordinates `coords`, the others zero.
 
-    **Arguments:** `extent` > 0; `n_grid` >= 1; `dtype`; `n_states` the state
-    dimension and `coords` the two coordinates of the grid (default the CMSD's
-    displacements ``x1``, ``x2`` of ``(x1, Omega1, x2, Omega2)``: the masses
-    displaced, at rest; for a system of your own pass ``n_states=system.n_states``
-    and its coordinates).
+    **Arguments:** `extent` > 0 (a scalar, or one per coordinate); `n_grid` >= 1;
+    `dtype`; `n_states` the state dimension; `coords` the gridded coordinates (any
+    number; `None` for all). The defaults are the CMSD's displacements ``x1``,
+    ``x2`` of ``(x1, Omega1, x2, Omega2)`` (the masses displaced, at rest): for a
+    system of your own pass ``n_states=system.n_states`` and its coordinates.
 
-    **Returns:** shape `(n_grid**2, n_states)`.
+    **Returns:** shape `(n_grid**k, n_states)` for `k` coordinates, the first
+    coordinate varying slowest (``meshgrid(..., indexing="ij")`` order).
     """
     if not isinstance(n_grid, int) or n_grid < 1:
         raise ValueError(f"n_grid must be a positive int, got {n_grid!r}")
-    _check_extent(extent)
     coords = _check_coords(n_states, coords)
-    g = jnp.linspace(-extent, extent, n_grid, dtype=dtype)
-    a, b = jnp.meshgrid(g, g, indexing="ij")
-    return _embed(a.ravel(), b.ravel(), n_states, coords)
+    extent = _check_extent(extent, len(coords))
+    axes = [jnp.linspace(-e, e, n_grid, dtype=dtype) for e in extent]
+    mesh = jnp.meshgrid(*axes, indexing="ij")
+    return _embed(jnp.stack([g.ravel() for g in mesh], axis=-1), n_states, coords)
 
 
 def sample_initial_states(
-    key, n: int, extent: float = 2.0, dtype=None, *, n_states: int = 4, coords=(0, 2)
+    key, n: int, extent=2.0, dtype=None, *, n_states: int = 4, coords=(0, 2)
 ):
-    """`n` initial states uniform in ``[-extent, extent]^2`` in two coordinates, the
-    others zero (defaults as `initial_state_grid`: the CMSD's displacements, the
-    tuning study's ``+-2 m``).
+    """`n` initial states uniform in the box ``[-extent, extent]`` in the state
+    coordinates `coords` (any number; `None` for all), the others zero (defaults as
+    `initial_state_grid`: the CMSD's displacements, the tuning study's ``+-2 m``).
 
     **Returns:** shape `(n, n_states)`.
     """
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")
-    _check_extent(extent)
     coords = _check_coords(n_states, coords)
-    x = jax.random.uniform(key, (n, 2), dtype or float, -extent, extent)
-    return _embed(x[:, 0], x[:, 1], n_states, coords)
+    extent = _check_extent(extent, len(coords))
+    dtype = dtype or float
+    extent = extent.astype(dtype)
+    x = jax.random.uniform(key, (n, len(coords)), dtype, -extent, extent)
+    return _embed(x, n_states, coords)
 
 
-def _floating_params(system) -> tuple[str, ...]:
-    """The names (top-level fields) of a system's floating parameters."""
+def _floating_params(node, prefix: str = "") -> tuple[str, ...]:
+    """The names of a system's floating parameters: top-level fields, and dotted
+    paths into nested mappings and modules (``"params.k"``)."""
+    if isinstance(node, Mapping):
+        items = list(node.items())
+    elif isinstance(node, eqx.Module):
+        items = [
+            (f.name, getattr(node, f.name))
+            for f in dataclasses.fields(node)
+            if not f.metadata.get("static", False)
+        ]
+    else:
+        return ()
     names = []
-    for name in system.__dataclass_fields__:
-        value = getattr(system, name)
+    for key, value in items:
+        path = f"{prefix}{key}"
         if isinstance(value, float) or eqx.is_inexact_array(value):
-            names.append(name)
+            names.append(path)
+        else:
+            names.extend(_floating_params(value, path + "."))
     return tuple(names)
 
 
@@ -194,12 +258,15 @@ def sample_params(key, n: int, nominal: AbstractSystem, spread: float = 0.2,
 
     **Arguments:** `key`; `n` >= 1; `nominal` any [`jaxcmsd.AbstractSystem`][];
     `spread` in ``[0, 1)``; `fields`: parameter names (fields, or dotted paths such as
-    ``"params.k"`` into an `ODESystem`'s parameters), default every floating field.
+    ``"params.k"`` into an `ODESystem`'s parameters), default every floating
+    parameter (for `CMSDParams` that includes the dampings and cubic coefficients:
+    pass ``("m1", "m2", "k1", "k2")`` for masses and linear springs only).
 
-    **Returns:** a system of the same type with every parameter given a leading axis
-    `n`, for `Scenarios(x0s, plant)`.
+    **Returns:** a system of the same type with every floating parameter given a
+    leading axis `n`, for `Scenarios(x0s, plant)`.
 
-    **Raises:** `ValueError` for an unknown parameter or a `spread` out of range.
+    **Raises:** `ValueError` for an unknown or non-floating parameter, a system with
+    no floating parameters, or a `spread` out of range.
     """
     if not isinstance(nominal, AbstractSystem):
         raise ValueError(
@@ -209,20 +276,24 @@ def sample_params(key, n: int, nominal: AbstractSystem, spread: float = 0.2,
         raise ValueError(f"n must be a positive int, got {n!r}")
     if not 0 <= spread < 1:
         raise ValueError(f"spread must be in [0, 1), got {spread}")
+    nominal = as_parameters(nominal)
     fields = _floating_params(nominal) if fields is None else tuple(fields)
-    values = {f: jnp.asarray(get_param(nominal, f)) for f in fields}
-    for f, v in values.items():
-        if not jnp.issubdtype(v.dtype, jnp.floating):
-            raise ValueError(f"fields: parameter {f!r} is not floating ({v.dtype})")
-    keys = dict(zip(fields, jax.random.split(key, max(len(fields), 1))))
+    if not fields:
+        raise ValueError(f"{type(nominal).__name__} has no floating parameters")
+    values = {}
+    for f in fields:
+        v = get_param(nominal, f)
+        if not eqx.is_inexact_array(v):
+            raise ValueError(
+                f"fields: parameter {f!r} of {type(nominal).__name__} is not a "
+                f"floating array or float ({type(v).__name__})"
+            )
+        values[f] = v
+    keys = dict(zip(fields, jax.random.split(key, len(fields))))
     perturbed = {
         f: v
         * jax.random.uniform(keys[f], (n, *v.shape), v.dtype, 1 - spread, 1 + spread)
         for f, v in values.items()
     }
-
-    def batch(p):
-        p = jnp.asarray(p)
-        return jnp.broadcast_to(p, (n, *p.shape))
-
-    return replace_params(jax.tree.map(batch, nominal), perturbed)
+    batched = map_batch(lambda p: jnp.broadcast_to(p, (n, *p.shape)), nominal)
+    return replace_params(batched, perturbed)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
-from ._system import AbstractSystem
+from ._system import AbstractSystem, as_parameters
 
 _DEFAULT_TOLERANCES = {
     # (rtol, atol). Float64 defaults meet the 1e-8 agreement with SciPy DOP853 at
@@ -130,21 +130,21 @@ def resolve_integrator(integrator, **overrides) -> Integrator:
 
 
 def check_system(system, name: str = "system") -> AbstractSystem:
-    """Trace-time check that `system` is an `AbstractSystem`; its parameters become
-    arrays so that new values never trigger a recompile."""
+    """Trace-time check that `system` is an `AbstractSystem` with Python-int
+    dimensions; its float parameters become arrays (`as_parameters`)."""
     if not isinstance(system, AbstractSystem):
         raise ValueError(
             f"{name} must be a jaxcmsd.AbstractSystem (e.g. CMSDParams, Duffing, or an "
             f"ODESystem wrapping a function), got {type(system).__name__}"
         )
-    return jax.tree.map(
-        lambda p: (
-            jnp.asarray(p)
-            if isinstance(p, (int, float)) and not isinstance(p, bool)
-            else p
-        ),
-        system,
-    )
+    for dim in ("n_states", "n_inputs"):
+        value = getattr(system, dim)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(
+                f"{type(system).__name__}.{dim} must be a positive Python int (a class "
+                f"attribute, a static field or a property), got {value!r}"
+            )
+    return as_parameters(system)
 
 
 def float_dtype(*arrays, name: str = "simulate_plant"):
@@ -409,6 +409,12 @@ def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator)
     if max_steps is None:
         max_steps = max(4096, 64 * n_out)
     solver, kw = integrator.setup(x0.dtype)
+    if isinstance(kw["stepsize_controller"], diffrax.ConstantStepSize):
+        raise ValueError(
+            "the continuous-forcing form of simulate_plant needs an adaptive "
+            "integrator (Integrator.fixed_step() takes one step per sample interval "
+            "of the sampled form); sample the forcing, or pass Integrator()"
+        )
     m = system.n_inputs
 
     def field(t, y, sys):

@@ -32,6 +32,7 @@ from ._model import PolynomialModel
 from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
 from ._scenarios import Scenarios, initial_state_grid, plant_dims
 from ._simulate import Integrator, resolve_integrator
+from ._system import batch_axes
 
 
 def check_scenarios(scenarios, dt):
@@ -56,13 +57,14 @@ def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, integrator):
 def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
     """Every scenario's closed loop, vmapped (not jitted: the building block of
     `closed_loop_runs`, `sweep` and `tune_qr`)."""
-    plant_axis = 0 if scenarios.per_scenario_plant else None
-    return jax.vmap(
+    plant = scenarios.plant
+    plant_axes = batch_axes(plant) if scenarios.per_scenario_plant else None
+    return eqx.filter_vmap(
         lambda x0, plant: _one_run(
             controller, x0, plant, n_steps, dt, Q, R, tol, integrator
         ),  # fmt: skip
-        in_axes=(0, plant_axis),
-    )(scenarios.x0s, scenarios.plant)
+        in_axes=(0, plant_axes),
+    )(scenarios.x0s, plant)
 
 
 def closed_loop_runs(
@@ -75,6 +77,9 @@ def closed_loop_runs(
     R=None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
 ) -> Rollout:
     """The closed loop of `controller` in every scenario, vmapped.
 
@@ -85,7 +90,8 @@ def closed_loop_runs(
     - `n_steps`: the horizon N (samples); `dt`: sample time (true plant only).
     - `Q`, `R`, `tol`: as [`jaxcmsd.rollout_plant`][].
     - `integrator`: how a true plant is integrated (default `Integrator()`; see the
-      module docstring); its `escape_radius` applies to model plants too.
+      module docstring); its `escape_radius` applies to model plants too. `solver`,
+      `stepsize_controller`, `max_steps` override its fields.
 
     **Returns:** a batched [`jaxcmsd.Rollout`][]: states `(B, N+1, n)`, inputs
     `(B, N, m)`, cost `(B,)`, status `(B,)`. Differentiable in the controller, the
@@ -93,7 +99,12 @@ def closed_loop_runs(
     """
     check_steps(n_steps)
     dt = check_scenarios(scenarios, dt)
-    integrator = resolve_integrator(integrator)
+    integrator = resolve_integrator(
+        integrator,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+    )
     return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator)
 
 
@@ -124,31 +135,35 @@ def _summaries(controller, objective, scenarios, n_steps, dt, Q, R, tol, options
 def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
            chunk_size, mesh):  # fmt: skip
     batched = scenarios.per_scenario_plant
+    # The plant's floating arrays are carried (split into chunks and shards when it
+    # is one plant per scenario); its static parts are closed over.
+    p_arr, p_static = eqx.partition(scenarios.plant, eqx.is_inexact_array)
 
-    def local(controller, objective, x0s, plant, dt, Q, R):
-        def chunk(x0s, plant):
-            return _summaries(controller, objective, Scenarios(x0s, plant), n_steps,
-                              dt, Q, R, tol, options)  # fmt: skip
+    def local(controller, objective, x0s, p_arr, dt, Q, R):
+        def chunk(x0s, p_arr):
+            plant = eqx.combine(p_arr, p_static)
+            return _summaries(controller, objective, Scenarios(x0s, plant, batched),
+                              n_steps, dt, Q, R, tol, options)  # fmt: skip
 
         size = x0s.shape[0]
         if size <= chunk_size:
-            return chunk(x0s, plant)
+            return chunk(x0s, p_arr)
         # Chunks of vmapped runs, one after the other: bounded memory, and an
         # adaptive solver under vmap steps only as often as the chunk's hardest run.
         n_chunks = -(-size // chunk_size)
-        x0s, plant = _pad(x0s, plant, batched, n_chunks * chunk_size - size)
+        x0s, p_arr = _pad(x0s, p_arr, batched, n_chunks * chunk_size - size)
         split = lambda a: a.reshape(n_chunks, chunk_size, *a.shape[1:])  # noqa: E731
         if batched:
-            out = jax.lax.map(lambda xp: chunk(*xp), jax.tree.map(split, (x0s, plant)))
+            out = jax.lax.map(lambda xp: chunk(*xp), jax.tree.map(split, (x0s, p_arr)))
         else:
-            out = jax.lax.map(lambda x: chunk(x, plant), split(x0s))
+            out = jax.lax.map(lambda x: chunk(x, p_arr), split(x0s))
         return jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:size], out)
 
-    x0s, plant = scenarios.x0s, scenarios.plant
+    x0s = scenarios.x0s
     if mesh is None:
-        return local(controller, objective, x0s, plant, dt, Q, R)
+        return local(controller, objective, x0s, p_arr, dt, Q, R)
     size = x0s.shape[0]
-    x0s, plant = _pad(x0s, plant, batched, (-size) % mesh.devices.size)
+    x0s, p_arr = _pad(x0s, p_arr, batched, (-size) % mesh.devices.size)
     spec = P(mesh.axis_names[0])
     # Only arrays cross the shard_map boundary; the rest (functions, strings, static
     # fields of the controller or objective) is closed over.
@@ -156,9 +171,9 @@ def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
         (controller, objective), eqx.is_array
     )
 
-    def sharded(c_arr, o_arr, x0s, plant, dt, Q, R):
+    def sharded(c_arr, o_arr, x0s, p_arr, dt, Q, R):
         c, o = eqx.combine((c_arr, o_arr), (c_static, o_static))
-        return local(c, o, x0s, plant, dt, Q, R)
+        return local(c, o, x0s, p_arr, dt, Q, R)
 
     out = jax.shard_map(
         sharded,
@@ -166,16 +181,16 @@ def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
         in_specs=(P(), P(), spec, spec if batched else P(), P(), P(), P()),
         out_specs=spec,
         check_vma=False,
-    )(c_arr, o_arr, x0s, plant, dt, Q, R)
+    )(c_arr, o_arr, x0s, p_arr, dt, Q, R)
     return jax.tree.map(lambda a: a[:size], out)
 
 
-def _pad(x0s, plant, batched: bool, pad: int):
+def _pad(x0s, p_arr, batched: bool, pad: int):
     """The last scenario repeated `pad` times (a valid run, cut off afterwards)."""
     if pad == 0:
-        return x0s, plant
+        return x0s, p_arr
     grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
-    return grow(x0s), jax.tree.map(grow, plant) if batched else plant
+    return grow(x0s), jax.tree.map(grow, p_arr) if batched else p_arr
 
 
 def devices_list(devices) -> list:
@@ -208,6 +223,9 @@ def sweep(
     chunk_size: int = 256,
     devices=None,
     integrator: Integrator | None = None,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
 ) -> SweepResult:
     """Run `controller` in every scenario; keep per-run summaries only.
 
@@ -234,7 +252,12 @@ def sweep(
         )
     devices = devices_list(devices)
     mesh = Mesh(np.asarray(devices), ("scenarios",)) if len(devices) > 1 else None
-    integrator = resolve_integrator(integrator)
+    integrator = resolve_integrator(
+        integrator,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+    )
     return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, integrator,
                   chunk_size, mesh)  # fmt: skip
 
@@ -299,7 +322,7 @@ def region_of_attraction(
     *,
     extent: float,
     n_grid: int,
-    coords=(0, 1),
+    coords,
     dt=None,
     tol: float = 1e-3,
     chunk_size: int = 256,
@@ -313,8 +336,9 @@ def region_of_attraction(
     ``max |X_N| <= tol``.
 
     **Arguments:** `controller`; `plant` any [`jaxcmsd.AbstractSystem`][] (or a
-    `PolynomialModel`); `n_steps`; `extent`, `n_grid`, `coords` the grid (e.g.
-    ``(0, 2)`` for the CMSD's displacements); `dt`, `tol`, `chunk_size`, `devices`,
+    `PolynomialModel`); `n_steps`; `extent`, `n_grid`, `coords` the grid (two state
+    indices, e.g. ``(0, 1)`` for a position and its velocity, ``(0, 2)`` for the
+    CMSD's displacements); `dt`, `tol`, `chunk_size`, `devices`,
     `integrator` as `sweep`.
 
     **Returns:** a `RegionOfAttraction`.

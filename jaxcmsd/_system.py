@@ -118,10 +118,12 @@ class ODESystem(AbstractSystem):
     needed.
 
     **Fields:** `fn` (static); `n_states`, `n_inputs` (static ints); `params`, any
-    pytree of arrays or numbers (differentiable and vmappable like any field; e.g. a
-    dict ``{"k": 1.0, "c": 0.1}``, whose entries `jaxcmsd.replace_params` and
-    `jaxcmsd.sample_params` address as ``"params.k"``); `names`: optional
-    `(state_names, input_names)` (static).
+    pytree of arrays or Python floats (a dict ``{"k": 1.0, "c": 0.1}``, nested dicts or
+    modules), whose entries `jaxcmsd.replace_params`, `jaxcmsd.get_param` and
+    `jaxcmsd.sample_params` address as ``"params.k"``; array entries are
+    differentiable and vmappable like any field (`jax.grad` through
+    `replace_params`, or pass arrays to `eqx.filter_grad`: Python floats are static
+    there); `names`: optional `(state_names, input_names)` (static).
     """
 
     fn: Callable = eqx.field(static=True)
@@ -150,6 +152,18 @@ class ODESystem(AbstractSystem):
     @property
     def input_names(self):
         return super().input_names if self.names is None else tuple(self.names[1])
+
+
+def as_parameters(system):
+    """`system` with its Python-float parameters as arrays (so that new values never
+    trigger a recompile); integers, booleans and everything else are kept."""
+    return jax.tree.map(lambda p: jnp.asarray(p) if isinstance(p, float) else p, system)
+
+
+def batch_axes(system):
+    """`vmap` axes of a per-scenario batch of `system`: 0 on every floating array
+    parameter, `None` on anything else (integers, flags)."""
+    return jax.tree.map(lambda p: 0 if eqx.is_inexact_array(p) else None, system)
 
 
 def _path_get(obj, part: str):
@@ -192,7 +206,13 @@ def replace_params(system: AbstractSystem, values: Mapping[str, Any]):
     """
     for name, value in values.items():
         _resolve(system, name)  # the error names the parameter
-        system = _set_path(system, name.split("."), value)
+        try:
+            system = _set_path(system, name.split("."), value)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"{type(system).__name__}.{name} cannot be replaced: it is not a "
+                f"parameter (a static field or a class attribute?): {e}"
+            ) from None
     return system
 
 

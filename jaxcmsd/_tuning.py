@@ -190,8 +190,9 @@ def _shard(scenarios: Scenarios, devices, name: str) -> Scenarios:
     x0s = jax.device_put(scenarios.x0s, batch)
     plant = scenarios.plant
     if scenarios.per_scenario_plant:
-        plant = jax.device_put(plant, batch)
-    return Scenarios(x0s, plant)
+        arrays, static = eqx.partition(plant, eqx.is_inexact_array)
+        plant = eqx.combine(jax.device_put(arrays, batch), static)
+    return Scenarios(x0s, plant, scenarios.per_scenario_plant)
 
 
 def tune_qr(
@@ -211,6 +212,9 @@ def tune_qr(
     devices=None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
+    solver=None,
+    stepsize_controller=None,
+    max_steps=None,
 ) -> TuningResult:
     """Tune ``Q``, ``R`` by gradient descent on a closed-loop objective.
 
@@ -236,7 +240,8 @@ def tune_qr(
     - `progress`: show a progress bar (`False`: silent).
     - `devices`: shard each set of scenarios over these devices (`None`: all of
       `jax.devices()`; `1`: no sharding). The set sizes must divide evenly.
-    - `tol`, `integrator`: as [`jaxcmsd.closed_loop_runs`][] (for speed, pass
+    - `tol`, `integrator` (and its overrides `solver`, `stepsize_controller`,
+      `max_steps`): as [`jaxcmsd.closed_loop_runs`][] (for speed, pass
       `Integrator.fixed_step()` where it is accurate enough).
 
     **Returns:** a `TuningResult` (best iterate, history).
@@ -273,7 +278,13 @@ def tune_qr(
     dt = check_scenarios(train, dt)
     train = _shard(train, devices, "train")
     test = None if test is None else _shard(test, devices, "test")
-    statics = _run_statics(n_steps, dt, tol, resolve_integrator(integrator))
+    integrator = resolve_integrator(
+        integrator,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+    )
+    statics = _run_statics(n_steps, dt, tol, integrator)
 
     opt_state = optax.with_extra_args_support(optimizer).init(
         eqx.filter(weights, eqx.is_array)

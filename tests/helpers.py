@@ -84,19 +84,28 @@ def kron_power_numpy(x, i):
     return out
 
 
-def scipy_closed_loop_rhs(rhs, gain_fn, x0, n_steps, dt, rtol=1e-11, atol=1e-13):
+def scipy_closed_loop_rhs(rhs, gain_fn, x0, n_steps, dt, rtol=1e-11, atol=1e-13,
+                          escape_radius=1e3):  # fmt: skip
     """The sampled-data closed loop of any NumPy right-hand side ``rhs(y, u)`` with
-    SciPy DOP853: ``u_k = gain_fn(x_k)`` held over each interval. Returns states
-    (N+1, n) and inputs (N, m)."""
+    SciPy DOP853: ``u_k = gain_fn(x_k)`` held over each interval. A run that leaves
+    ``max |x| <= escape_radius`` stops there (the last row is then beyond it).
+    Returns states (K+1, n) and inputs (K, m), K <= N."""
+
+    def escape(t, y, u):
+        return np.max(np.abs(y)) - escape_radius
+
+    escape.terminal = True
     xs, us = [np.asarray(x0, dtype=np.float64)], []
     for _ in range(n_steps):
         u = np.asarray(gain_fn(xs[-1]), dtype=np.float64)
         sol = solve_ivp(
-            lambda t, y: rhs(y, u), (0.0, dt), xs[-1], method="DOP853",
-            rtol=rtol, atol=atol,
+            lambda t, y, u: rhs(y, u), (0.0, dt), xs[-1], method="DOP853",
+            rtol=rtol, atol=atol, events=escape, args=(u,),
         )  # fmt: skip
         us.append(u)
         xs.append(sol.y[:, -1])
+        if sol.status == 1 or not np.all(np.isfinite(xs[-1])):
+            break
     return np.array(xs), np.array(us)
 
 
@@ -112,12 +121,17 @@ def pendulum_rhs_numpy(m, length, g, b):
     )
 
 
-def chain_rhs_numpy(masses, k, mu, d):
+def chain_rhs_numpy(masses, k, mu, d, forced=None):
     """N masses in a line, spring j between mass j-1 (the wall for j = 0) and j,
-    restoring force k e - mu e^3 on the extension e, written out mass by mass."""
+    restoring force k e - mu e^3 on the extension e, written out mass by mass; input
+    i is the force on mass forced[i] (default every mass)."""
     n = len(masses)
+    forced = list(range(n)) if forced is None else list(forced)
 
     def rhs(y, u):
+        force = np.zeros(n)
+        for i, j in enumerate(forced):
+            force[j] = u[i]
         x, v = y[0::2], y[1::2]
         out = np.zeros(2 * n)
         for j in range(n):
@@ -127,7 +141,7 @@ def chain_rhs_numpy(masses, k, mu, d):
                 e_right = x[j + 1] - x[j]
                 f += k[j + 1] * e_right - mu[j + 1] * e_right**3
             out[2 * j] = v[j]
-            out[2 * j + 1] = (f - d[j] * v[j] + u[j]) / masses[j]
+            out[2 * j + 1] = (f - d[j] * v[j] + force[j]) / masses[j]
         return out
 
     return rhs

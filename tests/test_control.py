@@ -415,3 +415,22 @@ def test_rollout_batch_gradient_equals_vmapped_rollout_model_gradient():
     np.testing.assert_allclose(
         jax.grad(fused)(k1), jax.grad(generic)(k1), rtol=1e-9, atol=1e-10
     )
+
+
+def test_reproduce_key_figures_are_unchanged(designs):
+    # The main job's headline numbers (report.json: K1.max_abs_error_vs_paper,
+    # closed_loop.runs["printed K1"].cost, region_of_attraction.rows[*].fraction),
+    # recomputed through jaxcmsd.paper's public functions at the main job's sizes.
+    a1, _, b0 = paper.table3_matrices(3000)
+    k1 = jc.lqr_gain(a1, b0, np.asarray(paper.Q_PAPER), np.asarray(paper.R_PAPER))
+    assert np.max(np.abs(np.asarray(k1) - paper.K1)) == pytest.approx(0.03380, abs=5e-5)
+    controllers = paper.designs_for(designs)
+    loop = paper.paper_loop({"printed K1": controllers["printed K1"]}, 3000, jnp.float64)
+    assert loop.runs["printed K1"].cost == pytest.approx(55.0800, abs=5e-4)
+    chosen = ("printed K1", "degree-3 model: K1 + K2 + K3")
+    roa = paper.region_of_attraction(
+        {name: controllers[name] for name in chosen}, 41, 6.0, 3000, jnp.float64
+    )
+    fractions = {row.design: row.fraction for row in roa.rows}
+    assert fractions["printed K1"] == pytest.approx(1283 / 1681, abs=1e-12)
+    assert fractions["degree-3 model: K1 + K2 + K3"] == 1.0

@@ -264,3 +264,109 @@ def test_systems_are_pytrees_with_static_dimensions():
     rebuilt = jax.tree.unflatten(tree, leaves)
     assert rebuilt.n_states == 8 and rebuilt.forced == (0, 1, 2, 3)
     assert eqx.tree_equal(rebuilt, chain)
+
+
+def test_chain_with_some_masses_forced_matches_numpy():
+    chain = MassSpringChain(4, masses=(1.0, 2.0, 0.5, 1.5), cubic=0.2, forced=(3, 1))
+    rhs = chain_rhs_numpy(*(np.asarray(a) for a in (chain.masses, chain.stiffness,
+                                                    chain.cubic, chain.damping)),
+                          forced=(3, 1))  # fmt: skip
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        x, u = rng.normal(size=8), rng.normal(size=2)
+        np.testing.assert_allclose(
+            chain.vector_field(0.0, jnp.asarray(x), jnp.asarray(u)), rhs(x, u),
+            rtol=1e-13, atol=1e-14,
+        )  # fmt: skip
+
+
+class _Clock(jc.AbstractSystem):
+    """dx/dt = cos(t) + u: a time-varying system, x(t) = sin(t) from 0."""
+
+    n_states = 1
+    n_inputs = 1
+
+    def vector_field(self, t, x, u):
+        return jnp.cos(t) + u
+
+
+def test_time_varying_systems_see_the_true_time():
+    ts = 0.1 * np.arange(31)
+    zoh = jc.simulate_plant(_Clock(), jnp.zeros(1), jnp.zeros((30, 1)), 0.1)
+    np.testing.assert_allclose(zoh[:, 0], np.sin(ts), atol=1e-10)
+    fixed = jc.simulate_plant(_Clock(), jnp.zeros(1), jnp.zeros((30, 1)), 0.1,
+                              integrator=jc.Integrator.fixed_step())  # fmt: skip
+    np.testing.assert_allclose(fixed[:, 0], np.sin(ts), atol=1e-7)
+    cont = jc.simulate_plant(_Clock(), jnp.zeros(1), lambda t: jnp.zeros(1),
+                             ts=jnp.asarray(ts))  # fmt: skip
+    np.testing.assert_allclose(cont[:, 0], np.sin(ts), atol=1e-10)
+    with pytest.raises(ValueError, match="continuous-forcing form .* adaptive"):
+        jc.simulate_plant(_Clock(), jnp.zeros(1), lambda t: jnp.zeros(1),
+                          ts=jnp.asarray(ts), integrator=jc.Integrator.fixed_step())  # fmt: skip
+
+
+def test_ambiguous_batches_must_be_said_and_then_run_per_scenario(key):
+    # A vector field that broadcasts, with B equal to the state dimension: both
+    # readings of k of shape (2,) fit, so Scenarios asks instead of guessing.
+    decay = jc.ODESystem(lambda t, x, u, p: -p["k"] * x + u[0], 2, 1, {"k": 1.0})
+    plants = jc.sample_params(key, 2, decay, 0.5)  # default: every float, params.k
+    assert plants.params["k"].shape == (2,) and np.ptp(plants.params["k"]) > 0
+    x0s = jnp.ones((2, 2))
+    with pytest.raises(ValueError, match="per_scenario_plant=True or False"):
+        jc.Scenarios(x0s, plants)
+    runs = jc.closed_loop_runs(
+        jc.LinearController(jnp.zeros((1, 2))),
+        jc.Scenarios(x0s, plants, per_scenario_plant=True), 10, dt=0.1,
+    )  # fmt: skip
+    expected = np.exp(-np.asarray(plants.params["k"]) * 1.0)
+    np.testing.assert_allclose(runs.states[:, -1, 0], expected, rtol=1e-9)
+    with pytest.raises(ValueError, match="is not one plant per scenario"):
+        jc.Scenarios(jnp.ones((3, 2)), plants, per_scenario_plant=True)
+    # Read as one plant, k is a decay rate per state (the vector field broadcasts).
+    one = jc.Scenarios(jnp.ones((3, 2)), plants, per_scenario_plant=False)
+    assert not one.per_scenario_plant
+
+
+def test_dimensions_as_fields_and_static_fields_are_handled():
+    class Annotated(jc.AbstractSystem):
+        k: float = 1.0
+        n_states: int = 1
+        n_inputs: int = 1
+
+        def vector_field(self, t, x, u):
+            return -self.k * x + u
+
+    sys = Annotated()
+    np.testing.assert_allclose(
+        jc.simulate_plant(sys, jnp.ones(1), jnp.zeros((10, 1)), 0.1)[-1], np.exp(-1.0),
+        rtol=1e-9,
+    )  # fmt: skip
+    plants = jc.sample_params(jax.random.key(0), 3, sys, 0.3)
+    assert plants.n_states == 1 and plants.k.shape == (3,)
+    res = jc.sweep(jc.LinearController(jnp.zeros((1, 1))),
+                   jc.Scenarios(jnp.ones((3, 1)), plants), 10, dt=0.1)  # fmt: skip
+    np.testing.assert_allclose(res.final_states[:, 0], np.exp(-np.asarray(plants.k)),
+                               rtol=1e-9)  # fmt: skip
+    with pytest.raises(ValueError, match="MassSpringChain.n_masses cannot be replaced"):
+        jc.replace_params(MassSpringChain(2), {"n_masses": 3})
+    with pytest.raises(ValueError, match="must be a positive Python int"):
+        jc.simulate_plant(Annotated(n_states=jnp.asarray(1)), jnp.ones(1),
+                          jnp.zeros((2, 1)), 0.1)  # fmt: skip
+
+
+def test_initial_state_boxes_of_any_dimension(key):
+    grid = jc.initial_state_grid((1.0, 2.0, 3.0), 3, n_states=6, coords=(0, 2, 5))
+    assert grid.shape == (27, 6)
+    np.testing.assert_array_equal(grid[:, [1, 3, 4]], 0.0)
+    for col, e in zip((0, 2, 5), (1.0, 2.0, 3.0)):
+        np.testing.assert_allclose(np.unique(grid[:, col]), [-e, 0.0, e])
+    samples = jc.sample_initial_states(key, 500, (0.5, 4.0), n_states=3, coords=(2, 0))
+    assert samples.shape == (500, 3) and np.all(samples[:, 1] == 0)
+    assert np.abs(samples[:, 2]).max() <= 0.5 < 2 * np.abs(samples[:, 2]).max()
+    assert np.abs(samples[:, 0]).max() <= 4.0 < 2 * np.abs(samples[:, 0]).max()
+    every = jc.sample_initial_states(key, 10, 1.0, n_states=5, coords=None)
+    assert np.all(every != 0)
+    with pytest.raises(ValueError, match="coords must be distinct state indices"):
+        jc.initial_state_grid(1.0, 3, n_states=2, coords=(0, 2))
+    with pytest.raises(ValueError, match="extent must be positive and finite"):
+        jc.sample_initial_states(key, 3, (1.0, -1.0), n_states=2, coords=(0, 1))

@@ -165,8 +165,9 @@ def test_fixed_step_runs_match_the_adaptive_default_and_scipy(design):
     # The default integrator of closed_loop_runs is the adaptive one of rollout_plant.
     default = jc.closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE)
     np.testing.assert_allclose(default.states, accurate.states, rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(fast.cost, accurate.cost, rtol=1e-9)
-    np.testing.assert_allclose(fast.states, accurate.states, atol=1e-9)
+    # The documented "~1e-13 relative" at Te = 0.01 s (measured 1.5e-13).
+    np.testing.assert_allclose(fast.cost, accurate.cost, rtol=1e-12)
+    np.testing.assert_allclose(fast.states, accurate.states, atol=1e-11)
     # The one-step fast path is exactly diffeqsolve's single step.
     import diffrax
 

@@ -54,7 +54,9 @@ class MassSpringChain(AbstractSystem):
             ("cubic", cubic),
             ("damping", damping),
         ):
-            value = jnp.asarray(value, float)
+            value = jnp.asarray(value)
+            if not jnp.issubdtype(value.dtype, jnp.floating):
+                value = value.astype(float)  # the default float; float32 is kept
             if value.shape not in ((), (n_masses,)):
                 raise ValueError(
                     f"MassSpringChain: {name} must be a scalar or of shape "
