@@ -425,7 +425,9 @@ def test_reproduce_key_figures_are_unchanged(designs):
     k1 = jc.lqr_gain(a1, b0, np.asarray(paper.Q_PAPER), np.asarray(paper.R_PAPER))
     assert np.max(np.abs(np.asarray(k1) - paper.K1)) == pytest.approx(0.03380, abs=5e-5)
     controllers = paper.designs_for(designs)
-    loop = paper.paper_loop({"printed K1": controllers["printed K1"]}, 3000, jnp.float64)
+    loop = paper.paper_loop(
+        {"printed K1": controllers["printed K1"]}, 3000, jnp.float64
+    )
     assert loop.runs["printed K1"].cost == pytest.approx(55.0800, abs=5e-4)
     chosen = ("printed K1", "degree-3 model: K1 + K2 + K3")
     roa = paper.region_of_attraction(

@@ -301,8 +301,10 @@ def test_time_varying_systems_see_the_true_time():
                              ts=jnp.asarray(ts))  # fmt: skip
     np.testing.assert_allclose(cont[:, 0], np.sin(ts), atol=1e-10)
     with pytest.raises(ValueError, match="continuous-forcing form .* adaptive"):
-        jc.simulate_plant(_Clock(), jnp.zeros(1), lambda t: jnp.zeros(1),
-                          ts=jnp.asarray(ts), integrator=jc.Integrator.fixed_step())  # fmt: skip
+        jc.simulate_plant(
+            _Clock(), jnp.zeros(1), lambda t: jnp.zeros(1), ts=jnp.asarray(ts),
+            integrator=jc.Integrator.fixed_step(),
+        )  # fmt: skip
 
 
 def test_ambiguous_batches_must_be_said_and_then_run_per_scenario(key):
