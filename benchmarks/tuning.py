@@ -4,9 +4,9 @@
     the settling objective of 256 initial states (uniform in +-2 m at rest) x 10 s
     (1000 samples) on the true plant (Table III convention), through the design
     ``K1 + K2`` (DLQR on the paper's structure identified from a multisine, eq. (20)),
-    saturated at 5 N. jaxcmsd's default integrator for sweeps and tuning (a fixed-step
-    Tsit5, one step per sample interval) against the adaptive Dopri8 (rtol 1e-10) of
-    `rollout_plant`, measured in the same run, with the difference of their values.
+    saturated at 5 N. `Integrator.fixed_step()` (Tsit5, one step per sample interval:
+    the fast form for sweeps and tuning) against the default `Integrator()` (adaptive
+    Dopri8, rtol 1e-10), measured in the same run, with the difference of their values.
     The full `tune_qr` iteration (step, held-out evaluation of 1024 states, update)
     is timed too. Target: one step <= 1 s on a 2-core machine.
 (b) Sweep throughput: `jaxcmsd.sweep` of `--sweep-states` initial states x 10 s on

@@ -87,7 +87,6 @@ def save(saver, path, flag: str, *args, **kwargs) -> None:
 SYSTEMS = "cmsd, duffing, pendulum or chain:N"
 
 #: The CMSD's state names in ASCII (what the command line has always printed).
-CMSD_STATE_NAMES = ("x1", "Omega1", "x2", "Omega2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,9 +246,9 @@ def plant(args) -> Plant:
 
 
 def state_names(system) -> tuple[str, ...]:
-    if isinstance(system, CMSDParams):
-        return CMSD_STATE_NAMES
-    return tuple(system.state_names)
+    """The system's state names in ASCII, for terminals and files (the CMSD's
+    ``Ω1`` is ``Omega1``)."""
+    return tuple(name.replace("Ω", "Omega") for name in system.state_names)
 
 
 # --- --coords and --integrator ------------------------------------------------------

@@ -12,10 +12,10 @@ all and writes the data, figures and reports (`reproduce`, behind
 ``jaxcmsd reproduce``). docs/ERRATA.md lists what the paper gets wrong.
 
     import jax
-    jax.config.update("jax_enable_x64", True)
     from jaxcmsd.paper import ReproduceConfig, reproduce
 
-    result = reproduce("results", ReproduceConfig(quick=True))
+    with jax.enable_x64(True):  # the reproduction runs in float64
+        result = reproduce("results", ReproduceConfig(quick=True))
 """
 
 from ._constants import (
