@@ -18,8 +18,8 @@ class Pendulum(AbstractSystem):
     multisine torques and a degree-3 model with ``B_1`` (`Structure.unique(2, 1, 3,
     1)`), judged in free run on a second multisine: the unexplained variance of
     the free run is about 2e-6 % for swings up to 0.5 rad, 0.017 % up to 1.2 rad,
-    and at 2.5 rad the model's free run escapes (degree 5: 7e-4 % at 1.2 rad, and
-    it escapes at 2.5 rad too). `tests/test_pipeline.py` checks this trend.
+    and at 2.5 rad the model's free run escapes (`tests/test_pipeline.py`, torque
+    amplitudes 10, 20 and 30 N m, checks this trend).
 
     **Fields** (scalars): `m` mass (> 0), `l` length (> 0), `g` gravity, `b`
     viscous damping.
