@@ -65,7 +65,7 @@ class Indicators:
     vaf: float
 
     def to_json(self) -> dict:
-        return {"mse": self.mse, "vaf": self.vaf}
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -441,7 +441,7 @@ class Estimate:
     std: float
 
     def to_json(self) -> dict:
-        return {"truth": self.truth, "mean": self.mean, "std": self.std}
+        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass(frozen=True)
