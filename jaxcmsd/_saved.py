@@ -16,7 +16,9 @@ The header itself is not covered by the checksum: it is plain JSON, meant to be 
 (`read_header`), and every field in it is checked against the arrays when loading.
 Loading refuses a file written by another jaxcmsd version, since the layout of a
 result may change between versions. Round trips are bitwise exact and keep the dtype
-(float32 or float64).
+(float32 or float64): only those dtypes, and only finite values, are saved or loaded
+(an int, bool, float16, complex or string array, or a NaN, is refused, naming the
+array).
 """
 
 import dataclasses
@@ -67,6 +69,24 @@ def _digest(arrays: dict) -> str:
     return h.hexdigest()
 
 
+#: The dtypes a saved result holds (float16 is too coarse for models and gains;
+#: integers and booleans would make integer initial states, inputs or gains).
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+def _check_arrays(arrays: dict, where: str) -> None:
+    """A `ValueError` naming the first array that is not float32/float64 or not
+    finite; `where` starts the message (the path, or what is saved)."""
+    for name, a in arrays.items():
+        if a.dtype not in _FLOATS:
+            raise ValueError(
+                f"{where}: array {name!r} is {a.dtype}; saved results hold float32 "
+                "or float64 arrays only"
+            )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: array {name!r} holds NaN or inf values")
+
+
 def _save(path, kind: str, arrays: dict, config) -> None:
     if config is None:
         config = {}
@@ -77,6 +97,7 @@ def _save(path, kind: str, arrays: dict, config) -> None:
     except (TypeError, ValueError) as e:
         raise ValueError(f"config must be JSON-serialisable: {e}") from None
     arrays = {name: np.asarray(a) for name, a in arrays.items()}
+    _check_arrays(arrays, f"cannot save {_WHAT[kind]} to {path}")
     meta = {
         "kind": kind,
         "config": config,
@@ -149,6 +170,7 @@ def _read(path, *, kind: str | None) -> tuple[dict, SavedHeader]:
 
 def _load(path, kind: str) -> dict:
     arrays, _ = _read(path, kind=kind)
+    _check_arrays(arrays, str(path))
     for name, a in arrays.items():
         # JAX in 32-bit mode would silently truncate float64 to float32.
         if jax.dtypes.canonicalize_dtype(a.dtype) != a.dtype:
@@ -206,7 +228,8 @@ def save_model(path, model: PolynomialModel, config: dict | None = None):
       `(n, m n^i)`, stored as arrays `A1 .. Ap`, `B0 .. Bq`.
     - `config`: a JSON-serialisable dict describing what produced the model.
 
-    **Raises:** `ValueError` if `model` is not a `PolynomialModel` or `config` is not
+    **Raises:** `ValueError` if `model` is not a `PolynomialModel`, an array is not
+    float32/float64 or holds NaN or inf (the message names it), or `config` is not
     JSON-serialisable; `OSError` if the file cannot be written.
     """
     if not isinstance(model, PolynomialModel):
@@ -226,8 +249,11 @@ def load_model(path) -> PolynomialModel:
 
     **Raises:** `ValueError`, with a one-line message starting with `path`, if the
     file is missing or unreadable, has no or a malformed header, was written by
-    another jaxcmsd version, is not a saved model, fails its checksum, holds
-    inconsistent shapes, or holds float64 arrays while JAX is in 32-bit mode.
+    another jaxcmsd version, is not a saved model, fails its checksum, holds an
+    array that is not float32/float64 (int, bool, float16, complex, strings) or not
+    finite (the message names the array and its dtype), holds inconsistent shapes,
+    or holds float64 arrays while JAX is in 32-bit mode, or would decompress to more
+    than `jaxcmsd.io.max_file_bytes()` (checked before reading it).
     """
     arrays = _load(path, "model")
     A = _numbered(arrays, "A", 1)
@@ -267,8 +293,9 @@ def save_gains(path, gains, config: dict | None = None):
       `PolynomialController.gains`), stored as arrays `K1 .. Kr`.
     - `config`: a JSON-serialisable dict describing what produced them.
 
-    **Raises:** `ValueError` for gains of the wrong shapes or a `config` that is not
-    JSON-serialisable; `OSError` if the file cannot be written.
+    **Raises:** `ValueError` for gains of the wrong shapes, a gain that is not
+    float32/float64 or holds NaN or inf (the message names it), or a `config` that is
+    not JSON-serialisable; `OSError` if the file cannot be written.
     """
     gains = _check_gains(gains)
     _save(path, "gains", {f"K{j}": k for j, k in enumerate(gains, 1)}, config)
@@ -307,7 +334,8 @@ def save_dataset(path, dataset: Dataset, config: dict | None = None):
       `dt` and `clean_states` `(N+1, n)`, stored under those names.
     - `config`: a JSON-serialisable dict describing the experiment.
 
-    **Raises:** `ValueError` if `dataset` is not a `Dataset` or `config` is not
+    **Raises:** `ValueError` if `dataset` is not a `Dataset`, an array is not
+    float32/float64 or holds NaN or inf (the message names it), or `config` is not
     JSON-serialisable; `OSError` if the file cannot be written.
     """
     if not isinstance(dataset, Dataset):

@@ -1,14 +1,39 @@
 """Safe files: atomic writes, NumPy archives without pickle, JSON (public:
 `jaxcmsd.io`, for applications that write their own files the same way).
 
-Every file is written to a temporary name in the destination folder and moved into
-place with `os.replace`, so an interrupted run never leaves a half-written file under
-the final name.
+What every write guarantees:
+
+- **Atomic.** A file is written to a temporary name beside it,
+  ``.NAME.XXXXXXXX.jaxcmsd-tmp``, fsynced and moved into place with `os.replace`, so
+  an interrupted run never leaves a half-written file under the final name.
+- **No leftovers.** An exception (``KeyboardInterrupt`` from Ctrl-C included), and
+  SIGTERM or SIGHUP arriving during the write (in the main thread), remove the
+  temporary file; the signal is then re-delivered, so the process ends as it would
+  have. Nothing can clean up after SIGKILL or a power cut: the next write to the same
+  destination removes that destination's temporary files older than
+  `STALE_TMP_SECONDS` (younger ones may belong to a write still running).
+- **Permissions as ``open(path, "w")``**: a new file gets ``0o666 & ~umask``; a file
+  that is overwritten keeps its mode (as editors do).
+- **Several files together** (`write_together`): all are written to temporary names
+  first and moved into place only when every one of them was written, so a failure
+  leaves none of them (and an existing file keeps its old content).
+
+What every read guarantees (`read_npz`, `load_npz`): no pickle, and no archive is
+decompressed beyond `max_file_bytes()` (1 GiB by default, or the environment
+variable ``JAXCMSD_MAX_FILE_BYTES``, or the `max_bytes` argument): the sizes in the
+zip directory and each array's ``.npy`` header (shape, dtype) are checked before
+anything is allocated.
 """
 
+import contextlib
 import json
 import os
+import re
+import signal
+import stat
 import tempfile
+import threading
+import time
 import zipfile
 import zlib
 from pathlib import Path
@@ -19,23 +44,224 @@ from ._version import __version__
 
 FORMAT_KEY = "__jaxcmsd__"
 
+#: The suffix of the temporary files of `atomic_write` (``.NAME.XXXXXXXX`` + this).
+TMP_SUFFIX = ".jaxcmsd-tmp"
+
+#: A temporary file of a destination older than this (seconds) is left over from a
+#: killed write, and the next write to that destination removes it.
+STALE_TMP_SECONDS = 600.0
+
+#: The default ceiling of `read_npz`: the uncompressed bytes of one archive.
+MAX_FILE_BYTES = 1 << 30
+
+#: The environment variable that replaces `MAX_FILE_BYTES` (a number of bytes).
+MAX_FILE_BYTES_ENV = "JAXCMSD_MAX_FILE_BYTES"
+
+# Signals whose default action ends the process: during a write they first remove
+# the temporary file. SIGINT is Python's KeyboardInterrupt, an exception already.
+_CLEANUP_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name)
+)
+_UMASK_LOCK = threading.Lock()
+
+
+def max_file_bytes(max_bytes: int | None = None) -> int:
+    """The size ceiling of `read_npz`: `max_bytes` if given, else the environment
+    variable ``JAXCMSD_MAX_FILE_BYTES``, else `MAX_FILE_BYTES` (1 GiB).
+
+    **Raises:** `ValueError` for a ceiling that is not a positive integer."""
+    source = "max_bytes"
+    if max_bytes is None:
+        text = os.environ.get(MAX_FILE_BYTES_ENV)
+        if text is None:
+            return MAX_FILE_BYTES
+        source = MAX_FILE_BYTES_ENV
+        try:
+            max_bytes = int(text.strip())
+        except ValueError:
+            raise ValueError(
+                f"{MAX_FILE_BYTES_ENV}={text!r}: expected a number of bytes"
+            ) from None
+    if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 1:
+        raise ValueError(f"{source} must be a positive int, got {max_bytes!r}")
+    return max_bytes
+
+
+def _umask() -> int:
+    with _UMASK_LOCK:  # os.umask can only be read by setting it
+        mask = os.umask(0o077)
+        os.umask(mask)
+    return mask
+
+
+def _new_file_mode(path: Path) -> int:
+    """The mode `atomic_write` gives `path`: its own if it exists (a regular file),
+    else that of ``open(path, "w")``."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        return 0o666 & ~_umask()
+    return stat.S_IMODE(st.st_mode) if stat.S_ISREG(st.st_mode) else 0o666 & ~_umask()
+
+
+def _tmp_pattern(path: Path) -> re.Pattern:
+    # tempfile.mkstemp's names: 8 characters of [a-z0-9_] between prefix and suffix.
+    return re.compile(
+        re.escape(f".{path.name}.") + r"[a-z0-9_]{8}" + re.escape(TMP_SUFFIX)
+    )
+
+
+def _remove_stale_tmp(path: Path) -> None:
+    """Remove the temporary files of `path` left by writes killed long ago."""
+    pattern = _tmp_pattern(path)
+    cutoff = time.time() - STALE_TMP_SECONDS
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return
+    for entry in entries:
+        if not pattern.fullmatch(entry.name):
+            continue
+        with contextlib.suppress(OSError):
+            if entry.is_file(follow_symlinks=False) and entry.stat().st_mtime < cutoff:
+                os.unlink(entry.path)
+
+
+class _Signalled(BaseException):
+    def __init__(self, signum):
+        super().__init__(signum)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _signals_raise():
+    """SIGTERM/SIGHUP raise `_Signalled` inside the block (main thread only); after
+    it, the old handlers are back and a caught signal is re-delivered to them."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {}
+
+    def handler(signum, frame):
+        raise _Signalled(signum)
+
+    for signum in _CLEANUP_SIGNALS:
+        if signal.getsignal(signum) is signal.SIG_IGN:
+            continue  # the process ignores it: so does the write
+        with contextlib.suppress(OSError, ValueError):
+            old[signum] = signal.signal(signum, handler)
+    caught = None
+    try:
+        yield
+    except _Signalled as e:
+        caught = e.signum
+    finally:
+        for signum, previous in old.items():
+            signal.signal(signum, previous)
+    if caught is not None:
+        # The process ends (or its own handler runs) as it would have without us.
+        os.kill(os.getpid(), caught)
+        raise InterruptedError(f"interrupted by signal {caught}")
+
+
+def _tmp_beside(path: Path) -> str:
+    """A new, empty temporary file beside `path` (its mode set as `path`'s will be)."""
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX
+    )
+    try:
+        os.fchmod(fd, _new_file_mode(path))
+    finally:
+        os.close(fd)
+    return tmp
+
 
 def atomic_write(path: Path, write) -> Path:
     """Write a file by `write(f)` (binary) to a temporary name beside `path`, fsync,
-    then move it into place (`os.replace`): never a half-written file."""
+    then move it into place (`os.replace`): never a half-written file, no temporary
+    file left after an exception or SIGTERM, permissions as ``open(path, "w")`` (an
+    overwritten file keeps its mode). See the module's docstring.
+
+    **Returns:** `path`. **Raises:** `OSError` if it cannot be written; whatever
+    `write` raises."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _remove_stale_tmp(path)
+    with _signals_raise():
+        tmp = _tmp_beside(path)
+        try:
+            with open(tmp, "wb") as f:
+                write(f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+    return path
+
+
+def write_together(writes) -> list[Path]:
+    """Write several files, all or none: ``writes`` is a sequence of
+    ``(path, save)``, where ``save(tmp_path)`` writes a file (e.g.
+    ``lambda p: save_json(p, obj)``). Each is written to a temporary name beside its
+    `path`; only once all of them are written are they moved into place, so a failure
+    in any leaves none of them, and the existing files untouched. (The moves are
+    renames within each folder; if one of those fails, e.g. the folder's permissions
+    changed meanwhile, the files moved before it stay.)
+
+    **Returns:** the paths. **Raises:** what a `save` raises; `OSError`."""
+    writes = [(Path(p), save) for p, save in writes]
+    staged = []
+    with _signals_raise():
+        try:
+            for path, save in writes:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                _remove_stale_tmp(path)
+                tmp = _tmp_beside(path)
+                staged.append(tmp)
+                os.unlink(tmp)  # `save` writes it anew (atomically, by its own rules)
+                save(tmp)
+                os.chmod(tmp, _new_file_mode(path))
+            for (path, _), tmp in zip(writes, list(staged)):
+                os.replace(tmp, path)
+                staged.remove(tmp)
+        except BaseException:
+            for tmp in staged:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
+            raise
+    return [p for p, _ in writes]
+
+
+def check_writable(path) -> Path:
+    """Check, before any work, that `path` can be written by `atomic_write`: it is not
+    a folder nor a special file, and its folder (or the nearest existing one above it,
+    which `atomic_write` would create the rest under) takes a new file. Creates
+    nothing that stays.
+
+    **Returns:** `path`. **Raises:** `OSError` (with `strerror`) if it cannot be."""
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a folder; give a file name", str(path))
+    if path.exists() and not path.is_file():
+        raise OSError(22, "exists and is not a regular file", str(path))
+    parent = path.parent
+    while not parent.exists():
+        if parent == parent.parent:
+            break
+        parent = parent.parent
+    if not parent.is_dir():
+        raise NotADirectoryError(20, f"{parent} is not a folder", str(path))
+    if parent != path.parent:  # the folders would be created: only ask the OS
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise PermissionError(13, f"cannot create folders in {parent}", str(path))
+        return path
+    # Try it: os.access ignores read-only mounts for root, and ACLs.
+    fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
+    os.close(fd)
+    os.unlink(tmp)
     return path
 
 
@@ -53,30 +279,87 @@ def save_npz(path, arrays: dict, meta: dict | None = None) -> Path:
     return atomic_write(path, lambda f: np.savez_compressed(f, **payload))
 
 
-def load_npz(path) -> tuple[dict, dict]:
+def _npy_header(f) -> tuple[tuple, np.dtype]:
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise ValueError(f".npy format version {version} is not supported")
+    return shape, dtype
+
+
+def read_npz(path, *, max_bytes: int | None = None) -> dict:
+    """The arrays of any `.npz` archive, without pickle and within a size ceiling.
+
+    Before anything is decompressed into memory, the archive's members are checked:
+    their uncompressed sizes (zip directory) add up to at most `max_bytes`
+    (`max_file_bytes`: 1 GiB unless ``JAXCMSD_MAX_FILE_BYTES`` says otherwise), and
+    each ``.npy`` header's shape and dtype fit its member and hold no objects.
+
+    **Arguments:** `path`; `max_bytes` (optional) the ceiling in bytes.
+
+    **Returns:** a dict, name -> NumPy array.
+
+    **Raises:** `ValueError`, with a message starting with `path`, if the file is
+    missing, a folder, not an .npz archive (not a zip file), too large, truncated or
+    corrupt, or holds pickled (object) data.
+    """
+    limit = max_file_bytes(max_bytes)
+    if Path(path).is_dir():
+        raise ValueError(f"{path}: a folder, not a file")
+    if not Path(path).is_file():
+        raise ValueError(f"{path}: no such file")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(
+            f"{path}: not a readable .npz file: not an .npz archive (not a zip file)"
+        )
+    try:
+        with zipfile.ZipFile(path) as z:
+            members = z.infolist()
+            total = sum(info.file_size for info in members)
+            if total > limit:
+                raise ValueError(
+                    f"its arrays would take {total} bytes uncompressed, more than the "
+                    f"limit of {limit} bytes (raise it with {MAX_FILE_BYTES_ENV})"
+                )
+            for info in members:
+                if not info.filename.endswith(".npy"):
+                    raise ValueError(f"member {info.filename!r} is not an .npy array")
+                with z.open(info) as member:
+                    shape, dtype = _npy_header(member)
+                    if dtype.hasobject:
+                        raise ValueError(
+                            f"array {info.filename[:-4]!r} holds pickled (object) data"
+                        )
+                    nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                    if nbytes > info.file_size:
+                        raise ValueError(
+                            f"array {info.filename[:-4]!r} claims shape {shape} of "
+                            f"{dtype} ({nbytes} bytes) in a member of "
+                            f"{info.file_size} bytes: truncated or corrupt"
+                        )
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise ValueError(f"{path}: not a readable .npz file ({e})") from None
+
+
+def load_npz(path, *, max_bytes: int | None = None) -> tuple[dict, dict]:
     """Read a file written by `save_npz`: returns `(arrays, header)`.
 
-    **Arguments:** `path`, the file.
+    **Arguments:** `path`, the file; `max_bytes` as `read_npz`.
 
     **Returns:** `(arrays, header)`: the arrays (name -> NumPy array) and the header,
     a dict with `version` and `meta`.
 
     **Raises:** `ValueError`, with a message starting with `path`, if the file is
-    missing, unreadable (not an archive, truncated, corrupt, or holding pickled
-    objects), has no jaxcmsd header, or has a malformed one.
+    missing, unreadable (see `read_npz`: not an archive, too large, truncated,
+    corrupt, or holding pickled objects), has no jaxcmsd header, or has a malformed
+    one.
     """
-    if Path(path).is_dir():
-        raise ValueError(f"{path}: a folder, not a file")
-    if not Path(path).is_file():
-        raise ValueError(f"{path}: no such file")
-    try:
-        f = np.load(path, allow_pickle=False)
-        if not isinstance(f, np.lib.npyio.NpzFile):
-            raise ValueError("a single .npy array, not an .npz archive")
-        with f:
-            arrays = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-        raise ValueError(f"{path}: not a readable .npz file ({e})") from None
+    arrays = read_npz(path, max_bytes=max_bytes)
     if FORMAT_KEY not in arrays:
         raise ValueError(f"{path}: not a jaxcmsd file (no {FORMAT_KEY} header)")
     raw = arrays.pop(FORMAT_KEY)
