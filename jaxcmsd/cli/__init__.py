@@ -16,8 +16,21 @@ from files to files, on the paper's CMSD or any shipped system (``--system``):
 
 import argparse
 import sys
+import textwrap
+from pathlib import Path
 
-from ._args import SYSTEMS
+from jaxcmsd.io import check_writable
+
+from . import _args
+from ._args import (
+    LIMITS_HELP,
+    MAX_RUNS,
+    MAX_SAMPLES,
+    MAX_STEPS,
+    SYSTEMS,
+    decimal,
+    integer,
+)
 from ._commands import COMMANDS, UserError
 
 
@@ -47,6 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser(
         "reproduce",
         help="reproduce the paper end to end into a folder",
+        one_line_errors=True,
         description="Run the paper's study and write data (.npz), figures (.png) and "
         "report.json into --out.",
     )
@@ -58,24 +72,34 @@ def _parser() -> argparse.ArgumentParser:
         "tuning comparison", "sizes of the Q/R tuning stage (defaults keep it short)"
     )
     for flag, kind, help_ in (
-        ("--tuning-train", int, "training initial states per seed (default 32)"),
+        ("--tuning-train", integer, "training initial states per seed (default 32)"),
         (
             "--tuning-test",
-            int,
+            integer,
             "validation and test initial states per seed (default 96 each)",
         ),
-        ("--tuning-iterations", int, "Adam steps per run (default 7)"),
-        ("--tuning-seeds", int, "seeds per objective (default 5)"),
-        ("--tuning-learning-rate", float, "Adam learning rate (default 0.1)"),
+        ("--tuning-iterations", integer, "Adam steps per run (default 7)"),
+        ("--tuning-seeds", integer, "seeds per objective (default 5)"),
+        ("--tuning-learning-rate", decimal, "Adam learning rate (default 0.1)"),
     ):
         tune.add_argument(flag, type=kind, default=None, help=help_)
     _add_pipeline(sub)
     return parser
 
 
+# What every pipeline command guarantees about files and sizes (its --help epilog).
+_FILES_HELP = (
+    "files: an output is never one of the inputs nor another output; every output is\n"
+    "checked writable before the work starts and written atomically (no partial or\n"
+    "temporary file is left after an error, Ctrl-C or SIGTERM), with the permissions\n"
+    "of open(..., 'w') (an overwritten file keeps its mode).\n"
+    + "\n".join(textwrap.wrap(LIMITS_HELP, 80, break_on_hyphens=False))
+    + "\n(each checked before anything is allocated; past a limit, use the library)"
+)
+
 # Options that several pipeline commands share, added by `_shared`.
 _SHARED = {
-    "--dt": dict(type=float, default=0.01, help="sample time Te in s (default 0.01)"),
+    "--dt": dict(type=decimal, default=0.01, help="sample time Te in s (default 0.01)"),
     "--system": dict(
         default="cmsd",
         metavar="SYSTEM",
@@ -99,14 +123,18 @@ _SHARED = {
         "(docs/ERRATA.md, note 4): "
         "'printed' (m2 = 2, default) or 'table3' (m2 = 0.5, reproduces Table III)",
     ),
-    "--steps": dict(type=int, default=1000, help="horizon in samples (default 1000)"),
+    "--steps": dict(
+        type=integer,
+        default=1000,
+        help=f"horizon in samples (default 1000, at most {MAX_STEPS:,})",
+    ),
     "--u-max": dict(
-        type=float,
+        type=decimal,
         default=None,
         help="saturate each input to [-U_MAX, U_MAX] (default: no saturation)",
     ),
     "--extent": dict(
-        type=float,
+        type=decimal,
         default=2.0,
         help="initial values of the two --coords states in [-EXTENT, EXTENT] (the "
         "others zero; default 2)",
@@ -145,6 +173,7 @@ def _command(sub, name: str, help_: str, description: str) -> _Parser:
         name,
         help=help_,
         description=description,
+        epilog=_FILES_HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         one_line_errors=True,
     )
@@ -180,15 +209,17 @@ def _add_pipeline(sub) -> None:
     )
     p.add_argument(
         "--samples",
-        type=int,
+        type=integer,
         default=None,
-        help="number of samples N (default 3000; --paper and --multisine only)",
+        help="number of samples N (default 3000; --paper and --multisine only; at most "
+        f"{MAX_SAMPLES:,}, as the rows of --inputs)",
     )
     p.add_argument(
         "--seed",
-        type=int,
+        type=integer,
         default=None,
-        help="seed of the multisine's phases, jax.random.key(SEED) (default 0)",
+        help="seed of the multisine's phases, jax.random.key(SEED), 0 <= SEED < 2**32 "
+        "(default 0)",
     )
     _shared(p, "--dt")
     p.add_argument(
@@ -253,7 +284,7 @@ def _add_pipeline(sub) -> None:
     )
     p.add_argument(
         "--degree",
-        type=int,
+        type=integer,
         default=2,
         help="highest power r of the feedback: 1 is DLQR, 2 the paper's K1 + K2 "
         "(default 2)",
@@ -278,18 +309,24 @@ def _add_pipeline(sub) -> None:
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument(
         "--grid",
-        type=int,
+        type=integer,
         metavar="N",
         help="an N x N grid over [-EXTENT, EXTENT]^2 (the first --coords state "
-        "along rows)",
+        f"along rows; N * N <= {MAX_RUNS:,} runs)",
     )
     where.add_argument(
         "--random",
-        type=int,
+        type=integer,
         metavar="N",
-        help="N initial states drawn uniformly (jax.random.key(SEED))",
+        help="N initial states drawn uniformly (jax.random.key(SEED); "
+        f"N <= {MAX_RUNS:,})",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of --random (default 0)")
+    p.add_argument(
+        "--seed",
+        type=integer,
+        default=0,
+        help="seed of --random, 0 <= SEED < 2**32 (default 0)",
+    )
     _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
     _shared(p, "--system", "--param", "--convention", "--integrator")
     p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
@@ -323,25 +360,33 @@ def _add_pipeline(sub) -> None:
     )
     p.add_argument(
         "--degree",
-        type=int,
+        type=integer,
         default=2,
         help="highest power of the feedback (default 2: K1 + K2)",
     )
     p.add_argument(
-        "--train", type=int, default=32, help="training initial states (default 32)"
+        "--train", type=integer, default=32, help="training initial states (default 32)"
     )
     p.add_argument(
-        "--test", type=int, default=128, help="held-out initial states (default 128)"
+        "--test",
+        type=integer,
+        default=128,
+        help="held-out initial states (default 128)",
     )
-    p.add_argument("--iterations", type=int, default=20, help="Adam steps (default 20)")
+    p.add_argument(
+        "--iterations", type=integer, default=20, help="Adam steps (default 20)"
+    )
     p.add_argument(
         "--learning-rate",
-        type=float,
+        type=decimal,
         default=0.1,
         help="Adam learning rate on log Q, log R (default 0.1)",
     )
     p.add_argument(
-        "--seed", type=int, default=0, help="seed of the initial states (default 0)"
+        "--seed",
+        type=integer,
+        default=0,
+        help="seed of the initial states, 0 <= SEED < 2**32 (default 0)",
     )
     _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
     _shared(p, "--system", "--param", "--convention", "--integrator")
@@ -355,13 +400,15 @@ def _add_pipeline(sub) -> None:
 
 
 def _reproduce(args) -> int:
-    from pathlib import Path
-
     from jaxcmsd.paper import ReproduceConfig, reproduce
 
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a folder")
+    try:
+        check_writable(out / "report.json")
+    except OSError as e:
+        raise UserError(f"--out {out}: cannot write ({e.strerror or e})") from None
     sizes = {
         name: getattr(args, name)
         for name in (
@@ -373,20 +420,42 @@ def _reproduce(args) -> int:
         )
         if getattr(args, name) is not None
     }
+    # Every value is checked here, before the first stage runs.
     try:
         config = ReproduceConfig(quick=args.quick, **sizes)
     except ValueError as e:
-        raise UserError(str(e)) from e
+        name, _, rest = str(e).partition(" ")  # e.g. "tuning_train must be >= 1"
+        if name in sizes:
+            raise UserError(f"--{name.replace('_', '-')} {rest}") from None
+        raise UserError(str(e)) from None
+    for name in ("tuning_train", "tuning_test"):
+        value = getattr(config, name)
+        flag = f"--{name.replace('_', '-')}"
+        _args.limit(value, _args.MAX_RUNS, f"{flag} {value}: {value:,} runs")
     reproduce(out, config)
     return 0
 
 
 def main(argv=None) -> int:
-    """Run one command; returns the exit code. Precision is the caller's: the
-    `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode."""
+    """Run one command; returns the exit code: 0, 2 for a user error (one line on
+    stderr: a bad value, a missing, malformed or too large file, an output that is an
+    input or cannot be written, a size past the load limits) and 130 for Ctrl-C
+    (``interrupted``; no output is left half written). Precision is the caller's:
+    the `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode."""
     args = _parser().parse_args(argv)
     try:
-        return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
+        with _args.ctrl_c():
+            return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
     except UserError as e:
         print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"jaxcmsd {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except MemoryError:
+        # The load limits (jaxcmsd.cli._args) are meant to keep this from happening.
+        print(
+            f"jaxcmsd {args.command}: error: out of memory; use smaller sizes",
+            file=sys.stderr,
+        )
         return 2

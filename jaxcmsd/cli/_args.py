@@ -1,13 +1,19 @@
 """Checking the command line's arguments: numbers, files, the true plant
-(``--system``, ``--param``, ``--convention``), the grid coordinates (``--coords``) and
-the integrator (``--integrator``).
+(``--system``, ``--param``, ``--convention``), the grid coordinates (``--coords``),
+the integrator (``--integrator``) and the load limits.
 
 Every mistake raises `UserError`, which `jaxcmsd.cli.main` turns into one line on
 stderr and exit code 2; the checks come before any computation, so a mistake costs no
 compile time. Only the public API of jaxcmsd is used here.
 """
 
+import contextlib
 import dataclasses
+import os
+import re
+import signal
+import sys
+import threading
 from pathlib import Path
 
 import equinox as eqx
@@ -16,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcmsd as jc
+from jaxcmsd.io import check_writable
 from jaxcmsd.systems import CMSDParams, Duffing, MassSpringChain, Pendulum
 
 
@@ -23,21 +30,115 @@ class UserError(Exception):
     """A mistake in the command line or its inputs: one line, non-zero exit."""
 
 
+# --- Load limits ---------------------------------------------------------------------
+# The largest sizes the command line accepts, checked from the arguments (and the
+# shapes in a file's header) before anything is allocated, so that a typo cannot
+# exhaust the machine's memory. The library has no such limits: past them, call it
+# from Python (`jaxcmsd.sweep` runs large batches in chunks).
+
+#: ``simulate``: samples N (``--samples``, or the rows of ``--inputs``).
+MAX_SAMPLES = 1_000_000
+#: ``--system chain:N``: states n = 2N.
+MAX_STATES = 1_000
+#: ``sweep``, ``tune``: ``--steps``.
+MAX_STEPS = 1_000_000
+#: ``sweep``: runs, ``--grid N`` (N * N runs) or ``--random N``; ``tune``:
+#: ``--train`` + ``--test``.
+MAX_RUNS = 100_000
+#: Numbers one command computes at once: ``simulate`` (N + 1) n states; ``sweep``
+#: runs x steps; ``tune`` (train + test) x (steps + 1) x n.
+MAX_VALUES = 100_000_000
+#: ``design``/``tune --degree``: the entries of the gains K_1..K_r, sum_j m n^j (the
+#: CMSD: r <= 10); ``identify --structure unique:D:I``: the entries of A_1..A_D,
+#: B_0..B_I.
+MAX_ENTRIES = 10_000_000
+#: Seeds of ``jax.random.key``: ``0 <= SEED < 2**32``.
+MAX_SEED = 2**32
+
+#: What the messages say to go past a limit.
+BEYOND = (
+    "for more, call the library from Python (jaxcmsd.sweep runs large batches in "
+    "chunks)"
+)
+
+LIMITS_HELP = (
+    f"load limits: samples <= {MAX_SAMPLES:_}, states <= {MAX_STATES}, steps <= "
+    f"{MAX_STEPS:_}, runs <= {MAX_RUNS:_}, runs x steps and samples x states <= "
+    f"{MAX_VALUES:_}, entries of the gains or model arrays <= {MAX_ENTRIES:_}, "
+    f"0 <= seed < 2**32; input files <= 1 GiB uncompressed (JAXCMSD_MAX_FILE_BYTES)"
+).replace("_", ",")
+
+
+def limit(value: int, maximum: int, what: str) -> int:
+    """A user error naming `what` (e.g. ``"--grid 400: 160000 runs"``) if `value`
+    exceeds the load limit `maximum`."""
+    if value > maximum:
+        raise UserError(
+            f"{what}: more than the command line's limit of {maximum:,}; {BEYOND}"
+        )
+    return value
+
+
+def entries(n: int, m: int, degree: int, start: int = 1) -> int:
+    """``sum_{j=start..degree} m n^j``, stopping once past `MAX_ENTRIES`."""
+    total = 0
+    for j in range(start, degree + 1):
+        total += m * n**j
+        if total > MAX_ENTRIES:
+            break
+    return total
+
+
+def seed(value: int, flag: str = "--seed") -> int:
+    if not 0 <= value < MAX_SEED:
+        raise UserError(f"{flag} {value}: must be in [0, 2**32)")
+    return value
+
+
 # --- Numbers and files -------------------------------------------------------------
+
+# A decimal number as people write it: digits, an optional fraction and exponent.
+# Python's float() and int() also take "1_0", "inf", "nan", " 1 " and "١٢"; these
+# do not.
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+_INTEGER = re.compile(r"[+-]?\d+", re.ASCII)
+
+
+def decimal(text: str) -> float:
+    """A finite decimal number (``"1.5"``, ``"-2e-3"``); `ValueError` otherwise."""
+    try:
+        value = float(text)
+        finite = bool(np.isfinite(value))
+    except (TypeError, ValueError):
+        finite = True
+    if finite and isinstance(text, str) and _DECIMAL.fullmatch(text):
+        return value
+    raise ValueError(f"not a {'decimal' if finite else 'finite'} number: {text!r}")
+
+
+def integer(text: str) -> int:
+    """An integer in decimal digits (``"12"``, ``"-3"``); `ValueError` otherwise."""
+    if not isinstance(text, str) or not _INTEGER.fullmatch(text):
+        raise ValueError(f"not an integer: {text!r}")
+    return int(text)
+
+
+# argparse names the type in its message: "invalid float value: '1_0'".
+decimal.__name__, integer.__name__ = "float", "int"
 
 
 def floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
     """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
     try:
-        values = np.array([float(v) for v in text.split(",")], np.float64)
-    except ValueError:
+        values = np.array([decimal(v.strip()) for v in text.split(",")], np.float64)
+    except ValueError as e:
+        if "finite" in str(e):
+            raise UserError(f"{flag} {text}: the numbers must be finite") from None
         raise UserError(
             f"{flag} {text}: expected comma-separated numbers, e.g. 1,0.5"
         ) from None
     if size is not None and values.size != size:
         raise UserError(f"{flag} {text}: expected {size} numbers, got {values.size}")
-    if not np.all(np.isfinite(values)):
-        raise UserError(f"{flag} {text}: the numbers must be finite")
     return values
 
 
@@ -66,9 +167,92 @@ def out_path(path, flag: str = "--out") -> Path:
     return path
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    if os.path.abspath(a) == os.path.abspath(b) or a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)  # hard links, bind mounts
+    except OSError:
+        return False  # one of them does not exist (yet)
+
+
+def paths(inputs: dict, outputs: dict) -> dict:
+    """Check a command's files before any work: every output (flag -> path, or None)
+    is not a folder, is none of the inputs (flag -> path; compared as resolved paths
+    and, where both exist, `os.path.samefile`: symlinks and hard links too), is not
+    another output, and can be written (`jaxcmsd.io.check_writable`). Returns the
+    outputs as `Path`s (flag -> Path or None)."""
+    checked = {}
+    for flag, path in outputs.items():
+        if path is None:
+            checked[flag] = None
+            continue
+        path = out_path(path, flag)
+        for in_flag, source in inputs.items():
+            if source is not None and _same_file(path, Path(source)):
+                raise UserError(
+                    f"{flag} {path}: is the input {in_flag} {source}; give another "
+                    "file name (an input is never overwritten)"
+                )
+        for other_flag, other in checked.items():
+            if other is not None and _same_file(path, other):
+                raise UserError(
+                    f"{flag} {path}: is also {other_flag}; give each output its own "
+                    "file name"
+                )
+        try:
+            check_writable(path)
+        except OSError as e:
+            raise UserError(
+                f"{flag} {path}: cannot write ({e.strerror or e})"
+            ) from None
+        checked[flag] = path
+    return checked
+
+
+# --- Ctrl-C --------------------------------------------------------------------------
+
+_interrupted = threading.Event()
+
+
+@contextlib.contextmanager
+def ctrl_c():
+    """Within the block, Ctrl-C (SIGINT) raises `KeyboardInterrupt` as usual and is
+    also remembered: Python drops an exception raised where it cannot propagate
+    (e.g. in a garbage-collector callback of JAX), so `save` checks (`interrupted`)
+    before writing anything, and an interrupted command leaves no output."""
+    _interrupted.clear()
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        _interrupted.set()
+        raise KeyboardInterrupt
+
+    def unraisable(info):  # the dropped KeyboardInterrupt: remembered, not printed
+        if not isinstance(info.exc_value, KeyboardInterrupt):
+            hook(info)
+
+    hook = sys.unraisablehook
+    previous = signal.signal(signal.SIGINT, handler)
+    sys.unraisablehook = unraisable
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = hook
+
+
+def interrupted() -> None:
+    """Raise `KeyboardInterrupt` if Ctrl-C was pressed (see `ctrl_c`)."""
+    if _interrupted.is_set():
+        raise KeyboardInterrupt
+
+
 def load(loader, path, flag: str):
     """`loader(path)` with its errors (missing, foreign, tampered, wrong kind, other
-    version, malformed) as one-line user errors naming the option."""
+    version, malformed, too large) as one-line user errors naming the option."""
     try:
         return loader(path)
     except (OSError, ValueError) as e:
@@ -76,10 +260,13 @@ def load(loader, path, flag: str):
 
 
 def save(saver, path, flag: str, *args, **kwargs) -> None:
+    interrupted()
     try:
         saver(path, *args, **kwargs)
     except OSError as e:
         raise UserError(f"{flag} {path}: cannot write ({e.strerror or e})") from None
+    except ValueError as e:  # e.g. a NaN the savers refuse
+        raise UserError(f"{flag} {e}") from None
 
 
 # --- The true plant: --system, --convention, --param --------------------------------
@@ -139,13 +326,14 @@ def parse_system(spec: str) -> jc.AbstractSystem:
     head, _, tail = spec.partition(":")
     if head == "chain":
         try:
-            n_masses = int(tail)
+            n_masses = integer(tail.strip())
         except ValueError:
             n_masses = 0
         if n_masses < 1:
             raise UserError(
                 f"--system {spec}: expected chain:N with N >= 1 masses, e.g. chain:3"
             )
+        limit(2 * n_masses, MAX_STATES, f"--system {spec}: {2 * n_masses} states")
         return MassSpringChain(n_masses)
     raise UserError(f"--system {spec}: expected {SYSTEMS}")
 
@@ -186,14 +374,14 @@ def _param_value(system, name: str, text: str, item: str):
     shape = np.shape(current)
     size = int(np.prod(shape))
     try:
-        values = np.array([float(v) for v in text.split(",")], np.float64)
-    except ValueError:
+        values = np.array([decimal(v.strip()) for v in text.split(",")], np.float64)
+    except ValueError as e:
+        if "finite" in str(e):
+            raise UserError(f"--param {item}: the value must be finite") from None
         raise UserError(
             f"--param {item}: expected a number (or comma-separated numbers for an "
             "array parameter)"
         ) from None
-    if not np.all(np.isfinite(values)):
-        raise UserError(f"--param {item}: the value must be finite")
     if values.size not in {1, size}:
         raise UserError(
             f"--param {item}: {name!r} has {size} elements; give 1 or {size} numbers"
@@ -264,7 +452,7 @@ def coords(text: str | None, p: Plant) -> tuple[int, int]:
     if text is None:
         return default_coords(p)
     try:
-        values = tuple(int(v) for v in text.split(","))
+        values = tuple(integer(v.strip()) for v in text.split(","))
     except ValueError:
         raise UserError(
             f"--coords {text}: expected two comma-separated state indices I,J, e.g. 0,1"

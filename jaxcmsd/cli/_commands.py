@@ -21,8 +21,6 @@ jaxcmsd is used here.
 
 import csv
 import sys
-import zipfile
-import zlib
 from pathlib import Path
 
 import jax
@@ -31,7 +29,14 @@ import numpy as np
 import optax
 
 import jaxcmsd as jc
-from jaxcmsd.io import FORMAT_KEY, save_json
+from jaxcmsd.io import (
+    FORMAT_KEY,
+    MAX_FILE_BYTES_ENV,
+    max_file_bytes,
+    read_npz,
+    save_json,
+    write_together,
+)
 
 from . import _args
 from ._args import (
@@ -39,7 +44,6 @@ from ._args import (
     at_least as _at_least,
     floats as _floats,
     load as _load,
-    out_path as _out,
     positive as _positive,
     save as _save,
     u_max as _u_max,
@@ -71,6 +75,19 @@ def _row(values) -> str:
     return "".join(f"{v:>12.6g}" for v in np.asarray(values).tolist())
 
 
+def _write(writes, flags: str) -> None:
+    """Write a command's outputs all or none (`jaxcmsd.io.write_together`: each to a
+    temporary name, then all moved into place), a failure as a user error."""
+    _args.interrupted()
+    try:
+        write_together(writes)
+    except OSError as e:
+        paths = ", ".join(str(p) for p, _ in writes)
+        raise UserError(f"{flags} {paths}: cannot write ({e.strerror or e})") from None
+    except ValueError as e:  # e.g. a NaN the savers refuse
+        raise UserError(f"{flags}: {e}") from None
+
+
 # --- simulate --------------------------------------------------------------------
 
 
@@ -78,63 +95,81 @@ def _numbers(m: int) -> str:
     return {1: "one number", 2: "two numbers"}.get(m, f"{m} numbers")
 
 
+def _check_file_size(path: Path, flag: str) -> None:
+    limit = max_file_bytes()
+    size = path.stat().st_size
+    if size > limit:
+        raise UserError(
+            f"{flag} {path}: {size} bytes, more than the limit of {limit} bytes "
+            f"(raise it with {MAX_FILE_BYTES_ENV})"
+        )
+
+
 def _read_csv_inputs(path: Path, names: tuple[str, ...]) -> np.ndarray:
+    """The rows of a CSV of inputs, every one of them checked: `m` decimal numbers
+    (`_args.decimal`: no ``1_0``, ``inf`` or ``nan``), except blank lines, lines
+    starting with ``#`` and, as the first other line, a header that is exactly the
+    input names (e.g. ``u1,u2``). Anything else is an error naming the line."""
     m = len(names)
     columns = ",".join(names)
-    rows = []
+    _check_file_size(path, "--inputs")
     try:
         with open(path, newline="", encoding="utf-8") as f:
-            lines = list(enumerate(csv.reader(f), start=1))
+            text = f.read()
     except UnicodeDecodeError:
         raise UserError(f"--inputs {path}: not a UTF-8 text (CSV) file") from None
-    for number, cells in lines:
-        cells = [c.strip() for c in cells]
-        if not any(cells) or cells[0].startswith("#"):
+    rows = []
+    first = True  # the first line that is not blank or a comment
+    for number, line in enumerate(text.splitlines(), start=1):
+        where = f"--inputs {path} line {number}"
+        if "\x00" in line:
+            raise UserError(f"{where}: holds a NUL byte (not a text line)")
+        bom = number == 1 and line.startswith("\ufeff")
+        line = line.removeprefix("\ufeff") if bom else line
+        if not line.strip() or line.lstrip().startswith("#"):
             continue
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            if not rows and len(cells) == m:
-                continue  # a header line, e.g. "u1,u2"
+        cells = [c.strip() for c in next(csv.reader([line]))]
+        if first and tuple(cells) == names:
+            first = False
+            continue  # the header line, e.g. "u1,u2"
+        if bom:
             raise UserError(
-                f"--inputs {path} line {number}: expected {_numbers(m)} ({columns}), "
-                f"got {','.join(cells)!r}"
+                f"{where}: starts with a UTF-8 byte-order mark but is not the header "
+                f"{columns!r}; save the file without a BOM, or start it with the header"
+            )
+        first = False
+        try:
+            values = [_args.decimal(c) for c in cells]
+        except ValueError:
+            raise UserError(
+                f"{where}: expected {_numbers(m)} ({columns}), got {','.join(cells)!r}"
             ) from None
         if len(values) != m:
             raise UserError(
-                f"--inputs {path} line {number}: expected {m} column{'s' * (m != 1)} "
-                f"({columns}), "
+                f"{where}: expected {m} column{'s' * (m != 1)} ({columns}), "
                 f"got {len(values)}"
             )
         rows.append(values)
+        _args.limit(len(rows), _args.MAX_SAMPLES, f"--inputs {path}: the samples")
     if not rows:
         raise UserError(f"--inputs {path}: no input rows")
     return np.asarray(rows, np.float64)
 
 
 def _read_npz_inputs(path: Path) -> np.ndarray:
-    try:
-        f = np.load(path, allow_pickle=False)
-        if not isinstance(f, np.lib.npyio.NpzFile):
-            raise ValueError("a single .npy array, not an .npz archive")
-        with f:
-            names = list(f.files)
-            if FORMAT_KEY in names:
-                inputs = None
-            elif "inputs" in names:
-                inputs = f["inputs"]
-            else:
-                raise UserError(
-                    f"--inputs {path}: no array named 'inputs' (it holds {names})"
-                )
-    except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as e:
-        raise UserError(f"--inputs {path}: not a readable .npz file ({e})") from None
-    if inputs is None:  # a saved dataset: its checksum is verified
-        inputs = _load(jc.load_dataset, path, "--inputs").inputs
-    inputs = np.asarray(inputs)
-    if inputs.dtype.kind not in "fiu":
+    arrays = _load(read_npz, path, "--inputs")
+    if FORMAT_KEY in arrays:  # a saved dataset: its checksum is verified
+        inputs = np.asarray(_load(jc.load_dataset, path, "--inputs").inputs)
+    elif "inputs" in arrays:
+        inputs = arrays["inputs"]
+    else:
         raise UserError(
-            f"--inputs {path}: 'inputs' must be numeric, not {inputs.dtype}"
+            f"--inputs {path}: no array named 'inputs' (it holds {sorted(arrays)})"
+        )
+    if inputs.dtype not in (np.float32, np.float64):
+        raise UserError(
+            f"--inputs {path}: array 'inputs' is {inputs.dtype}; expected float32 "
+            "or float64"
         )
     return inputs.astype(np.float64)
 
@@ -172,10 +207,16 @@ def _multisine_design(n: int, dt: float, m: int) -> dict:
     return design
 
 
+def _limit_samples(n: int, plant: _args.Plant, what: str) -> None:
+    _args.limit(n, _args.MAX_SAMPLES, what)
+    values = (n + 1) * plant.n
+    _args.limit(values, _args.MAX_VALUES, f"{what}: {values:,} states x samples")
+
+
 def simulate_command(args) -> int:
     """`jaxcmsd simulate`: run the true plant (eq. (21) by default) on an input, save
     the dataset."""
-    out = _out(args.out)
+    out = _args.paths({"--inputs": args.inputs}, {"--out": args.out})["--out"]
     dt = _positive(args.dt, "--dt")
     plant = _args.plant(args)
     x0_text = args.x0
@@ -184,8 +225,11 @@ def simulate_command(args) -> int:
     x0 = _floats(x0_text, "--x0", plant.n)
     if args.paper or args.multisine:
         n = _at_least(3000 if args.samples is None else args.samples, 1, "--samples")
+        _limit_samples(n, plant, f"--samples {n}")
     if args.seed is not None and not args.multisine:
         raise UserError("--seed: only with --multisine")
+    if args.seed is not None:
+        _args.seed(args.seed)
     if args.paper:
         if not plant.is_cmsd:
             raise UserError(
@@ -207,7 +251,9 @@ def simulate_command(args) -> int:
                 **design,
             )
         except ValueError as e:
-            raise UserError(f"--multisine: {e} (use more --samples)") from None
+            raise UserError(
+                f"--multisine: {e} (use more --samples or a smaller --dt)"
+            ) from None
         u = np.asarray(u)
         source = {"multisine": design, "seed": seed}
     else:
@@ -216,6 +262,9 @@ def simulate_command(args) -> int:
                 "--samples: only with --paper or --multisine (the input file sets N)"
             )
         u = _read_inputs(args.inputs, plant)
+        _limit_samples(
+            u.shape[0], plant, f"--inputs {args.inputs}: {u.shape[0]} samples"
+        )
         source = str(args.inputs)
     states, status = jc.simulate_plant(
         plant.system,
@@ -278,6 +327,10 @@ def _structure(spec: str, n: int, m: int) -> jc.Structure:
         ) from None
     if degree < 1 or input_degree < 0:
         raise UserError(f"--structure {spec!r}: need DEGREE >= 1 and INPUT_DEGREE >= 0")
+    size = _args.entries(n, n, degree) + _args.entries(n, n * m, input_degree, 0)
+    _args.limit(
+        size, _args.MAX_ENTRIES, f"--structure {spec}: a model of {size:,} entries"
+    )
     return jc.Structure.unique(n, m, degree, input_degree)
 
 
@@ -294,8 +347,10 @@ def _state_names(config: dict, n: int) -> tuple[str, ...]:
 
 def identify_command(args) -> int:
     """`jaxcmsd identify`: RLS (eq. (7)) on a saved dataset, save the model."""
-    out = _out(args.out)
-    report = None if args.report is None else _out(args.report, "--report")
+    files = _args.paths(
+        {"--data": args.data}, {"--out": args.out, "--report": args.report}
+    )
+    out, report = files["--out"], files["--report"]
     data = _load(jc.load_dataset, args.data, "--data")
     n, m = data.states.shape[1], data.inputs.shape[1]
     structure = _structure(args.structure, n, m)
@@ -321,9 +376,29 @@ def identify_command(args) -> int:
         "structure": args.structure,
         "n_params": structure.n_params,
     }
-    _save(jc.save_model, out, "--out", model, config)
     names = _state_names(data_header.config, n)
     status = jc.status_name(int(fit.free_run_status))
+    body = {
+        "config": config,
+        "model": str(out),
+        "states": list(names),
+        "one_step": {"mse": fit.one_step_mse, "vaf": fit.one_step_vaf},
+        "free_run": {
+            "mse": fit.free_run_mse,
+            "vaf": fit.free_run_vaf,
+            "status": status,
+        },
+        "regressor": {
+            "rank": diag.rank,
+            "n_columns": diag.n_columns,
+            "condition": diag.to_json()["condition"],
+            "warnings": list(diag.warnings),
+        },
+    }
+    writes = [(out, lambda p: jc.save_model(p, model, config))]
+    if report is not None:
+        writes.append((report, lambda p: save_json(p, _jsonable(body))))
+    _write(writes, "--out" if report is None else "--out, --report")
     print(
         f"identified {structure.n_params} parameters per state ({args.structure}) "
         f"from {data.n_samples} samples -> {out}"
@@ -346,37 +421,26 @@ def identify_command(args) -> int:
             "designing gains.",
             file=sys.stderr,
         )
-    if report is not None:
-        body = {
-            "config": config,
-            "model": str(out),
-            "states": list(names),
-            "one_step": {"mse": fit.one_step_mse, "vaf": fit.one_step_vaf},
-            "free_run": {
-                "mse": fit.free_run_mse,
-                "vaf": fit.free_run_vaf,
-                "status": status,
-            },
-            "regressor": {
-                "rank": diag.rank,
-                "n_columns": diag.n_columns,
-                "condition": diag.to_json()["condition"],
-                "warnings": list(diag.warnings),
-            },
-        }
-        _save(save_json, report, "--report", _jsonable(body))
     return 0
 
 
 # --- design ----------------------------------------------------------------------
 
 
+def _limit_degree(degree: int, n: int, m: int) -> None:
+    size = _args.entries(n, m, degree)
+    _args.limit(
+        size, _args.MAX_ENTRIES, f"--degree {degree}: gains of {size:,}+ entries"
+    )
+
+
 def design_command(args) -> int:
     """`jaxcmsd design`: the paper's design (DLQR K1, eq. (18); K2.. by eq. (20))."""
-    out = _out(args.out)
+    out = _args.paths({"--model": args.model}, {"--out": args.out})["--out"]
     degree = _at_least(args.degree, 1, "--degree")
     model = _load(jc.load_model, args.model, "--model")
     n, m = model.n, model.m
+    _limit_degree(degree, n, m)
     q = np.ones(n) if args.q_diag is None else _floats(args.q_diag, "--q-diag", n)
     r = np.full(m, 0.01) if args.r_diag is None else _floats(args.r_diag, "--r-diag", m)
     if np.any(q < 0):
@@ -422,17 +486,28 @@ def design_command(args) -> int:
 # --- sweep -----------------------------------------------------------------------
 
 
-def _initial_states(args, plant: _args.Plant, coords, dtype):
-    extent = _positive(args.extent, "--extent")
-    grid = dict(n_states=plant.n, coords=coords)
+def _n_runs(args, n_steps: int) -> int:
+    """The runs of ``--grid N`` (N * N) or ``--random N``, within the load limits."""
     if args.grid is not None:
         n = _at_least(args.grid, 1, "--grid")
-        x0s = jc.initial_state_grid(extent, n, dtype, **grid)
-        return x0s, {"grid": n, "extent": extent}
-    n = _at_least(args.random, 1, "--random")
+        runs, what = n * n, f"--grid {n}: {n * n:,} runs"
+    else:
+        runs = _at_least(args.random, 1, "--random")
+        what = f"--random {runs}: {runs:,} runs"
+        _args.seed(args.seed)
+    _args.limit(runs, _args.MAX_RUNS, what)
+    _args.limit(runs * n_steps, _args.MAX_VALUES, f"{what} x {n_steps:,} steps")
+    return runs
+
+
+def _initial_states(args, plant: _args.Plant, coords, extent, dtype):
+    grid = dict(n_states=plant.n, coords=coords)
+    if args.grid is not None:
+        x0s = jc.initial_state_grid(extent, args.grid, dtype, **grid)
+        return x0s, {"grid": args.grid, "extent": extent}
     key = jax.random.key(args.seed)
-    x0s = jc.sample_initial_states(key, n, extent, dtype, **grid)
-    return x0s, {"random": n, "extent": extent, "seed": args.seed}
+    x0s = jc.sample_initial_states(key, args.random, extent, dtype, **grid)
+    return x0s, {"random": args.random, "extent": extent, "seed": args.seed}
 
 
 def _plant_config(args, plant: _args.Plant) -> dict:
@@ -445,10 +520,17 @@ def _plant_config(args, plant: _args.Plant) -> dict:
     }
 
 
+def _limit_steps(steps: int) -> int:
+    steps = _at_least(steps, 1, "--steps")
+    return _args.limit(steps, _args.MAX_STEPS, f"--steps {steps}")
+
+
 def sweep_command(args) -> int:
     """`jaxcmsd sweep`: saved gains in closed loop with the true plant, many x0."""
-    out = _out(args.out)
-    n_steps = _at_least(args.steps, 1, "--steps")
+    out = _args.paths({"--gains": args.gains}, {"--out": args.out})["--out"]
+    n_steps = _limit_steps(args.steps)
+    _n_runs(args, n_steps)
+    extent = _positive(args.extent, "--extent")
     dt = _positive(args.dt, "--dt")
     u_max = _u_max(args.u_max)
     plant = _args.plant(args)
@@ -456,7 +538,8 @@ def sweep_command(args) -> int:
     gains = _load(jc.load_gains, args.gains, "--gains")
     m, n = gains[0].shape
     plant.require(n, m, "--gains", args.gains)
-    x0s, where = _initial_states(args, plant, coords, gains[0].dtype)
+    # load_gains admits float32 and float64 only: the initial states are floats.
+    x0s, where = _initial_states(args, plant, coords, extent, gains[0].dtype)
     controller = jc.PolynomialController(gains, u_max)
     result = jc.sweep(
         controller,
@@ -510,19 +593,29 @@ _OBJECTIVES = {"quadratic": jc.quadratic_cost, "settling": jc.settling_cost}
 
 def tune_command(args) -> int:
     """`jaxcmsd tune`: gradient tuning of diagonal Q, R (`jaxcmsd.tune_qr`)."""
-    out = _out(args.out)
-    gains_out = None if args.gains_out is None else _out(args.gains_out, "--gains-out")
+    files = _args.paths(
+        {"--model": args.model}, {"--out": args.out, "--gains-out": args.gains_out}
+    )
+    out, gains_out = files["--out"], files["--gains-out"]
     degree = _at_least(args.degree, 1, "--degree")
     n_train = _at_least(args.train, 1, "--train")
     n_test = _at_least(args.test, 1, "--test")
     iterations = _at_least(args.iterations, 0, "--iterations")
     lr = _positive(args.learning_rate, "--learning-rate")
-    n_steps = _at_least(args.steps, 1, "--steps")
+    n_steps = _limit_steps(args.steps)
     dt = _positive(args.dt, "--dt")
     extent = _positive(args.extent, "--extent")
     u_max = _u_max(args.u_max)
+    _args.seed(args.seed)
     plant = _args.plant(args)
     coords = _args.coords(args.coords, plant)
+    runs = n_train + n_test
+    what = f"--train {n_train} + --test {n_test}: {runs:,} runs"
+    _args.limit(runs, _args.MAX_RUNS, what)
+    values = runs * (n_steps + 1) * plant.n
+    _args.limit(
+        values, _args.MAX_VALUES, f"{what} x {n_steps:,} steps x {plant.n} states"
+    )
     # tune_qr shards each set of initial states over every device.
     devices = len(jax.devices())
     for flag, size in (("--train", n_train), ("--test", n_test)):
@@ -533,6 +626,7 @@ def tune_command(args) -> int:
     model = _load(jc.load_model, args.model, "--model")
     plant.require(model.n, model.m, "--model", args.model)
     n, m = model.n, model.m
+    _limit_degree(degree, n, m)
     dtype = model.B[0].dtype
     grid = dict(n_states=n, coords=coords)
     k_train, k_test = jax.random.split(jax.random.key(args.seed))
@@ -609,9 +703,10 @@ def tune_command(args) -> int:
             "r_diag": np.diagonal(h.R, axis1=1, axis2=2),
         },
     }
+    writes = [(out, lambda p: save_json(p, _jsonable(body)))]
     if gains_out is not None:
-        _save(jc.save_gains, gains_out, "--gains-out", result.gains, config)
-    _save(save_json, out, "--out", _jsonable(body))
+        writes.append((gains_out, lambda p: jc.save_gains(p, result.gains, config)))
+    _write(writes, "--out" if gains_out is None else "--out, --gains-out")
     print(
         f"held-out {args.objective} objective: paper weights {h.test_loss[0]:.6g} "
         f"-> tuned {result.best_loss:.6g} (iteration {result.best_iteration}) "

@@ -27,6 +27,11 @@ __all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
 class ReproduceConfig:
     """What `jaxcmsd reproduce` runs. `quick` shrinks every stage for smoke tests.
 
+    Every field is checked when the config is made (so `reproduce` fails before its
+    first stage, not after it): sizes are ints, `tuning_train`, `tuning_test` and
+    `tuning_seeds` >= 1, `tuning_iterations` >= 0, `roa_extent` and
+    `tuning_learning_rate` finite and > 0; otherwise `ValueError` naming the field.
+
     `precision` must be float64. In float32 the paper's own identification cannot
     run: its regressor has rank 13 of 19, so the information matrix
     ``P0^-1 + Psi^T Psi`` has eigenvalues from 1e-6 (the prior, in the six unmeasured
@@ -56,6 +61,29 @@ class ReproduceConfig:
                 f"precision must be 'float64' (see ReproduceConfig), got "
                 f"{self.precision!r}"
             )
+        for name in (
+            "n_samples",
+            "n_realisations",
+            "seed",
+            "roa_grid",
+            "control_steps",
+            "tuning_train",
+            "tuning_test",
+            "tuning_iterations",
+            "tuning_seeds",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise ValueError(f"{name} must be an int, got {value!r}")
+        for name in ("roa_extent", "tuning_learning_rate"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float, np.integer, np.floating))
+                or not np.isfinite(value)
+                or value <= 0
+            ):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         if self.quick:
             object.__setattr__(self, "n_samples", min(self.n_samples, 500))
             object.__setattr__(self, "n_realisations", min(self.n_realisations, 8))
