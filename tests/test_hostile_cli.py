@@ -322,6 +322,7 @@ def test_help_states_the_load_limits(command, capsys):
         cli.main([command, "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "load limits:" in text and "runs <= 100,000" in text and "2**32" in text
+    assert "JAXCMSD_MAX_FILE_BYTES" in text
 
 
 def test_reproduce_arguments_are_checked_before_any_stage(tmp_path, no_work):

@@ -62,11 +62,11 @@ BEYOND = (
 )
 
 LIMITS_HELP = (
-    f"load limits: samples <= {MAX_SAMPLES:_}, states <= {MAX_STATES}, steps <= "
-    f"{MAX_STEPS:_}, runs <= {MAX_RUNS:_}, runs x steps and samples x states <= "
-    f"{MAX_VALUES:_}, entries of the gains or model arrays <= {MAX_ENTRIES:_}, "
-    f"0 <= seed < 2**32; input files <= 1 GiB uncompressed (JAXCMSD_MAX_FILE_BYTES)"
-).replace("_", ",")
+    f"load limits: samples <= {MAX_SAMPLES:,}, states <= {MAX_STATES:,}, steps <= "
+    f"{MAX_STEPS:,}, runs <= {MAX_RUNS:,}, runs x steps and samples x states <= "
+    f"{MAX_VALUES:,}, entries of the gains or model arrays <= {MAX_ENTRIES:,}, "
+    "0 <= seed < 2**32; input files <= 1 GiB uncompressed (JAXCMSD_MAX_FILE_BYTES)"
+)
 
 
 def limit(value: int, maximum: int, what: str) -> int:
