@@ -280,12 +280,18 @@ def _check_shapes(name, a, b, q, r, s):
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
         raise ValueError(f"{name}: A must be square (n, n), got shape {a.shape}")
     n = a.shape[0]
+    if n == 0:
+        raise ValueError(f"{name}: A must be (n, n) with n >= 1, got shape {a.shape}")
     if b.ndim != 2 or b.shape[0] != n:
         raise ValueError(
             f"{name}: B must have shape (n, m) = ({n}, m) to match A {a.shape}, "
             f"got {b.shape}"
         )
     m = b.shape[1]
+    if m == 0:
+        raise ValueError(
+            f"{name}: B must have at least one column (m >= 1), got shape {b.shape}"
+        )
     if q.shape != (n, n):
         raise ValueError(
             f"{name}: Q must have shape ({n}, {n}) to match A, got {q.shape}"
@@ -397,16 +403,16 @@ def solve_dare(
     gradient is zero). With `throw=False` and `return_status=False` a failure is
     therefore silent: the zero matrix is returned with nothing to flag it.
 
-    **Raises:** `ValueError` at trace time for shapes that do not fit, naming the
-    argument and the shapes, non-real dtypes or `max_steps < 1` (whatever `throw`
-    and `return_status` are). When a solve fails and `throw` is in effect (the
-    default call, `return_status=False`, or an explicit `throw=True`), an
-    `eqx.EquinoxRuntimeError` (a `JaxRuntimeError` under `jax.jit`) with one of
-    the messages "solve_dare: A is not finite" (likewise B, Q, R, S), "solve_dare:
-    Q must be symmetric", "solve_dare: R must be symmetric positive definite",
-    "solve_dare: no stabilising solution found (is (A, B) stabilizable and (A, Q)
-    detectable? ...)", "solve_dare: the doubling iteration did not converge in
-    max_steps steps ...".
+    **Raises:** `ValueError` at trace time for shapes that do not fit or are empty
+    (``n = 0`` or ``m = 0``), naming the argument and the shapes, non-real dtypes
+    or `max_steps < 1` (whatever `throw` and `return_status` are). When a solve
+    fails and `throw` is in effect (the default call, `return_status=False`, or an
+    explicit `throw=True`), an `eqx.EquinoxRuntimeError` (a `JaxRuntimeError`
+    under `jax.jit`) with one of the messages "solve_dare: A is not finite"
+    (likewise B, Q, R, S), "solve_dare: Q must be symmetric", "solve_dare: R must
+    be symmetric positive definite", "solve_dare: no stabilising solution found
+    (is (A, B) stabilizable and (A, Q) detectable? ...)", "solve_dare: the
+    doubling iteration did not converge in max_steps steps ...".
 
     Symmetry is tested to ``sqrt(eps)`` relative, and only the symmetric parts of
     `Q` and `R` are used.

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ._custom_types import positive_finite
 from ._simulate import simulate_plant
 from ._system import AbstractSystem
 
@@ -18,9 +19,13 @@ class Dataset(eqx.Module):
 
     - `states`: measured states, shape `(N+1, n)` (with measurement noise, if any).
     - `inputs`: inputs, shape `(N, m)`.
-    - `dt`: sample time (s), scalar.
+    - `dt`: sample time (s), a positive finite scalar.
     - `clean_states`: the noise-free states, shape `(N+1, n)` (equal to `states` for
       a noise-free experiment).
+
+    **Raises:** `ValueError` for shapes that do not fit, no samples (``N = 0``), or
+    a concrete `dt` that is not positive and finite (a traced one gets an
+    `eqx.error_if`).
     """
 
     states: Float[Array, "N+1 n"]
@@ -40,6 +45,11 @@ class Dataset(eqx.Module):
                 "Dataset needs states of shape (N+1, n) and inputs of shape (N, m); "
                 f"got states {states.shape} and inputs {inputs.shape}"
             )
+        if inputs.shape[0] == 0:
+            raise ValueError(
+                "Dataset needs at least one sample (N >= 1): got states "
+                f"{states.shape} and inputs {inputs.shape}"
+            )
         clean_states = states if clean_states is None else jnp.asarray(clean_states)
         if clean_states.shape != states.shape:
             raise ValueError(
@@ -48,7 +58,7 @@ class Dataset(eqx.Module):
             )
         self.states = states
         self.inputs = inputs
-        self.dt = jnp.asarray(dt, states.dtype)
+        self.dt = positive_finite(dt, "Dataset: dt", states.dtype)
         self.clean_states = clean_states
 
     @property

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 
 from . import _status as st
 from ._controllers import PolynomialController, check_u_max
-from ._gains import kronecker_gains
+from ._gains import all_gains_finite, kronecker_gains
 from ._lqr import lqr_gain
 from ._model import PolynomialModel
 from ._weights import CholeskyWeights, DiagonalWeights
@@ -46,9 +46,10 @@ class LQRDesign(eqx.Module):
 
     def gains(self, Q, R):
         """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
-        weights `Q` `(n, n)` and `R` `(m, m)`, and whether the
-        DARE was solved (where it was not, every gain is zero; nothing raises, so a
-        tuning run or a sweep over weights can flag it)."""
+        weights `Q` `(n, n)` and `R` `(m, m)`, and whether the design succeeded:
+        the weights are finite, the DARE was solved and every gain is finite (where
+        it did not, every gain is zero; nothing raises, so a tuning run or a sweep
+        over weights can flag it)."""
         return _design_gains(self, Q, R)
 
     def __call__(self, Q, R) -> PolynomialController:
@@ -81,6 +82,8 @@ def _design_gains(design: LQRDesign, Q, R):
     q = jnp.where(finite, q, jnp.eye(q.shape[-1], dtype=dtype))
     r = jnp.where(finite, r, jnp.eye(r.shape[-1], dtype=dtype))
     k1, ok = lqr_gain(a1, b0, q, r, throw=False, return_status=True)
-    ok = ok & finite
-    gains = kronecker_gains(design.model, k1, design.degree)
+    gains = kronecker_gains(design.model, k1, design.degree, throw=False)
+    # Non-finite higher gains (a model whose higher coefficients are not finite)
+    # fail the design too: no NaN gain is handed on as a success.
+    ok = ok & finite & all_gains_finite(gains)
     return tuple(jnp.where(ok, k, 0) for k in gains), ok

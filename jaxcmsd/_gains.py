@@ -33,8 +33,9 @@ attraction.)
 import equinox as eqx
 import jax.numpy as jnp
 
+from ._custom_types import all_finite
 from ._kron import kron_gain_lift
-from ._linalg import solve_upper_t
+from ._linalg import cho_solve, cholesky, solve_upper_t
 from ._model import PolynomialModel
 
 
@@ -48,16 +49,25 @@ def _check_k1(model: PolynomialModel, k1):
 
 
 def _input_pinv(b0):
-    """``B_0^+ = R^-1 Q^T`` from a thin QR of a full-column-rank `b0` `(n, m)`.
+    """``B_0^+``, the pseudo-inverse of `b0` `(n, m)` (as `numpy.linalg.pinv`), from a
+    thin QR.
 
     The QR is classical Gram-Schmidt with one reorthogonalisation (CGS2), in plain
     JAX (no LAPACK, safe under vmap): unlike the normal equations
     ``(B_0^T B_0)^-1 B_0^T`` it does not square the condition number of ``B_0``.
-    A rank-deficient `b0` gives non-finite gains; a nearly rank-deficient one gives
-    finite but huge gains, as the least-squares problem of eq. (20) then does.
+    For full column rank ``B_0^+ = R^-1 Q^T``. A column whose part orthogonal to the
+    columns before it is below ``max(n, m) eps sqrt(n) max |B_0|`` (about the rank
+    cutoff of `numpy.linalg.matrix_rank`; e.g. an input that does not act, a zero
+    column) is dropped: its column of ``Q`` and row of ``R`` are zero, and then
+    ``B_0^+ = R^T (R R^T + D)^-1 Q^T`` with ``D`` the identity on the dropped
+    rows, the minimum-norm least-squares solution, finite. A nearly rank-deficient
+    `b0` above the cutoff gives finite but huge gains, as the least-squares problem
+    of eq. (20) then does.
     """
     n, m = b0.shape
-    qs, r = [], jnp.zeros((m, m), b0.dtype)
+    eps = jnp.finfo(b0.dtype).eps
+    cutoff = max(n, m) * eps * jnp.max(jnp.abs(b0)) * jnp.sqrt(n)
+    qs, r, dropped = [], jnp.zeros((m, m), b0.dtype), []
     for j in range(m):
         v = b0[:, j]
         for _ in range(2):  # "twice is enough" (Giraud et al. 2005)
@@ -65,15 +75,25 @@ def _input_pinv(b0):
                 c = qi @ v
                 r = r.at[i, j].add(c)
                 v = v - c * qi
-        norm = jnp.sqrt(v @ v)
-        r = r.at[j, j].set(norm)
-        qs.append(v / norm)
+        squared = v @ v
+        drop = ~(squared > cutoff**2)
+        norm = jnp.sqrt(jnp.where(drop, 1, squared))  # no sqrt'(0) in the gradient
+        r = r.at[j, j].set(jnp.where(drop, 0, norm))
+        qs.append(jnp.where(drop, 0, v / norm))
+        dropped.append(drop)
     q = jnp.stack(qs, axis=1)
+    dropped = jnp.stack(dropped)
+    eye = jnp.eye(m, dtype=b0.dtype)
+    full_rank = ~jnp.any(dropped)
     # R is upper triangular: R^-1 Q^T = (R^T)^-T Q^T, a back substitution with R^T.
-    return solve_upper_t(r.T, q.T)
+    # Each branch is given benign inputs where it is not taken (finite gradients).
+    full = solve_upper_t(jnp.where(full_rank, r, eye).T, q.T)
+    gram = r @ r.T + jnp.where(full_rank, eye, jnp.diag(dropped.astype(b0.dtype)))
+    deficient = r.T @ cho_solve(cholesky(gram), q.T)
+    return jnp.where(full_rank, full, deficient)
 
 
-def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
+def kronecker_gains(model: PolynomialModel, K1, degree: int, *, throw=True) -> tuple:
     """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
     corrected eq. (20) (see the module docstring for the derivation).
 
@@ -83,27 +103,50 @@ def kronecker_gains(model: PolynomialModel, K1, degree: int) -> tuple:
     - `K1`: the linear gain, shape `(m, n)`, e.g. from [`jaxcmsd.dlqr`][] on
       ``(A_1, B_0)`` (eq. (14)-(18)).
     - `degree`: ``r >= 1``, the highest power of the feedback.
+    - `throw`: if `True` (default), a non-finite `K1` or non-finite gains are an
+      error; if `False` the gains are returned as they are, for a caller that flags
+      them (as `jaxcmsd.LQRDesign` does, by its `ok`).
 
     **Returns:** a tuple of `degree` arrays, ``K_p`` of shape `(m, n^p)`, in the dtype
     of the model. jit-, vmap- and grad-able (differentiable in `model` and `K1`).
-    ``B_0`` must have full column rank (otherwise the gains are not finite); when
-    it is nearly rank deficient the gains are as large as ``B_0^+`` is.
+    ``B_0^+`` is the pseudo-inverse (as `numpy.linalg.pinv`), so a rank-deficient
+    ``B_0`` (an input that does not act) still gives finite, least-squares gains;
+    when it is nearly rank deficient the gains are as large as ``B_0^+`` is.
 
-    **Raises:** `ValueError` for a `degree` < 1 or a `K1` of the wrong shape.
+    **Raises:** `ValueError` for a `degree` < 1, a `K1` of the wrong shape, or
+    (with `throw`) a concrete `K1` that is not finite; with `throw`, under `jit`,
+    an `eqx.error_if` on the returned gains if `K1` or the gains are not finite
+    (a model whose coefficients are not finite, or too large for the precision).
     """
     if not isinstance(degree, int) or degree < 1:
         raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
-    return _kronecker_gains(model, _check_k1(model, K1), degree)
+    k1 = _check_k1(model, K1)
+    if throw:
+        k1 = all_finite(k1, "kronecker_gains: K1")
+    return _kronecker_gains(model, k1, degree, bool(throw))
 
 
 @eqx.filter_jit  # eager calls compile once per model structure and degree
-def _kronecker_gains(model: PolynomialModel, k1, degree: int) -> tuple:
+def _kronecker_gains(model: PolynomialModel, k1, degree: int, throw: bool) -> tuple:
     b0 = model.B[0]
     pinv = _input_pinv(b0)
     gains = [k1.astype(b0.dtype)]
     for p in range(2, degree + 1):
         gains.append(pinv @ _uncancelled(model, gains, p))
-    return tuple(gains)
+    gains = tuple(gains)
+    if throw:
+        gains = eqx.error_if(
+            gains,
+            ~all_gains_finite(gains),
+            "kronecker_gains: the gains are not finite (are the model's "
+            "coefficients finite, and not too large for this precision?)",
+        )
+    return gains
+
+
+def all_gains_finite(gains):
+    """Whether every entry of every gain ``K_j`` is finite (a scalar bool)."""
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(k)) for k in gains]))
 
 
 def _uncancelled(model: PolynomialModel, gains, p: int):

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._custom_types import all_finite, is_concrete
 from ._kron import input_kron, kron_power
 
 
@@ -24,15 +25,20 @@ class PolynomialModel(eqx.Module):
     All arrays are leaves: a model is differentiable and a batch of models (leading
     axis on every matrix) can be vmapped.
 
-    **Raises:** `ValueError` if the shapes do not fit these rules.
+    **Raises:** `ValueError` if the shapes do not fit these rules, or if a
+    coefficient given as a concrete array is not finite. (Traced coefficients, e.g.
+    an estimate inside `jaxcmsd.identify` with `throw=False`, are not checked here:
+    what is done with the model flags them, `simulate` by a status and
+    `jaxcmsd.LQRDesign` by a failed design.)
     """
 
     A: tuple
     B: tuple
 
     def __init__(self, A, B):
-        A = tuple(jnp.asarray(a) for a in A)
-        B = tuple(jnp.asarray(b) for b in B)
+        raw = {"A": tuple(A), "B": tuple(B)}
+        A = tuple(jnp.asarray(a) for a in raw["A"])
+        B = tuple(jnp.asarray(b) for b in raw["B"])
         if not B:
             raise ValueError("B must hold at least B_0, shape (n, m)")
         if B[0].ndim != 2:
@@ -46,6 +52,10 @@ class PolynomialModel(eqx.Module):
                 raise ValueError(
                     f"B_{i} must have shape ({n}, {m * n**i}), got {b.shape}"
                 )
+        for name, mats in raw.items():
+            for i, c in enumerate(mats, start=1 if name == "A" else 0):
+                if is_concrete(c):
+                    all_finite(c, f"PolynomialModel: {name}_{i}")
         self.A, self.B = A, B
 
     @property

@@ -26,7 +26,8 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from . import _status as st
-from ._weights import default_weights
+from ._custom_types import checked, positive_finite
+from ._weights import check_weight, default_weights
 
 
 def mean_over_runs(values, status, failure_penalty):
@@ -38,6 +39,14 @@ def mean_over_runs(values, status, failure_penalty):
     bad = st.run_failed(status)
     safe = jnp.where(bad, 0.0, values)  # a failed run's cotangent is exactly 0
     return jnp.mean(jnp.where(bad, jnp.asarray(failure_penalty, safe.dtype), safe))
+
+
+def _non_negative(value, name):
+    return checked(
+        value,
+        lambda x: ~(jnp.isfinite(x) & (x >= 0)),
+        f"ClosedLoopObjective: {name} must be finite and >= 0",
+    )
 
 
 class ClosedLoopObjective(eqx.Module):
@@ -55,6 +64,12 @@ class ClosedLoopObjective(eqx.Module):
 
     All fields are arrays, so objectives that differ only in their values share one
     compiled program.
+
+    **Raises:** `ValueError` for shapes that do not fit, and for values that do
+    not make a cost: `Q`, `R` not finite, symmetric and positive semi-definite,
+    `dt` not positive and finite, `time_power` not finite, `input_limit` not
+    positive (`inf` is allowed: no limit), `input_weight` or `failure_penalty`
+    negative or not finite (traced values get an `eqx.error_if` instead).
     """
 
     Q: jnp.ndarray | None
@@ -75,21 +90,33 @@ class ClosedLoopObjective(eqx.Module):
         input_weight=0.0,
         failure_penalty=1e4,
     ):
-        self.Q = None if Q is None else jnp.asarray(Q)
-        self.R = None if R is None else jnp.asarray(R)
-        for name, a in (("Q", self.Q), ("R", self.R)):
-            if a is not None and (a.ndim != 2 or a.shape[0] != a.shape[1]):
-                raise ValueError(f"{name} must be square, got shape {a.shape}")
-        self.dt = jnp.asarray(dt)
-        self.time_power = jnp.asarray(time_power)
-        self.input_limit = jnp.asarray(input_limit)
-        self.input_weight = jnp.asarray(input_weight)
-        self.failure_penalty = jnp.asarray(failure_penalty)
-        for name in ("dt", "time_power", "input_weight", "failure_penalty"):
-            if getattr(self, name).shape != ():
-                raise ValueError(
-                    f"{name} must be a scalar, got shape {getattr(self, name).shape}"
-                )
+        for name, a in (("Q", Q), ("R", R)):
+            shape = None if a is None else jnp.shape(a)
+            if shape is not None and (len(shape) != 2 or shape[0] != shape[1]):
+                raise ValueError(f"{name} must be square, got shape {shape}")
+        for name, a in (
+            ("dt", dt),
+            ("time_power", time_power),
+            ("input_weight", input_weight),
+            ("failure_penalty", failure_penalty),
+        ):
+            if jnp.shape(a) != ():
+                raise ValueError(f"{name} must be a scalar, got shape {jnp.shape(a)}")
+        self.Q = None if Q is None else check_weight(Q, "ClosedLoopObjective: Q")
+        self.R = None if R is None else check_weight(R, "ClosedLoopObjective: R")
+        self.dt = positive_finite(dt, "ClosedLoopObjective: dt")
+        self.time_power = checked(
+            time_power,
+            lambda x: ~jnp.isfinite(x),
+            "ClosedLoopObjective: time_power must be finite",
+        )
+        self.input_limit = checked(
+            input_limit,
+            lambda x: ~jnp.all(x > 0),
+            "ClosedLoopObjective: input_limit must be positive (inf: no limit)",
+        )
+        self.input_weight = _non_negative(input_weight, "input_weight")
+        self.failure_penalty = _non_negative(failure_penalty, "failure_penalty")
         m = None if self.R is None else self.R.shape[0]
         if self.input_limit.ndim > 1 or (
             m is not None and self.input_limit.shape not in ((), (m,))

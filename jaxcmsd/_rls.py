@@ -34,12 +34,12 @@ which the tests check against a batch solve.
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jaxtyping import Array, Bool, Float
 
+from ._custom_types import is_concrete
 from ._linalg import cho_solve, cholesky, spd_inverse
 
 
@@ -61,10 +61,6 @@ class RLSState(NamedTuple):
     def P(self) -> Float[Array, "p p"]:
         """The covariance (gain) matrix of eq. (7)-(8), ``P = R^-1``."""
         return spd_inverse(cholesky(self.information))
-
-
-def _is_concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
 
 
 def _check_forgetting(forgetting):
@@ -98,10 +94,10 @@ class RecursiveLeastSquares(eqx.Module):
     def __check_init__(self):
         # Construction is eager (also in `rls`, before its compiled program), so the
         # concrete values are checked here; traced ones get run-time checks in `init`.
-        if _is_concrete(self.forgetting):
+        if is_concrete(self.forgetting):
             _check_forgetting(self.forgetting)
         p0 = self.p0
-        if _is_concrete(p0) and np.ndim(p0) == 0 and not float(np.asarray(p0)) > 0:
+        if is_concrete(p0) and np.ndim(p0) == 0 and not float(np.asarray(p0)) > 0:
             raise ValueError(f"p0 must be positive, got {p0}")
 
     def _prior(self, n_params: int, dtype):
@@ -147,7 +143,7 @@ class RecursiveLeastSquares(eqx.Module):
         r0 = self._prior(n_params, dtype)
         # Value checks live here, outside the per-block loop of `update`; a concrete
         # forgetting factor was already checked at construction.
-        if not _is_concrete(self.forgetting):
+        if not is_concrete(self.forgetting):
             r0 = eqx.error_if(
                 r0, ~_valid_forgetting(self.forgetting), "forgetting must be in (0, 1]"
             )
@@ -182,7 +178,7 @@ class RecursiveLeastSquares(eqx.Module):
 
     def _weights(self, b: int, dtype):
         """Forgetting weights ``lam^(b-1-j)`` of a block (oldest first); None for 1."""
-        if _is_concrete(self.forgetting) and float(self.forgetting) == 1.0:
+        if is_concrete(self.forgetting) and float(self.forgetting) == 1.0:
             return None
         lam = jnp.asarray(self.forgetting, dtype)
         return lam ** jnp.arange(b - 1, -1, -1, dtype=dtype)
@@ -231,8 +227,11 @@ def _bad_rows(x):
 
 
 def _check_concrete_rows(x, name):
-    """Eager check (concrete arrays): `ValueError` naming the first bad sample."""
-    bad = np.nonzero(np.asarray(_bad_rows(x)))[0]
+    """Eager check (concrete arrays): `ValueError` naming the first bad sample. In
+    NumPy, so that it also runs on data closed over by a jitted function (on which
+    JAX operations would give tracers)."""
+    x = np.asarray(x)
+    bad = np.nonzero(~np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))))[0]
     if bad.size:
         raise ValueError(
             f"{name} is not finite at sample {int(bad[0])} (and {bad.size - 1} more)"
@@ -246,10 +245,12 @@ _NOT_PD = (
 )
 
 
-def _raise_if_failed(ok, regressors, targets):
-    """Under jit: if `ok` is false, raise naming the first non-finite sample of the
-    data (found only then, inside a `lax.cond`, so a successful run pays nothing
-    for it), or the loss of positive definiteness if the data are finite."""
+def _raise_if_failed(outputs, ok, regressors, targets):
+    """Under jit: `outputs` (every returned array) with a check that raises if `ok`
+    is false, naming the first non-finite sample of the data (found only then,
+    inside a `lax.cond`, so a successful run pays nothing for it), or the loss of
+    positive definiteness if the data are finite. The check is on all of
+    `outputs`, so that none of them can be used without it."""
     n = regressors.shape[0]
     width = max(1, -(-n // 4096))
     starts = range(0, n, width)
@@ -277,7 +278,7 @@ def _raise_if_failed(ok, regressors, targets):
     # `unvmap_any` keeps the predicate unbatched under vmap, so the cond stays a cond.
     failed = eqx.internal.unvmap_any(~ok)
     index = lax.cond(failed, locate, lambda: jnp.zeros((), jnp.result_type(int)))
-    return eqx.branched_error_if(ok, ~ok, index, msgs)
+    return eqx.branched_error_if(outputs, ~ok, index, msgs)
 
 
 def rls(
@@ -315,16 +316,23 @@ def rls(
     **Returns:** an `RLSResult` with `.theta` `(p, q)`, `.P` `(p, p)` and
     `.theta_at` for the checkpoints.
 
-    **Raises:** `ValueError` at trace time for mismatched lengths or shapes, a
-    forgetting factor outside (0, 1], a non-positive scalar `p0` or bad checkpoints,
-    and (for concrete arrays) non-finite data, naming the first bad sample; under
-    `jit` the value checks run through `eqx.error_if`.
+    **Raises:** `ValueError` at trace time for mismatched lengths or shapes, empty
+    data (``N = 0``, ``p = 0`` or ``q = 0``), a forgetting factor outside (0, 1], a
+    non-positive scalar `p0` or bad checkpoints, and (for concrete arrays, also
+    ones closed over by a jitted function) non-finite data, naming the first bad
+    sample; under `jit` the value checks run through `eqx.error_if`, attached to
+    every returned array (`theta`, `P`, `theta_at`, `ok`), so that none of them
+    is returned unchecked.
 
     **Batches.** `jax.vmap(rls)` runs many datasets at once. For very large batches
     on CPU, `lax.map(..., batch_size=16)` over the datasets is faster still: it keeps
     each chunk's data in cache between the two products that read it
     (`benchmarks/rls.py` measures both).
     """
+    # Whether the data have values now: decided on the arguments as given, since
+    # inside a jit trace even a no-op conversion of a closed-over array can trace.
+    concrete = is_concrete(regressors) and is_concrete(targets)
+    raw = regressors, targets
     regressors, targets = jnp.asarray(regressors), jnp.asarray(targets)
     if regressors.ndim != 2 or targets.ndim != 2:
         raise ValueError(
@@ -337,6 +345,12 @@ def rls(
             f" and {targets.shape[0]}"
         )
     n = regressors.shape[0]
+    if n == 0 or regressors.shape[1] == 0 or targets.shape[1] == 0:
+        raise ValueError(
+            "rls needs at least one sample, one regressor and one target: "
+            f"regressors (N, p) and targets (N, q) with N, p, q >= 1; got "
+            f"{regressors.shape} and {targets.shape}"
+        )
     if block_size is not None:
         if int(block_size) < 1:
             raise ValueError(f"block_size must be >= 1 or None, got {block_size}")
@@ -352,9 +366,9 @@ def rls(
     est = RecursiveLeastSquares(forgetting, p0, theta0)  # checks concrete values
     dtype = jnp.result_type(float, regressors, targets)
     regressors, targets = regressors.astype(dtype), targets.astype(dtype)
-    if throw and _is_concrete(regressors) and _is_concrete(targets):
-        _check_concrete_rows(regressors, "regressors")
-        _check_concrete_rows(targets, "targets")
+    if throw and concrete:
+        _check_concrete_rows(raw[0], "regressors")
+        _check_concrete_rows(raw[1], "targets")
     return _rls_compiled(est, regressors, targets, checkpoints, block_size, bool(throw))
 
 
@@ -385,7 +399,9 @@ def _rls_compiled(est, regressors, targets, checkpoints, block_size, throw):
     if checkpoints:
         ok = ok & jnp.all(jnp.isfinite(theta_at))
     if throw:
-        ok = _raise_if_failed(ok, regressors, targets)
+        theta, P, theta_at, ok = _raise_if_failed(
+            (theta, P, theta_at, ok), ok, regressors, targets
+        )
     return RLSResult(theta, P, theta_at, ok, checkpoints)
 
 

@@ -30,7 +30,7 @@ from ._simulate import (
     zoh_scan,
 )
 from ._system import AbstractSystem
-from ._weights import default_weights
+from ._weights import check_weight, default_weights
 
 
 class Rollout(eqx.Module):
@@ -60,15 +60,24 @@ class Rollout(eqx.Module):
 
 def check_weights(q, r, n: int, m: int, dtype):
     """``Q`` `(n, n)` and ``R`` `(m, m)` in `dtype`; `None` gives the default
-    weights (`jaxcmsd.DiagonalWeights.paper()`'s ``I`` and ``0.01 I``)."""
+    weights (`jaxcmsd.DiagonalWeights.paper()`'s ``I`` and ``0.01 I``).
+
+    **Raises:** `ValueError` for shapes that do not fit, or a weight that is not
+    finite, symmetric and positive semi-definite (`jaxcmsd._weights.check_weight`;
+    under `jit` an `eqx.error_if` on the weight, so on every cost computed from it).
+    """
     q0, r0 = default_weights(n, m, dtype)
-    q = q0 if q is None else jnp.asarray(q, dtype)
-    r = r0 if r is None else jnp.asarray(r, dtype)
-    if q.shape != (n, n) or r.shape != (m, m):
+    q_shape = q0.shape if q is None else jnp.shape(q)
+    r_shape = r0.shape if r is None else jnp.shape(r)
+    if q_shape != (n, n) or r_shape != (m, m):
         raise ValueError(
-            f"Q must have shape ({n}, {n}) and R ({m}, {m}); got {q.shape} and "
-            f"{r.shape}"
+            f"Q must have shape ({n}, {n}) and R ({m}, {m}); got {q_shape} and "
+            f"{r_shape}"
         )
+    # The given weights are checked (on the arguments as given, see `checked`);
+    # the defaults need not be.
+    q = q0 if q is None else check_weight(q, "Q", dtype=dtype)
+    r = r0 if r is None else check_weight(r, "R", dtype=dtype)
     return q, r
 
 
@@ -117,11 +126,17 @@ def rollout_model(
     - `controller`: a callable ``X (n,) -> U (m,)``, e.g. a `LinearController` or
       `PolynomialController`.
     - `x0`: shape `(n,)`; `n_steps`: the horizon N (a Python int).
-    - `Q`, `R`: cost weights `(n, n)`, `(m, m)`; default ``I`` and ``0.01 I``.
+    - `Q`, `R`: cost weights `(n, n)`, `(m, m)`, finite, symmetric and positive
+      semi-definite (so that the cost is never negative); default ``I`` and
+      ``0.01 I``.
     - `tol`: a run converged if ``max |X_N| <= tol``.
     - `escape_radius`: a run with ``max |X_k| > escape_radius`` diverged.
 
     **Returns:** a `Rollout`. Never raises for a failed run: the status says.
+
+    **Raises:** `ValueError` for arguments of the wrong shape or kind, and for
+    weights `Q`, `R` that are not finite, symmetric and positive semi-definite
+    (under `jit`, traced weights get an `eqx.error_if` on the cost instead).
     """
     check_steps(n_steps)
     x0 = check_state(x0, model.n)
@@ -179,6 +194,10 @@ def rollout_plant(
     **Returns:** a `Rollout` (states `(N+1, n)`, inputs `(N, m)`). Never raises for
     a failed run; differentiable in the system's parameters, `x0` and the
     controller's gains.
+
+    **Raises:** as `rollout_model` (bad shapes, or weights `Q`, `R` that are not
+    finite, symmetric and positive semi-definite), and for a `dt` that is not
+    positive.
     """
     system = check_system(system)
     integrator = resolve_integrator(

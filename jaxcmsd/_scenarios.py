@@ -197,13 +197,20 @@ def initial_state_grid(
     system of your own pass ``n_states=system.n_states`` and its coordinates.
 
     **Returns:** shape `(n_grid**k, n_states)` for `k` coordinates, the first
-    coordinate varying slowest (``meshgrid(..., indexing="ij")`` order).
+    coordinate varying slowest (``meshgrid(..., indexing="ij")`` order). A 1-point
+    grid is the centre of the box, the origin.
     """
     if not isinstance(n_grid, int) or n_grid < 1:
         raise ValueError(f"n_grid must be a positive int, got {n_grid!r}")
     coords = _check_coords(n_states, coords)
     extent = _check_extent(extent, len(coords))
-    axes = [jnp.linspace(-e, e, n_grid, dtype=dtype) for e in extent]
+    # linspace(-e, e, 1) would be the corner -e; one point belongs at the centre.
+    axes = [
+        jnp.linspace(-e, e, n_grid, dtype=dtype)
+        if n_grid > 1
+        else jnp.zeros(1, dtype or e.dtype)
+        for e in extent
+    ]
     mesh = jnp.meshgrid(*axes, indexing="ij")
     return _embed(jnp.stack([g.ravel() for g in mesh], axis=-1), n_states, coords)
 

@@ -9,25 +9,35 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import positive_finite
+
 
 def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
     """The paper's excitation, ``u1_k = sin(k pi Te)/3``, ``u2_k = sin(k pi Te)/5``.
 
     **Arguments:**
 
-    - `n_samples`: number of samples ``N``; `dt`: sample time ``Te`` (s).
+    - `n_samples`: number of samples ``N`` >= 1; `dt`: sample time ``Te`` (s) > 0.
     - `dtype`: floating dtype (default: JAX's default float).
 
     **Returns:** shape `(N, 2)`, for ``k = 0..N-1``.
+
+    **Raises:** `ValueError` for ``N < 1`` or a `dt` that is not positive and finite.
     """
+    _check_samples(n_samples)
+    dt = positive_finite(dt, "dt")
     k = jnp.arange(n_samples, dtype=dtype if dtype is not None else float)
     s = jnp.sin(k * jnp.pi * dt)
     return jnp.stack([s / 3.0, s / 5.0], axis=1)
 
 
-def _check_common(n_samples, n_channels, amplitude):
+def _check_samples(n_samples):
     if int(n_samples) < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+
+
+def _check_common(n_samples, n_channels, amplitude):
+    _check_samples(n_samples)
     if int(n_channels) < 1:
         raise ValueError(f"n_channels must be >= 1, got {n_channels}")
     if not np.isfinite(amplitude) or amplitude <= 0:
@@ -53,8 +63,7 @@ def multisine_frequencies(
     grid lines, or for a band outside ``(0, 1/(2 dt))``.
     """
     _check_common(n_samples, n_channels, 1.0)
-    if not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt}")
+    dt = float(positive_finite(dt, "dt"))
     if int(n_tones) < 1:
         raise ValueError(f"n_tones must be >= 1, got {n_tones}")
     df = 1.0 / (n_samples * dt)

@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._custom_types import all_finite, positive_finite
 from ._linalg import expm
 
 
@@ -240,14 +241,19 @@ def zoh_discretise(a, b, dt):
 
     **Arguments:**
 
-    - `a`: shape `(n, n)`; `b`: shape `(n, m)`; `dt`: sample time > 0.
+    - `a`: shape `(n, n)`; `b`: shape `(n, m)`; `dt`: sample time > 0 (finite).
 
     **Returns:** `(Ad, Bd)` of shapes `(n, n)` and `(n, m)`.
 
-    **Raises:** `ValueError` if the shapes of `a` and `b` do not fit.
+    **Raises:** `ValueError` if the shapes of `a` and `b` do not fit, or for a
+    concrete `dt` that is not positive and finite (``dt = 0`` would give the
+    identity, ``dt < 0`` backward time) or concrete `a`, `b` that are not finite;
+    under `jit` the same checks by `eqx.error_if` on the returned matrices.
     """
-    a = jnp.asarray(a)
-    b = jnp.asarray(b)
+    # The value checks first, on the arguments as given (see `checked`).
+    dt = positive_finite(dt, "zoh_discretise: dt")
+    a = all_finite(a, "zoh_discretise: a")
+    b = all_finite(b, "zoh_discretise: b")
     if (
         a.ndim != 2
         or a.shape[0] != a.shape[1]
@@ -258,7 +264,7 @@ def zoh_discretise(a, b, dt):
             f"zoh_discretise needs a of shape (n, n) and b of shape (n, m); got "
             f"a {a.shape} and b {b.shape}"
         )
-    return _zoh(a, b, jnp.asarray(dt))
+    return _zoh(a, b, dt)
 
 
 @eqx.filter_jit  # one compiled program per shape: eager calls are then cheap

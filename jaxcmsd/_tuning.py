@@ -27,7 +27,7 @@ from ._rollout import check_steps
 from ._scenarios import Scenarios
 from ._simulate import Integrator, resolve_integrator
 from ._sweep import check_scenarios, devices_list, vmapped_runs
-from ._weights import CholeskyWeights, DiagonalWeights
+from ._weights import CholeskyWeights, DiagonalWeights, check_weight
 
 
 @dataclasses.dataclass(frozen=True)
@@ -246,7 +246,10 @@ def tune_qr(
 
     **Returns:** a `TuningResult` (best iterate, history).
 
-    **Raises:** `ValueError` for arguments of the wrong kind or shape.
+    **Raises:** `ValueError` for arguments of the wrong kind or shape, or starting
+    `weights` whose ``Q`` is not finite, symmetric and positive semi-definite or
+    whose ``R`` is not finite, symmetric and positive definite (no design exists
+    there, so there would be nothing to tune from).
     """
     if not isinstance(design, LQRDesign):
         raise ValueError(f"design must be a jaxcmsd.LQRDesign, got {type(design)}")
@@ -262,6 +265,8 @@ def tune_qr(
             f"weights give Q {q0.shape} and R {r0.shape}; the model needs ({n}, {n}) "
             f"and ({m}, {m})"
         )
+    check_weight(q0, "tune_qr: the starting weights' Q")
+    check_weight(r0, "tune_qr: the starting weights' R", definite=True)
     if not isinstance(optimizer, optax.GradientTransformation):
         raise ValueError("optimizer must be an optax.GradientTransformation")
     if not callable(objective):

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import checked
 from ._linalg import cholesky
 
 #: The default input weight's scale: ``R = R_SCALE I`` beside ``Q = I`` (the paper's
@@ -30,6 +31,35 @@ R_SCALE = 0.01
 def default_weights(n: int, m: int, dtype=None):
     """The default cost weights ``(Q, R) = (I_n, 0.01 I_m)`` in `dtype`."""
     return jnp.eye(n, dtype=dtype), R_SCALE * jnp.eye(m, dtype=dtype)
+
+
+def check_weight(w, name: str, *, definite: bool = False, dtype=None):
+    """`w` checked as the weight matrix of a quadratic cost ``v^T W v``: finite,
+    symmetric (to ``sqrt(eps)`` relative) and positive semi-definite, so that the
+    cost is never negative, or positive definite if `definite` (as the DARE needs
+    of ``R``). Definiteness is tested by a Cholesky factorisation, of ``W`` itself
+    for `definite` and of ``W + sqrt(eps) max|W| I`` otherwise.
+
+    **Raises:** `ValueError` naming `name` for a concrete `w` that fails (as
+    `jaxcmsd._custom_types.checked`); for a traced one, an `eqx.error_if` on the
+    returned array (in `dtype`, default that of `w`).
+    """
+
+    def bad(x):
+        x = x.astype(jnp.result_type(float, x))
+        eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+        scale = jnp.max(jnp.abs(x))
+        tol = jnp.sqrt(jnp.finfo(x.dtype).eps) * scale
+        shift = 0 if definite else tol + jnp.finfo(x.dtype).tiny
+        low = cholesky(0.5 * (x + x.T) + shift * eye)
+        return (
+            ~jnp.all(jnp.isfinite(x))
+            | (jnp.max(jnp.abs(x - x.T)) > tol)
+            | ~jnp.all(jnp.isfinite(low))
+        )
+
+    kind = "positive definite" if definite else "positive semi-definite"
+    return checked(w, bad, f"{name} must be finite, symmetric and {kind}", dtype)
 
 
 def _float_param(x):

@@ -1,0 +1,337 @@
+"""The library's holes a hostile user found (issue 12, "Library"), kept closed.
+
+The rule: a bad concrete value is a `ValueError` naming the argument; a bad traced
+value is an `eqx.error_if` on the values returned (so no returned array escapes its
+check); with `return_status=True` / `throw=False` a flag instead of an error, and
+never a NaN passed on as a result.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jaxcmsd as jc
+
+# Under plain jax.jit an eqx.error_if surfaces as a JaxRuntimeError with our message.
+RUNTIME_ERRORS = (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError)
+DT = 0.01
+X0 = jnp.array([0.1, 0.0, -0.1, 0.0])
+
+_rng = np.random.default_rng(0)
+PSI = jnp.asarray(_rng.normal(size=(64, 3)))
+Y = PSI @ jnp.ones((3, 2))
+
+
+def _model(dtype=jnp.float64, zero_input_column=False):
+    """A small random model with A_1, A_2 and B_0, B_1 (n = 4, m = 2)."""
+    rng = np.random.default_rng(1)
+    a1 = 0.5 * np.eye(4) + 0.05 * rng.normal(size=(4, 4))
+    a2 = 0.05 * rng.normal(size=(4, 16))
+    b0 = rng.normal(size=(4, 2))
+    if zero_input_column:
+        b0[:, 1] = 0.0  # the second input does not act
+    b1 = 0.01 * rng.normal(size=(4, 8))
+    return jc.PolynomialModel(
+        [jnp.asarray(a, dtype) for a in (a1, a2)],
+        [jnp.asarray(b, dtype) for b in (b0, b1)],
+    )
+
+
+# --- rls ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("field", ["theta", "P", "theta_at"])
+@pytest.mark.parametrize(
+    "psi, y, match",
+    [
+        (PSI, Y.at[5, 0].set(jnp.nan), "targets is not finite at sample 5"),
+        (PSI.at[7, 1].set(jnp.inf), Y, "regressors is not finite at sample 7"),
+    ],
+    ids=["nan-target", "inf-regressor"],
+)
+def test_rls_under_jit_checks_every_returned_array(field, psi, y, match):
+    run = jax.jit(lambda a, b: getattr(jc.rls(a, b, checkpoints=(32,)), field))
+    with pytest.raises(RUNTIME_ERRORS, match=match):
+        jax.block_until_ready(run(psi, y))
+
+
+def test_rls_under_jit_checks_theta_in_float32():
+    psi, y = PSI.astype(jnp.float32), Y.at[3, 1].set(jnp.nan).astype(jnp.float32)
+    with pytest.raises(RUNTIME_ERRORS, match="targets is not finite at sample 3"):
+        jax.block_until_ready(jax.jit(lambda a, b: jc.rls(a, b).theta)(psi, y))
+
+
+def test_rls_vmapped_with_throw_false_flags_instead_of_aborting():
+    ys = jnp.stack([Y, Y.at[5, 0].set(jnp.nan)])
+    ok = jax.vmap(lambda y: jc.rls(PSI, y, throw=False).ok)(ys)
+    np.testing.assert_array_equal(ok, [True, False])
+
+
+def test_rls_under_jit_with_data_closed_over():
+    theta = jax.jit(lambda: jc.rls(PSI, Y).theta)()
+    np.testing.assert_allclose(theta, np.ones((3, 2)), atol=1e-8)
+    y_nan = Y.at[9, 1].set(jnp.nan)
+    with pytest.raises(ValueError, match="targets is not finite at sample 9"):
+        jax.jit(lambda: jc.rls(PSI, y_nan).theta)()
+
+
+@pytest.mark.parametrize(
+    "psi, y",
+    [(jnp.zeros((0, 3)), jnp.zeros((0, 2))), (jnp.zeros((5, 0)), jnp.zeros((5, 2)))],
+    ids=["no-samples", "no-regressors"],
+)
+def test_rls_on_empty_data_names_the_arguments(psi, y):
+    with pytest.raises(ValueError, match=r"rls needs at least one sample.*regressors"):
+        jc.rls(psi, y)
+
+
+# --- DARE and LQR design ----------------------------------------------------------
+
+A_UNSTAB = jnp.array([[2.0, 0.0], [0.0, 0.5]])
+B_UNSTAB = jnp.array([[0.0], [1.0]])  # the unstable mode is not actuated
+
+
+def test_solve_dare_return_status_flags_an_unstabilisable_pair():
+    # Already fixed before this change (throw defaults to not return_status).
+    q, r = jnp.eye(2), jnp.eye(1)
+    x, ok = jc.solve_dare(A_UNSTAB, B_UNSTAB, q, r, return_status=True)
+    assert not bool(ok) and np.all(np.asarray(x) == 0)
+    batch = jnp.stack([A_UNSTAB, 0.5 * jnp.eye(2)])
+    _, oks = jax.vmap(
+        lambda a: jc.solve_dare(a, B_UNSTAB, q, r, return_status=True)
+    )(batch)
+    np.testing.assert_array_equal(oks, [False, True])
+
+
+@pytest.mark.parametrize(
+    "a, b, q, r, match",
+    [
+        (
+            jnp.zeros((0, 0)),
+            jnp.zeros((0, 1)),
+            jnp.zeros((0, 0)),
+            jnp.eye(1),
+            r"solve_dare: A must be \(n, n\) with n >= 1, got shape \(0, 0\)",
+        ),
+        (
+            jnp.eye(2),
+            jnp.zeros((2, 0)),
+            jnp.eye(2),
+            jnp.zeros((0, 0)),
+            r"solve_dare: B must have at least one column \(m >= 1\)",
+        ),
+    ],
+    ids=["n=0", "m=0"],
+)
+def test_empty_dare_names_the_argument(a, b, q, r, match):
+    with pytest.raises(ValueError, match=match):
+        jc.solve_dare(a, b, q, r)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_kronecker_gains_with_a_zero_input_column_match_numpy_pinv(dtype):
+    model = _model(dtype, zero_input_column=True)
+    k1 = jnp.full((2, 4), 0.1, dtype)
+    gains = jc.kronecker_gains(model, k1, 2)
+    assert gains[1].dtype == dtype
+    b0, a2 = (np.asarray(m, np.float64) for m in (model.B[0], model.A[1]))
+    expected = np.linalg.pinv(b0) @ (
+        a2 - np.asarray(model.B[1], np.float64) @ np.kron(np.asarray(k1), np.eye(4))
+    )
+    tol = 1e-12 if dtype == jnp.float64 else 1e-5
+    np.testing.assert_allclose(gains[1], expected, atol=tol)
+    (g1, g2), ok = jc.LQRDesign(model, 2, 5.0).gains(jnp.eye(4), 0.01 * jnp.eye(2))
+    assert bool(ok) and np.all(np.isfinite(g1)) and np.all(np.isfinite(g2))
+
+
+def test_lqr_design_with_non_finite_gains_is_not_ok():
+    # A NaN higher coefficient (traced, so the model cannot refuse it) gives a finite
+    # K1 but a NaN K2: the design must report the failure.
+    model = _model()
+
+    def design(a2):
+        m = jc.PolynomialModel([model.A[0], a2], model.B)
+        return jc.LQRDesign(m, 2, 5.0).gains(jnp.eye(4), 0.01 * jnp.eye(2))
+
+    gains, ok = jax.jit(design)(model.A[1].at[0, 3].set(jnp.nan))
+    assert not bool(ok)
+    assert all(np.all(np.isfinite(k)) for k in gains)
+
+
+def test_lqr_design_with_a_negative_r_fails_the_design():
+    # Already fixed before this change (status = DESIGN_FAILED).
+    ctrl = jc.LQRDesign(_model(), 2, 5.0)(jnp.eye(4), -0.01 * jnp.eye(2))
+    assert int(ctrl.status) == jc.DESIGN_FAILED
+
+
+def test_kronecker_gains_reject_a_non_finite_k1():
+    model = _model()
+    k1 = jnp.full((2, 4), 0.1).at[0, 0].set(jnp.nan)
+    with pytest.raises(ValueError, match="kronecker_gains: K1 must be finite"):
+        jc.kronecker_gains(model, k1, 2)
+    run = jax.jit(lambda k: jc.kronecker_gains(model, k, 2)[1])
+    with pytest.raises(RUNTIME_ERRORS, match="kronecker_gains: K1 must be finite"):
+        jax.block_until_ready(run(k1))
+
+
+def test_kronecker_gains_under_jit_reject_a_non_finite_model():
+    model = _model()
+
+    def k2(a2):
+        m = jc.PolynomialModel([model.A[0], a2], model.B)
+        return jc.kronecker_gains(m, jnp.full((2, 4), 0.1), 2)[1]
+
+    with pytest.raises(RUNTIME_ERRORS, match="kronecker_gains: the gains are not"):
+        jax.block_until_ready(jax.jit(k2)(model.A[1].at[0, 0].set(jnp.nan)))
+
+
+@pytest.mark.parametrize("which", ["A", "B"])
+def test_polynomial_model_rejects_non_finite_coefficients(which):
+    model = _model()
+    a, b = list(model.A), list(model.B)
+    if which == "A":
+        a[1] = a[1].at[2, 5].set(jnp.nan)
+        match = "PolynomialModel: A_2 must be finite"
+    else:
+        b[0] = b[0].at[0, 0].set(jnp.inf)
+        match = "PolynomialModel: B_0 must be finite"
+    with pytest.raises(ValueError, match=match):
+        jc.PolynomialModel(a, b)
+
+
+# --- sample times, signals, grids, objectives ------------------------------------
+
+A_C = jnp.array([[0.0, 1.0], [-1.0, -0.1]])
+B_C = jnp.array([[0.0], [1.0]])
+BAD_DTS = [-0.01, 0.0, float("nan"), float("inf")]
+
+
+@pytest.mark.parametrize("dt", BAD_DTS)
+def test_zoh_discretise_rejects_a_bad_dt(dt):
+    with pytest.raises(ValueError, match="zoh_discretise: dt must be positive and"):
+        jc.zoh_discretise(A_C, B_C, dt)
+
+
+def test_zoh_discretise_rejects_non_finite_a_and_a_bad_dt_under_jit():
+    with pytest.raises(ValueError, match="zoh_discretise: a must be finite"):
+        jc.zoh_discretise(A_C.at[0, 0].set(jnp.nan), B_C, DT)
+    run = jax.jit(lambda h: jc.zoh_discretise(A_C, B_C, h)[0])
+    with pytest.raises(RUNTIME_ERRORS, match="zoh_discretise: dt must be positive"):
+        jax.block_until_ready(run(jnp.asarray(-DT)))
+    ad, bd = jc.zoh_discretise(A_C.astype(jnp.float32), B_C.astype(jnp.float32), DT)
+    assert ad.dtype == bd.dtype == jnp.float32
+
+
+@pytest.mark.parametrize("dt", BAD_DTS)
+def test_dataset_rejects_a_bad_dt(dt):
+    with pytest.raises(ValueError, match="Dataset: dt must be positive and finite"):
+        jc.Dataset(jnp.zeros((11, 4)), jnp.zeros((10, 2)), dt)
+
+
+def test_dataset_rejects_a_bad_traced_dt_and_no_samples():
+    run = jax.jit(lambda h: jc.Dataset(jnp.zeros((11, 4)), jnp.zeros((10, 2)), h).dt)
+    with pytest.raises(RUNTIME_ERRORS, match="Dataset: dt must be positive"):
+        jax.block_until_ready(run(jnp.asarray(jnp.nan)))
+    with pytest.raises(ValueError, match=r"Dataset needs at least one sample"):
+        jc.Dataset(jnp.zeros((1, 4)), jnp.zeros((0, 2)), DT)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(Q=-jnp.eye(4)), "Q must be finite, symmetric and positive semi-definite"),
+        (dict(Q=jnp.eye(4).at[1, 1].set(jnp.nan)), "Q must be finite"),
+        (dict(R=jnp.full((2, 2), jnp.nan)), "R must be finite"),
+        (dict(Q=jnp.eye(4).at[0, 1].set(0.5)), "Q must be finite, symmetric"),
+    ],
+    ids=["negative-Q", "nan-Q", "nan-R", "asymmetric-Q"],
+)
+def test_rollout_plant_rejects_bad_cost_weights(kwargs, match):
+    controller = jc.LinearController(jnp.zeros((2, 4)))
+    with pytest.raises(ValueError, match=match):
+        jc.rollout_plant(jc.CMSDParams(), controller, X0, 5, DT, **kwargs)
+
+
+def test_rollout_weights_semi_definite_accepted_and_traced_checked():
+    model, controller = _model(), jc.LinearController(jnp.zeros((2, 4)))
+    # Semi-definite weights make a non-negative cost: accepted.
+    run = jc.rollout_model(model, controller, X0, 5, Q=jnp.diag(jnp.array([1.0, 0, 0, 0])),
+                           R=jnp.zeros((2, 2)))  # fmt: skip
+    assert float(run.cost) >= 0
+    with pytest.raises(ValueError, match="R must be finite, symmetric and positive"):
+        jc.rollout_model(model, controller, X0, 5, R=-jnp.eye(2))
+    cost = jax.jit(lambda q: jc.rollout_model(model, controller, X0, 5, Q=q).cost)
+    with pytest.raises(RUNTIME_ERRORS, match="Q must be finite, symmetric and"):
+        jax.block_until_ready(cost(-jnp.eye(4)))
+
+
+@pytest.mark.parametrize("dt", [float("nan"), -0.01, 0.0])
+def test_paper_input_rejects_a_bad_dt(dt):
+    with pytest.raises(ValueError, match="dt must be positive and finite"):
+        jc.paper_input(10, dt)
+
+
+def test_initial_state_grid_rejects_an_infinite_extent():
+    # Already fixed before this change.
+    with pytest.raises(ValueError, match="extent must be positive and finite"):
+        jc.initial_state_grid(float("inf"), 3)
+
+
+def test_a_one_point_grid_is_the_centre_of_its_box():
+    x0s = jc.initial_state_grid(2.0, 1)
+    np.testing.assert_array_equal(x0s, np.zeros((1, 4)))
+    x0s = jc.initial_state_grid(jnp.array([1.0, 3.0]), 1, jnp.float32)
+    assert x0s.dtype == jnp.float32 and np.all(np.asarray(x0s) == 0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(dt=-1.0), "ClosedLoopObjective: dt must be positive and finite"),
+        (dict(failure_penalty=float("nan")), "failure_penalty must be finite"),
+        (dict(input_weight=-1.0), "input_weight must be finite and >= 0"),
+        (dict(Q=-jnp.eye(4)), "ClosedLoopObjective: Q must be finite, symmetric"),
+    ],
+    ids=["negative-dt", "nan-penalty", "negative-input-weight", "negative-Q"],
+)
+def test_closed_loop_objective_rejects_bad_values(kwargs, match):
+    args = dict(Q=None, R=None, dt=DT) | kwargs
+    with pytest.raises(ValueError, match=match):
+        jc.ClosedLoopObjective(**args)
+
+
+# --- identification on empty data, tuning from a design that does not exist -------
+
+
+def test_identify_on_empty_data_refuses_the_dataset():
+    # A 0-sample dataset used to "identify" with every VAF and MSE NaN; it is now
+    # refused where it is made, naming the shapes.
+    with pytest.raises(ValueError, match=r"at least one sample.*inputs \(0, 2\)"):
+        jc.identify(
+            jc.Dataset(jnp.zeros((1, 4)), jnp.zeros((0, 2)), DT), jc.Structure.paper()
+        )
+
+
+@pytest.mark.parametrize(
+    "weights, match",
+    [
+        (
+            jc.DiagonalWeights(jnp.zeros(4), jnp.full(2, -jnp.inf)),
+            "tune_qr: the starting weights' R must be .* positive definite",
+        ),
+        (
+            jc.DiagonalWeights(jnp.full(4, jnp.nan), jnp.zeros(2)),
+            "tune_qr: the starting weights' Q must be finite",
+        ),
+    ],
+    ids=["R=0", "nan-Q"],
+)
+def test_tune_qr_refuses_starting_weights_without_a_design(weights, match):
+    design = jc.LQRDesign(_model(), 2, 5.0)
+    train = jc.Scenarios(X0[None], jc.CMSDParams())
+    with pytest.raises(ValueError, match=match):
+        jc.tune_qr(design, jc.quadratic_cost(DT), weights, optax.adam(0.1), train,
+                   n_steps=5, dt=DT, iterations=1, progress=False)  # fmt: skip
