@@ -24,6 +24,7 @@ did not reach the tolerance (`not_converged`) count with their cost.
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from . import _status as st
 from ._custom_types import checked, positive_finite
@@ -91,7 +92,7 @@ class ClosedLoopObjective(eqx.Module):
         failure_penalty=1e4,
     ):
         for name, a in (("Q", Q), ("R", R)):
-            shape = None if a is None else jnp.shape(a)
+            shape = None if a is None else np.shape(a)
             if shape is not None and (len(shape) != 2 or shape[0] != shape[1]):
                 raise ValueError(f"{name} must be square, got shape {shape}")
         for name, a in (
@@ -100,8 +101,8 @@ class ClosedLoopObjective(eqx.Module):
             ("input_weight", input_weight),
             ("failure_penalty", failure_penalty),
         ):
-            if jnp.shape(a) != ():
-                raise ValueError(f"{name} must be a scalar, got shape {jnp.shape(a)}")
+            if np.shape(a) != ():
+                raise ValueError(f"{name} must be a scalar, got shape {np.shape(a)}")
         self.Q = None if Q is None else check_weight(Q, "ClosedLoopObjective: Q")
         self.R = None if R is None else check_weight(R, "ClosedLoopObjective: R")
         self.dt = positive_finite(dt, "ClosedLoopObjective: dt")

@@ -11,6 +11,7 @@ states, plant parameters or controllers.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import _status as st
@@ -67,8 +68,8 @@ def check_weights(q, r, n: int, m: int, dtype):
     under `jit` an `eqx.error_if` on the weight, so on every cost computed from it).
     """
     q0, r0 = default_weights(n, m, dtype)
-    q_shape = q0.shape if q is None else jnp.shape(q)
-    r_shape = r0.shape if r is None else jnp.shape(r)
+    q_shape = q0.shape if q is None else np.shape(q)
+    r_shape = r0.shape if r is None else np.shape(r)
     if q_shape != (n, n) or r_shape != (m, m):
         raise ValueError(
             f"Q must have shape ({n}, {n}) and R ({m}, {m}); got {q_shape} and "

@@ -9,7 +9,9 @@ from collections.abc import Mapping
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ._custom_types import checked
 from ._model import PolynomialModel
 from ._system import (
     AbstractSystem,
@@ -175,12 +177,12 @@ def _embed(values, n_states, coords):
 
 
 def _check_extent(extent, k: int):
-    e = jnp.asarray(extent, float)
-    if e.shape not in ((), (k,)) or not bool(jnp.all((e > 0) & jnp.isfinite(e))):
-        raise ValueError(
-            f"extent must be positive and finite, a scalar or one per coordinate "
-            f"({k},), got {extent}"
-        )
+    what = f"extent must be positive and finite, a scalar or one per coordinate ({k},)"
+    if np.shape(extent) not in ((), (k,)):
+        raise ValueError(f"{what}, got shape {np.shape(extent)}")
+    # `checked`, not `bool(...)`: also under jit (a traced extent gets a run-time
+    # check, a concrete one closed over is checked now).
+    e = checked(extent, lambda e: ~jnp.all((e > 0) & jnp.isfinite(e)), what, float)
     return jnp.broadcast_to(e, (k,))
 
 

@@ -100,9 +100,8 @@ def test_solve_dare_return_status_flags_an_unstabilisable_pair():
     x, ok = jc.solve_dare(A_UNSTAB, B_UNSTAB, q, r, return_status=True)
     assert not bool(ok) and np.all(np.asarray(x) == 0)
     batch = jnp.stack([A_UNSTAB, 0.5 * jnp.eye(2)])
-    _, oks = jax.vmap(
-        lambda a: jc.solve_dare(a, B_UNSTAB, q, r, return_status=True)
-    )(batch)
+    solve = jax.vmap(lambda a: jc.solve_dare(a, B_UNSTAB, q, r, return_status=True))
+    _, oks = solve(batch)
     np.testing.assert_array_equal(oks, [False, True])
 
 
@@ -258,8 +257,8 @@ def test_rollout_plant_rejects_bad_cost_weights(kwargs, match):
 def test_rollout_weights_semi_definite_accepted_and_traced_checked():
     model, controller = _model(), jc.LinearController(jnp.zeros((2, 4)))
     # Semi-definite weights make a non-negative cost: accepted.
-    run = jc.rollout_model(model, controller, X0, 5, Q=jnp.diag(jnp.array([1.0, 0, 0, 0])),
-                           R=jnp.zeros((2, 2)))  # fmt: skip
+    q = jnp.diag(jnp.array([1.0, 0, 0, 0]))
+    run = jc.rollout_model(model, controller, X0, 5, Q=q, R=jnp.zeros((2, 2)))
     assert float(run.cost) >= 0
     with pytest.raises(ValueError, match="R must be finite, symmetric and positive"):
         jc.rollout_model(model, controller, X0, 5, R=-jnp.eye(2))
@@ -285,6 +284,16 @@ def test_a_one_point_grid_is_the_centre_of_its_box():
     np.testing.assert_array_equal(x0s, np.zeros((1, 4)))
     x0s = jc.initial_state_grid(jnp.array([1.0, 3.0]), 1, jnp.float32)
     assert x0s.dtype == jnp.float32 and np.all(np.asarray(x0s) == 0)
+
+
+def test_initial_state_grid_under_jit():
+    # Found beside the issue: the extent's check was a bool() of a JAX array, a
+    # TracerBoolConversionError under jit even for a Python number.
+    x0s = jax.jit(lambda: jc.initial_state_grid(1.0, 3))()
+    np.testing.assert_allclose(x0s[0], [-1.0, 0.0, -1.0, 0.0])
+    run = jax.jit(lambda e: jc.initial_state_grid(e, 3))
+    with pytest.raises(RUNTIME_ERRORS, match="extent must be positive and finite"):
+        jax.block_until_ready(run(jnp.asarray(-1.0)))
 
 
 @pytest.mark.parametrize(
