@@ -9,7 +9,9 @@ from collections.abc import Mapping
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ._custom_types import checked
 from ._model import PolynomialModel
 from ._system import (
     AbstractSystem,
@@ -175,12 +177,12 @@ def _embed(values, n_states, coords):
 
 
 def _check_extent(extent, k: int):
-    e = jnp.asarray(extent, float)
-    if e.shape not in ((), (k,)) or not bool(jnp.all((e > 0) & jnp.isfinite(e))):
-        raise ValueError(
-            f"extent must be positive and finite, a scalar or one per coordinate "
-            f"({k},), got {extent}"
-        )
+    what = f"extent must be positive and finite, a scalar or one per coordinate ({k},)"
+    if np.shape(extent) not in ((), (k,)):
+        raise ValueError(f"{what}, got shape {np.shape(extent)}")
+    # `checked`, not `bool(...)`: also under jit (a traced extent gets a run-time
+    # check, a concrete one closed over is checked now).
+    e = checked(extent, lambda e: ~jnp.all((e > 0) & jnp.isfinite(e)), what, float)
     return jnp.broadcast_to(e, (k,))
 
 
@@ -197,13 +199,20 @@ def initial_state_grid(
     system of your own pass ``n_states=system.n_states`` and its coordinates.
 
     **Returns:** shape `(n_grid**k, n_states)` for `k` coordinates, the first
-    coordinate varying slowest (``meshgrid(..., indexing="ij")`` order).
+    coordinate varying slowest (``meshgrid(..., indexing="ij")`` order). A 1-point
+    grid is the centre of the box, the origin.
     """
     if not isinstance(n_grid, int) or n_grid < 1:
         raise ValueError(f"n_grid must be a positive int, got {n_grid!r}")
     coords = _check_coords(n_states, coords)
     extent = _check_extent(extent, len(coords))
-    axes = [jnp.linspace(-e, e, n_grid, dtype=dtype) for e in extent]
+    # linspace(-e, e, 1) would be the corner -e; one point belongs at the centre.
+    axes = [
+        jnp.linspace(-e, e, n_grid, dtype=dtype)
+        if n_grid > 1
+        else jnp.zeros(1, dtype or e.dtype)
+        for e in extent
+    ]
     mesh = jnp.meshgrid(*axes, indexing="ij")
     return _embed(jnp.stack([g.ravel() for g in mesh], axis=-1), n_states, coords)
 
