@@ -1,9 +1,38 @@
+import os
+
 import jax
 import pytest
+from hypothesis import HealthCheck, settings
 
 # The library never touches precision; the tests choose float64 and pass float32
 # arrays explicitly where float32 behaviour is under test.
 jax.config.update("jax_enable_x64", True)
+
+# The fuzzing harness (tests/test_fuzz.py). The default profile is small and
+# derandomized, so every CI run tries the same examples (no example database, no
+# deadline: a JAX compile is slow and variable); `HYPOTHESIS_PROFILE=nightly`
+# tries many more, from a fresh random seed each night. Each property sets its own
+# default budget; test_fuzz.py scales it by the profile's `max_examples`.
+_SUPPRESSED = [HealthCheck.too_slow, HealthCheck.data_too_large]
+settings.register_profile(
+    "default",
+    max_examples=10,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    print_blob=True,
+    suppress_health_check=_SUPPRESSED,
+)
+settings.register_profile(
+    "nightly",
+    max_examples=200,
+    deadline=None,
+    derandomize=False,
+    database=None,
+    print_blob=True,
+    suppress_health_check=_SUPPRESSED,
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 
 @pytest.fixture
