@@ -1101,9 +1101,9 @@ def _stubs(record: dict):
 
         return stub
 
-    def sized(name, fn, position):
+    def sized(name, fn, position, power=1):
         def stub(*args, **kwargs):
-            if int(args[position]) > 10**6:
+            if int(args[position]) ** power > 10**6:
                 record[name] = (args, kwargs)
                 raise _WorkStarted(name)
             return fn(*args, **kwargs)
@@ -1125,7 +1125,8 @@ def _stubs(record: dict):
         mock.patch.object(jaxcmsd, "paper_input", sized("paper_input",
                                                         jaxcmsd.paper_input, 0)),
         mock.patch.object(jaxcmsd, "initial_state_grid",
-                          sized("initial_state_grid", jaxcmsd.initial_state_grid, 1)),
+                          sized("initial_state_grid", jaxcmsd.initial_state_grid, 1,
+                                2)),
         mock.patch.object(jaxcmsd, "sample_initial_states",
                           sized("sample_initial_states",
                                 jaxcmsd.sample_initial_states, 1)),
@@ -1331,3 +1332,35 @@ def test_budget_is_bounded():
     """The default profile keeps every property small (a reminder, not a limit)."""
     assert _SCALE == 1 or settings().max_examples >= 100
     assert math.isfinite(settings().max_examples)
+
+
+@pytest.mark.parametrize(
+    "command, flag, text",
+    [
+        ("simulate", "--seed", "99999999999999999999999"),
+        ("simulate", "--samples", "1000000000000"),
+        ("simulate", "--dt", "0.2"),
+        ("sweep", "--grid", "100000"),
+        ("sweep", "--random", "1000000000000"),
+        ("sweep", "--seed", "99999999999999999999999"),
+        ("design", "--degree", "40"),
+        ("tune", "--train", "1000000000000"),
+        ("tune", "--steps", "1000000000000"),
+    ],
+)
+def test_cli_options_examples(files, command, flag, text):
+    """The option values of issue 12 (and the Build 4 ceilings), every run: the same
+    check as `test_cli_options_are_checked_before_the_work`, whose draws may miss
+    them in the default budget."""
+    with _tmp() as d:
+        out = d / ("out.json" if command in ("sweep", "tune") else "out.npz")
+        argv = set_option(base_argv(command, files, out), flag, text)
+        if command == "simulate" and flag == "--dt":
+            argv = set_option(argv, "--samples", "10")
+        if command == "sweep" and flag == "--seed":
+            argv = set_option(argv, "--random", "4")
+        code, record = run_until_work(argv)
+        if must_refuse(flag, text) or flag == "--dt":
+            assert code in (2, "work") if flag == "--dt" else code == 2, (
+                f"{flag} {text}: not refused before the work ({code}, {sorted(record)})"
+            )
