@@ -7,6 +7,9 @@ Also the checks of the values of these types (`checked`, `positive_finite`,
 `all_finite`), so that every module rejects a bad value the same way.
 """
 
+import math
+import os
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,6 +45,14 @@ def is_concrete(x) -> bool:
 def _shown(x: np.ndarray) -> str:
     if x.size == 1:
         return str(x.item())
+    if np.issubdtype(x.dtype, np.inexact) and not np.all(np.isfinite(x)):
+        # An elided printout could hide the one NaN: say where it is.
+        bad = np.argwhere(~np.isfinite(x))
+        return (
+            f"an array of shape {x.shape} with {len(bad)} non-finite "
+            f"entr{'y' if len(bad) == 1 else 'ies'} (the first at index "
+            f"{tuple(int(i) for i in bad[0])}: {x[tuple(bad[0])]})"
+        )
     text = np.array2string(x, separator=", ", precision=4, threshold=16, edgeitems=2)
     return " ".join(text.split())
 
@@ -73,6 +84,8 @@ def positive_finite(value, name: str, dtype=None) -> Scalar:
     """
     if np.ndim(value) != 0:
         raise ValueError(f"{name} must be a scalar, got shape {np.shape(value)}")
+    if isinstance(value, bool) or getattr(value, "dtype", None) == np.bool_:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
     return checked(
         value,
         lambda x: ~(jnp.isfinite(x) & (x > 0)),
@@ -90,3 +103,63 @@ def all_finite(value, name: str, dtype=None) -> Array:
     return checked(
         value, lambda x: ~jnp.all(jnp.isfinite(x)), f"{name} must be finite", dtype
     )
+
+
+def floating_dtype(dtype, name: str = "dtype"):
+    """`dtype` (or JAX's default float for `None`), checked to be a floating dtype.
+
+    **Raises:** `ValueError` naming `name` for an integer, boolean or complex dtype
+    (states, inputs and gains are real floating-point numbers).
+    """
+    if dtype is None:
+        return jnp.result_type(float)
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise ValueError(f"{name} must be a floating dtype, got {dtype!r}") from None
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise ValueError(f"{name} must be a floating dtype, got {dt}")
+    return dt
+
+
+def _memory_bytes() -> int | None:
+    """The memory of the default device: the machine's physical memory for the CPU,
+    the device's own for an accelerator (None when it does not say)."""
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        try:
+            return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        except (ValueError, OSError, AttributeError):
+            return None
+    stats = device.memory_stats() or {}
+    return stats.get("bytes_limit")
+
+
+def _size(nbytes: float) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if nbytes < 1024 or unit == "PiB":
+            return f"{nbytes:.0f} {unit}" if unit == "bytes" else f"{nbytes:.1f} {unit}"
+        nbytes /= 1024
+    raise AssertionError  # unreachable
+
+
+def check_fits(what: str, shape, dtype) -> None:
+    """Refuse, before anything is allocated, an array that cannot fit in the
+    memory of the default device (the physical memory for the CPU).
+
+    No fixed ceiling: a machine with more memory takes more. The size is computed
+    with Python integers, so ``n ** 40`` entries do not overflow.
+
+    **Raises:** `ValueError` "`what`: an array of shape ... needs ..., more than the
+    ... of memory of ...".
+    """
+    entries = math.prod(int(s) for s in shape)
+    nbytes = entries * np.dtype(dtype).itemsize
+    limit = _memory_bytes()
+    if limit is not None and nbytes > limit:
+        raise ValueError(
+            f"{what}: an array of shape {tuple(int(s) for s in shape)} needs "
+            f"{_size(nbytes)}, more than the {_size(limit)} of memory of "
+            f"{jax.devices()[0]}; use smaller sizes, or chunks (e.g. sweep's "
+            "chunk_size)"
+        )

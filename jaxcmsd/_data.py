@@ -34,8 +34,12 @@ class Dataset(eqx.Module):
     clean_states: Float[Array, "N+1 n"]
 
     def __init__(self, states, inputs, dt, clean_states=None):
+        # Integer or boolean data become the default float (a dt of 0.01 must not
+        # become the int 0); floating data keep their dtype.
         states = jnp.asarray(states)
+        states = states.astype(jnp.result_type(float, states))
         inputs = jnp.asarray(inputs)
+        inputs = inputs.astype(jnp.result_type(float, inputs))
         if (
             states.ndim != 2
             or inputs.ndim != 2
@@ -50,7 +54,11 @@ class Dataset(eqx.Module):
                 "Dataset needs at least one sample (N >= 1): got states "
                 f"{states.shape} and inputs {inputs.shape}"
             )
-        clean_states = states if clean_states is None else jnp.asarray(clean_states)
+        clean_states = (
+            states
+            if clean_states is None
+            else jnp.asarray(clean_states).astype(states.dtype)
+        )
         if clean_states.shape != states.shape:
             raise ValueError(
                 f"clean_states must have the shape of states {states.shape}, got "

@@ -14,7 +14,7 @@ from ._controllers import PolynomialController, check_u_max
 from ._gains import all_gains_finite, kronecker_gains
 from ._lqr import lqr_gain
 from ._model import PolynomialModel
-from ._weights import CholeskyWeights, DiagonalWeights
+from ._weights import CholeskyWeights, DiagonalWeights, weight_is_bad
 
 
 class LQRDesign(eqx.Module):
@@ -47,7 +47,8 @@ class LQRDesign(eqx.Module):
     def gains(self, Q, R):
         """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
         weights `Q` `(n, n)` and `R` `(m, m)`, and whether the design succeeded:
-        the weights are finite, the DARE was solved and every gain is finite (where
+        the weights are finite, `Q` positive semi-definite and `R` positive
+        definite, the DARE was solved and every gain is finite (where
         it did not, every gain is zero; nothing raises, so a tuning run or a sweep
         over weights can flag it)."""
         return _design_gains(self, Q, R)
@@ -79,11 +80,15 @@ def _design_gains(design: LQRDesign, Q, R):
     # Non-finite weights (e.g. exp overflow in float32) fail the design; the DARE
     # then sees benign inputs, so no 0 * inf reaches the gradient.
     finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(r))
+    # An LQR design needs a cost that is never negative: Q positive semi-definite
+    # and R positive definite (the DARE alone can have a stabilising solution for an
+    # indefinite Q, e.g. Q = -I with A = 0, which is no LQR design).
+    weights_ok = ~weight_is_bad(q) & ~weight_is_bad(r, definite=True)
     q = jnp.where(finite, q, jnp.eye(q.shape[-1], dtype=dtype))
     r = jnp.where(finite, r, jnp.eye(r.shape[-1], dtype=dtype))
     k1, ok = lqr_gain(a1, b0, q, r, throw=False, return_status=True)
     gains = kronecker_gains(design.model, k1, design.degree, throw=False)
     # Non-finite higher gains (a model whose higher coefficients are not finite)
     # fail the design too: no NaN gain is handed on as a success.
-    ok = ok & finite & all_gains_finite(gains)
+    ok = ok & finite & weights_ok & all_gains_finite(gains)
     return tuple(jnp.where(ok, k, 0) for k in gains), ok

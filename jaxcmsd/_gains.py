@@ -33,7 +33,7 @@ attraction.)
 import equinox as eqx
 import jax.numpy as jnp
 
-from ._custom_types import all_finite
+from ._custom_types import all_finite, check_fits
 from ._kron import kron_gain_lift
 from ._linalg import cho_solve, cholesky, solve_upper_t
 from ._model import PolynomialModel
@@ -121,6 +121,9 @@ def kronecker_gains(model: PolynomialModel, K1, degree: int, *, throw=True) -> t
     if not isinstance(degree, int) or degree < 1:
         raise ValueError(f"degree must be an integer >= 1, got {degree!r}")
     k1 = _check_k1(model, K1)
+    check_fits(
+        f"kronecker_gains: degree={degree}", (model.m, model.n**degree), k1.dtype
+    )
     if throw:
         k1 = all_finite(k1, "kronecker_gains: K1")
     return _kronecker_gains(model, k1, degree, bool(throw))

@@ -15,6 +15,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from ._custom_types import check_fits
+
 
 def kron_power(x, i: int):
     """The Kronecker power ``X^[i]`` of eq. (4).
@@ -33,6 +35,7 @@ def kron_power(x, i: int):
     x = jnp.asarray(x)
     if x.ndim == 0:
         raise ValueError("kron_power needs x of shape (..., n), got a scalar")
+    check_fits(f"kron_power: i={i}", x.shape[:-1] + (x.shape[-1] ** i,), x.dtype)
     out = jnp.ones(x.shape[:-1] + (1,), x.dtype)
     for _ in range(i):
         out = (out[..., :, None] * x[..., None, :]).reshape(x.shape[:-1] + (-1,))

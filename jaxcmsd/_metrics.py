@@ -2,6 +2,8 @@
 
 import jax.numpy as jnp
 
+from ._custom_types import all_finite
+
 
 def _pair(y, y_hat):
     y, y_hat = jnp.asarray(y), jnp.asarray(y_hat)
@@ -10,7 +12,11 @@ def _pair(y, y_hat):
             f"y and y_hat need the same shape (N,) or (N, q); got {y.shape} and "
             f"{y_hat.shape}"
         )
-    return y, y_hat
+    if y.shape[0] == 0:
+        raise ValueError(f"y and y_hat hold no samples (shape {y.shape})")
+    # A metric of non-finite data would be NaN: an error instead (under jit, on the
+    # returned metric).
+    return all_finite(y, "y"), all_finite(y_hat, "y_hat")
 
 
 def mse(y, y_hat):
@@ -19,6 +25,8 @@ def mse(y, y_hat):
     **Arguments:** `y` (system) and `y_hat` (model), shape `(N,)` or `(N, q)`.
 
     **Returns:** a scalar, or shape `(q,)`.
+
+    **Raises:** as `vaf`.
     """
     y, y_hat = _pair(y, y_hat)
     return jnp.mean((y - y_hat) ** 2, axis=0)
@@ -31,10 +39,20 @@ def vaf(y, y_hat):
     VAF is not R^2: an error that is a constant offset has zero variance, so it
     leaves VAF at 100 %. Report it together with `mse`.
 
+    A column of `y` that is constant (``var(y) = 0``, e.g. a state the experiment
+    never moves) has no variance to account for; its VAF is the limit of the
+    formula, 100 if the error's variance is 0 too and 0 otherwise, rather than the
+    0/0 = NaN of the plain quotient.
+
     **Arguments:** `y` (system) and `y_hat` (model), shape `(N,)` or `(N, q)`.
 
     **Returns:** a scalar, or shape `(q,)`, in [0, 100].
+
+    **Raises:** `ValueError` for shapes that differ, no samples, or concrete data
+    that are not finite (under `jit`, an `eqx.error_if` on the result).
     """
     y, y_hat = _pair(y, y_hat)
-    ratio = jnp.var(y - y_hat, axis=0) / jnp.var(y, axis=0)
+    var_err, var_y = jnp.var(y - y_hat, axis=0), jnp.var(y, axis=0)
+    ratio = jnp.where(var_err == 0, 0.0, var_err / jnp.where(var_y == 0, 1.0, var_y))
+    ratio = jnp.where((var_y == 0) & (var_err > 0), jnp.inf, ratio)
     return jnp.maximum(1.0 - ratio, 0.0) * 100.0

@@ -44,6 +44,10 @@ class PolynomialModel(eqx.Module):
         if B[0].ndim != 2:
             raise ValueError(f"B_0 must have shape (n, m), got {B[0].shape}")
         n, m = B[0].shape
+        if n < 1:
+            raise ValueError(
+                f"B_0 must have shape (n, m) with n >= 1, got {B[0].shape}"
+            )
         for i, a in enumerate(A, start=1):
             if a.shape != (n, n**i):
                 raise ValueError(f"A_{i} must have shape ({n}, {n**i}), got {a.shape}")

@@ -16,6 +16,7 @@ from jax import lax
 
 from . import _status as st
 from ._controllers import design_status
+from ._custom_types import check_fits
 from ._model import PolynomialModel
 from ._simulate import (
     Integrator,
@@ -143,6 +144,7 @@ def rollout_model(
     x0 = check_state(x0, model.n)
     dtype = float_dtype(x0, model.B[0], name="rollout_model")
     x0 = check_finite(x0.astype(dtype), "x0")
+    check_fits(f"rollout_model: n_steps={n_steps}", (n_steps + 1, model.n), dtype)
     q, r = check_weights(Q, R, model.n, model.m, dtype)
     check_controller(controller, x0, model.m)
 
@@ -221,6 +223,7 @@ def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
     x0 = check_state(x0, n)
     dt = check_dt(dt)
     dtype = float_dtype(x0, dt, name="rollout_plant")
+    check_fits(f"rollout_plant: n_steps={n_steps}", (n_steps + 1, n), dtype)
     check_vector_field(system, x0.astype(dtype), m)
     system, x0, dt = prepared(system, x0, dt, dtype)
     q, r = check_weights(Q, R, n, m, dtype)

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import checked
+from ._custom_types import check_fits, checked, floating_dtype
 from ._model import PolynomialModel
 from ._system import (
     AbstractSystem,
@@ -206,11 +206,15 @@ def initial_state_grid(
         raise ValueError(f"n_grid must be a positive int, got {n_grid!r}")
     coords = _check_coords(n_states, coords)
     extent = _check_extent(extent, len(coords))
+    dtype = floating_dtype(dtype)
+    check_fits(
+        f"initial_state_grid: n_grid={n_grid} over {len(coords)} coordinates",
+        (n_grid ** len(coords), n_states),
+        dtype,
+    )
     # linspace(-e, e, 1) would be the corner -e; one point belongs at the centre.
     axes = [
-        jnp.linspace(-e, e, n_grid, dtype=dtype)
-        if n_grid > 1
-        else jnp.zeros(1, dtype or e.dtype)
+        jnp.linspace(-e, e, n_grid, dtype=dtype) if n_grid > 1 else jnp.zeros(1, dtype)
         for e in extent
     ]
     mesh = jnp.meshgrid(*axes, indexing="ij")
@@ -230,7 +234,8 @@ def sample_initial_states(
         raise ValueError(f"n must be a positive int, got {n!r}")
     coords = _check_coords(n_states, coords)
     extent = _check_extent(extent, len(coords))
-    dtype = dtype or float
+    dtype = floating_dtype(dtype)
+    check_fits(f"sample_initial_states: n={n}", (n, n_states), dtype)
     extent = extent.astype(dtype)
     x = jax.random.uniform(key, (n, len(coords)), dtype, -extent, extent)
     return _embed(x, n_states, coords)

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import positive_finite
+from ._custom_types import check_fits, floating_dtype, positive_finite
 
 
 def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
@@ -26,7 +26,9 @@ def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
     """
     _check_samples(n_samples)
     dt = positive_finite(dt, "dt")
-    k = jnp.arange(n_samples, dtype=dtype if dtype is not None else float)
+    dtype = floating_dtype(dtype)
+    check_fits(f"paper_input: n_samples={n_samples}", (n_samples, 2), dtype)
+    k = jnp.arange(n_samples, dtype=dtype)
     s = jnp.sin(k * jnp.pi * dt)
     return jnp.stack([s / 3.0, s / 5.0], axis=1)
 
@@ -36,12 +38,22 @@ def _check_samples(n_samples):
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
 
 
-def _check_common(n_samples, n_channels, amplitude):
+def _check_common(n_samples, n_channels, amplitude, dtype=None, what=None):
+    """The checks `multisine`, `multisine_frequencies` and `prbs` share; returns the
+    floating dtype (with a check that `(n_samples, n_channels)` fits, for `what`)."""
     _check_samples(n_samples)
     if int(n_channels) < 1:
         raise ValueError(f"n_channels must be >= 1, got {n_channels}")
     if not np.isfinite(amplitude) or amplitude <= 0:
         raise ValueError(f"amplitude must be positive and finite, got {amplitude}")
+    dtype = floating_dtype(dtype)
+    if what is not None:
+        check_fits(
+            f"{what}: n_samples={n_samples}, n_channels={n_channels}",
+            (n_samples, n_channels),
+            dtype,
+        )
+    return dtype
 
 
 def multisine_frequencies(
@@ -119,11 +131,15 @@ def multisine(
 
     **Returns:** shape `(N, n_channels)`.
     """
-    _check_common(n_samples, n_channels, amplitude)
+    dtype = _check_common(n_samples, n_channels, amplitude, dtype, "multisine")
     freqs = multisine_frequencies(
         n_samples, dt, n_channels=n_channels, n_tones=n_tones, f_min=f_min, f_max=f_max
     )
-    dtype = dtype if dtype is not None else float
+    check_fits(
+        f"multisine: n_samples={n_samples}, n_tones={n_tones}",
+        (n_samples,) + freqs.shape,
+        dtype,
+    )
     phases = jax.random.uniform(key, freqs.shape, dtype, 0.0, 2 * jnp.pi)
     t = jnp.arange(n_samples, dtype=dtype) * dt
     arg = 2 * jnp.pi * jnp.asarray(freqs, dtype)[:, :, None] * t + phases[:, :, None]
@@ -155,12 +171,10 @@ def prbs(
 
     **Returns:** shape `(N, n_channels)`.
     """
-    _check_common(n_samples, n_channels, amplitude)
+    dtype = _check_common(n_samples, n_channels, amplitude, dtype, "prbs")
     if int(hold) < 1:
         raise ValueError(f"hold must be >= 1, got {hold}")
     n_clock = -(-n_samples // hold)
     bits = jax.random.bernoulli(key, 0.5, (n_clock, n_channels))
-    levels = jnp.where(bits, amplitude, -amplitude).astype(
-        dtype if dtype is not None else float
-    )
+    levels = jnp.where(bits, amplitude, -amplitude).astype(dtype)
     return jnp.repeat(levels, hold, axis=0)[:n_samples]

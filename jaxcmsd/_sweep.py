@@ -42,6 +42,9 @@ def check_scenarios(scenarios, dt):
         raise ValueError(
             f"scenarios must be a jaxcmsd.Scenarios, got {type(scenarios).__name__}"
         )
+    if scenarios.size == 0:
+        # Every rate and mean over no runs would be 0/0.
+        raise ValueError("scenarios holds no initial states (x0s of shape (0, n))")
     if not isinstance(scenarios.plant, PolynomialModel) and dt is None:
         raise ValueError("dt (the sample time) is required to run the true plant")
     return None if dt is None else jnp.asarray(dt)
@@ -271,6 +274,8 @@ def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> d
     (``{q: value}``), and the same for `value` when the sweep had an objective.
     """
     status = np.asarray(result.status)
+    if status.size == 0:
+        raise ValueError("summarise: result holds no runs (an empty sweep)")
     bad = np.asarray(st.run_failed(status))
     out = {
         "n": int(status.size),

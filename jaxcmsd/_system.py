@@ -259,10 +259,11 @@ def zoh_discretise(a, b, dt):
         or a.shape[0] != a.shape[1]
         or b.ndim != 2
         or b.shape[0] != a.shape[0]
+        or a.shape[0] < 1
     ):
         raise ValueError(
-            f"zoh_discretise needs a of shape (n, n) and b of shape (n, m); got "
-            f"a {a.shape} and b {b.shape}"
+            "zoh_discretise needs a of shape (n, n), n >= 1, and b of shape (n, m); "
+            f"got a {a.shape} and b {b.shape}"
         )
     return _zoh(a, b, dt)
 

@@ -44,22 +44,29 @@ def check_weight(w, name: str, *, definite: bool = False, dtype=None):
     `jaxcmsd._custom_types.checked`); for a traced one, an `eqx.error_if` on the
     returned array (in `dtype`, default that of `w`).
     """
-
-    def bad(x):
-        x = x.astype(jnp.result_type(float, x))
-        eye = jnp.eye(x.shape[-1], dtype=x.dtype)
-        scale = jnp.max(jnp.abs(x))
-        tol = jnp.sqrt(jnp.finfo(x.dtype).eps) * scale
-        shift = 0 if definite else tol + jnp.finfo(x.dtype).tiny
-        low = cholesky(0.5 * (x + x.T) + shift * eye)
-        return (
-            ~jnp.all(jnp.isfinite(x))
-            | (jnp.max(jnp.abs(x - x.T)) > tol)
-            | ~jnp.all(jnp.isfinite(low))
-        )
-
     kind = "positive definite" if definite else "positive semi-definite"
-    return checked(w, bad, f"{name} must be finite, symmetric and {kind}", dtype)
+    return checked(
+        w,
+        lambda x: weight_is_bad(x, definite=definite),
+        f"{name} must be finite, symmetric and {kind}",
+        dtype,
+    )
+
+
+def weight_is_bad(w, *, definite: bool = False):
+    """Whether `w` fails `check_weight` (a boolean array; no error), for a caller
+    that flags a bad weight instead of raising (as `jaxcmsd.LQRDesign` does)."""
+    x = w.astype(jnp.result_type(float, w))
+    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    scale = jnp.max(jnp.abs(jnp.where(jnp.isfinite(x), x, 0)))
+    tol = jnp.sqrt(jnp.finfo(x.dtype).eps) * scale
+    shift = 0 if definite else tol + jnp.finfo(x.dtype).tiny
+    low = cholesky(0.5 * (x + x.T) + shift * eye)
+    return (
+        ~jnp.all(jnp.isfinite(x))
+        | (jnp.max(jnp.abs(x - x.T)) > tol)
+        | ~jnp.all(jnp.isfinite(low))
+    )
 
 
 def _float_param(x):

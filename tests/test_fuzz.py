@@ -105,8 +105,17 @@ def nonfinite_leaves(out) -> list[str]:
     return bad
 
 
-def assert_rule(fn, *args, names, flagged=None, check=None, invalid=False,
-                runtime_errors=True, allow=(), **kwargs):  # fmt: skip
+def assert_rule(
+    fn,
+    *args,
+    names,
+    flagged=None,
+    check=None,
+    invalid=False,
+    runtime_errors=True,
+    allow=(),
+    **kwargs,
+):
     """Call `fn(*args, **kwargs)` and assert the rule; returns `(kind, value)` with
     kind ``"error"``, ``"flagged"`` or ``"result"``.
 
@@ -152,8 +161,16 @@ NAN, INF = float("nan"), float("inf")
 FLOATS = (np.float64, np.float32)
 # float64 and float32 most often; what a user could also pass sometimes.
 DTYPES = st.sampled_from(
-    [np.float64, np.float64, np.float32, np.float32, np.float16, np.int32,
-     np.bool_, np.complex64]  # fmt: skip
+    [
+        np.float64,
+        np.float64,
+        np.float32,
+        np.float32,
+        np.float16,
+        np.int32,
+        np.bool_,
+        np.complex64,
+    ]
 )
 POISON = st.sampled_from([NAN, INF, -INF])
 
@@ -163,9 +180,7 @@ def arrays(draw, shape, dtype=None, poison=True, scale=1.0):
     """An array of `shape` in `dtype` (drawn if None), with a NaN/inf at a random
     position about one time in three (floating dtypes)."""
     dtype = draw(DTYPES) if dtype is None else dtype
-    a = draw(
-        hnp.arrays(np.float64, shape, elements=st.floats(-3, 3, width=32))
-    ) * scale
+    a = draw(hnp.arrays(np.float64, shape, elements=st.floats(-3, 3, width=32))) * scale
     a = a.astype(dtype)
     if poison and a.size and a.dtype.kind in "fc" and draw(st.integers(0, 2)) == 0:
         a.flat[draw(st.integers(0, a.size - 1))] = draw(POISON)
@@ -177,8 +192,9 @@ def finite(*xs) -> bool:
 
 
 def tol(dtype) -> float:
-    return float(np.finfo(np.dtype(dtype) if np.dtype(dtype).kind in "fc"
-                          else np.float64).eps)  # fmt: skip
+    return float(
+        np.finfo(np.dtype(dtype) if np.dtype(dtype).kind in "fc" else np.float64).eps
+    )
 
 
 def close(actual, expected, rtol, what):
@@ -207,9 +223,12 @@ def rls_reference(psi, y, p0=1e6):
 
 
 def rls_check(psi, y):
-    ref, cond = rls_reference(psi, y)
-
     def check(out):
+        # Called for an unflagged result only: non-finite data must not get one.
+        assert np.all(np.isfinite(psi)) and np.all(np.isfinite(y)), (
+            "a result from non-finite data"
+        )
+        ref, cond = rls_reference(psi, y)
         theta = out.theta if hasattr(out, "theta") else out
         rtol = 1e3 * tol(np.asarray(theta).dtype) * cond
         if rtol < 1e-2:
@@ -231,17 +250,30 @@ def rls_data(draw, dtypes=DTYPES):
 @given(rls_data())
 def test_rls_eager(data):
     psi, y = data
-    assert_rule(jaxcmsd.rls, psi, y, names=RLS_NAMES, flagged=lambda r: ~r.ok,
-                check=rls_check(psi, y))  # fmt: skip
+    assert_rule(
+        jaxcmsd.rls,
+        psi,
+        y,
+        names=RLS_NAMES,
+        flagged=lambda r: ~r.ok,
+        check=rls_check(psi, y),
+    )
 
 
 @budget(10)
 @given(rls_data(st.sampled_from(FLOATS)))
 def test_rls_throw_false_reports(data):
     psi, y = data
-    assert_rule(jaxcmsd.rls, psi, y, throw=False, names=RLS_NAMES,
-                flagged=lambda r: ~r.ok, runtime_errors=False,
-                check=rls_check(psi, y))  # fmt: skip
+    assert_rule(
+        jaxcmsd.rls,
+        psi,
+        y,
+        throw=False,
+        names=RLS_NAMES,
+        flagged=lambda r: ~r.ok,
+        runtime_errors=False,
+        check=rls_check(psi, y),
+    )
 
 
 _rls_theta = jax.jit(lambda a, b: jaxcmsd.rls(a, b).theta)
@@ -267,8 +299,11 @@ def test_rls_jit_theta_only(data):
 )
 def test_rls_jit_closed_over(data):
     psi, y = (jnp.asarray(a) for a in data)
-    assert_rule(jax.jit(lambda: jaxcmsd.rls(psi, y).theta), names=RLS_NAMES,
-                check=rls_check(*data))  # fmt: skip
+    assert_rule(
+        jax.jit(lambda: jaxcmsd.rls(psi, y).theta),
+        names=RLS_NAMES,
+        check=rls_check(*data),
+    )
 
 
 SCALARS = st.sampled_from([1.0, 0.5, 0.99, 1e6, 0.0, -1.0, 1.5, NAN, INF, -INF])
@@ -289,9 +324,14 @@ def test_recursive_least_squares(forgetting, p0, jitted):
 
     fn = jax.jit(run) if jitted else run
     ref, _ = rls_reference(psi, y, p0 if p0 < INF else 1e300) if valid else (0, 0)
-    assert_rule(fn, forgetting, p0, names=("forgetting", "p0"), invalid=not valid,
-                check=None if forgetting != 1.0 else
-                lambda t: close(t, ref, 1e-6, "theta"))  # fmt: skip
+    assert_rule(
+        fn,
+        forgetting,
+        p0,
+        names=("forgetting", "p0"),
+        invalid=not valid,
+        check=None if forgetting != 1.0 else lambda t: close(t, ref, 1e-6, "theta"),
+    )
 
 
 # --- identification ------------------------------------------------------------------
@@ -318,8 +358,11 @@ def test_dataset_and_identify(n_samples, n, dt, data):
         model, result = jaxcmsd.identify(dataset, structure)
         return model, result, jaxcmsd.evaluate_model(model, dataset)
 
-    assert_rule(run, names=("dt", "states", "inputs", "dataset", "regressors",
-                            "targets"), invalid=invalid)  # fmt: skip
+    assert_rule(
+        run,
+        names=("dt", "states", "inputs", "dataset", "regressors", "targets"),
+        invalid=invalid,
+    )
 
 
 @budget(8)
@@ -338,9 +381,12 @@ def test_polynomial_model(n, m, data):
         model = jaxcmsd.PolynomialModel((a1,), (b0,))
         return model.simulate(x0, u, return_status=True)
 
-    assert_rule(run, names=("A_1", "B_0", "A", "B", "x0", "n"),
-                flagged=lambda out: out[1] != jaxcmsd.SUCCESS,
-                invalid=bad_model)  # fmt: skip
+    assert_rule(
+        run,
+        names=("A_1", "B_0", "A", "B", "x0", "n"),
+        flagged=lambda out: out[1] != jaxcmsd.SUCCESS,
+        invalid=bad_model,
+    )
 
 
 @budget(10)
@@ -361,8 +407,12 @@ def test_kron_power(i, shape, dtype, data):
 
     def check(out):
         assert np.asarray(out).dtype == x.dtype or x.dtype.kind == "b"
-        close(np.asarray(out, np.complex128), reference().astype(np.complex128),
-              10 * tol(x.dtype), "kron_power")  # fmt: skip
+        close(
+            np.asarray(out, np.complex128),
+            reference().astype(np.complex128),
+            10 * tol(x.dtype),
+            "kron_power",
+        )
 
     assert_rule(jaxcmsd.kron_power, x, i, names=("i", "x"), check=check)
 
@@ -380,8 +430,9 @@ def dare_problem(draw):
     g = draw(arrays((n, n), dtype, poison=False))
     q = (g @ g.T + np.eye(n, dtype=dtype)).astype(dtype)
     r = np.eye(m, dtype=dtype)
-    corrupt = draw(st.sampled_from(["none", "none", "q_nan", "q_asym", "r_neg",
-                                    "r_zero", "r_nan"]))  # fmt: skip
+    corrupt = draw(
+        st.sampled_from(["none", "none", "q_nan", "q_asym", "r_neg", "r_zero", "r_nan"])
+    )
     if corrupt == "q_nan" and n:
         q[0, 0] = NAN
     elif corrupt == "q_asym" and n > 1:
@@ -421,8 +472,11 @@ def dare_check(a, b, q, r):
 
 
 def dare_valid(a, b, q, r) -> bool:
-    return (finite(a, b, q, r) and np.allclose(q, q.T)
-            and (r.size == 0 or np.all(np.linalg.eigvalsh(r) > 0)))  # fmt: skip
+    return (
+        finite(a, b, q, r)
+        and np.allclose(q, q.T)
+        and (r.size == 0 or np.all(np.linalg.eigvalsh(r) > 0))
+    )
 
 
 DARE_NAMES = ("A", "B", "Q", "R", "S", "solve_dare", "dlqr")
@@ -441,9 +495,15 @@ def test_solve_dare_status(problem, jitted):
     """With `return_status=True` a failed solve is a status, never an error."""
     fn = _dare_status_jit if jitted else _dare_status
     x_check = dare_check(*problem)
-    assert_rule(fn, *problem, names=DARE_NAMES, flagged=lambda out: ~out[1],
-                runtime_errors=False, invalid=not dare_valid(*problem),
-                check=lambda out: x_check(out[0]))  # fmt: skip
+    assert_rule(
+        fn,
+        *problem,
+        names=DARE_NAMES,
+        flagged=lambda out: ~out[1],
+        runtime_errors=False,
+        invalid=not dare_valid(*problem),
+        check=lambda out: x_check(out[0]),
+    )
 
 
 _dare_jit = jax.jit(jaxcmsd.solve_dare)
@@ -453,8 +513,13 @@ _dare_jit = jax.jit(jaxcmsd.solve_dare)
 @given(dare_problem(), st.booleans())
 def test_solve_dare_raises(problem, jitted):
     fn = _dare_jit if jitted else jaxcmsd.solve_dare
-    assert_rule(fn, *problem, names=DARE_NAMES, invalid=not dare_valid(*problem),
-                check=dare_check(*problem))  # fmt: skip
+    assert_rule(
+        fn,
+        *problem,
+        names=DARE_NAMES,
+        invalid=not dare_valid(*problem),
+        check=dare_check(*problem),
+    )
 
 
 @budget(10)
@@ -470,9 +535,16 @@ def test_dlqr(problem):
             kr = np.linalg.solve(r + b.T @ np.asarray(x) @ b, b.T @ np.asarray(x) @ a)
             close(k, kr, 1e-5, "K from X")
 
-    assert_rule(jaxcmsd.dlqr, *problem, return_status=True, names=DARE_NAMES,
-                flagged=lambda out: ~out[3], runtime_errors=False,
-                invalid=not dare_valid(*problem), check=check)  # fmt: skip
+    assert_rule(
+        jaxcmsd.dlqr,
+        *problem,
+        return_status=True,
+        names=DARE_NAMES,
+        flagged=lambda out: ~out[3],
+        runtime_errors=False,
+        invalid=not dare_valid(*problem),
+        check=check,
+    )
 
 
 @st.composite
@@ -501,8 +573,14 @@ def gains_reference(a, b, k1):
 @given(model_and_gain(), st.sampled_from([2, 2, 1, 0, -1, 2.0]))
 def test_kronecker_gains(mk, degree):
     a, b, k1 = mk
-    full_rank = np.linalg.matrix_rank(np.asarray(b[0], np.float64)) == b[0].shape[1]
-    cond = np.linalg.cond(np.asarray(b[0], np.float64))
+    # A B0 without full column rank is in the domain: eq. (20)'s B0^+ is the
+    # pseudo-inverse (numpy.linalg.pinv), so the reference covers it. The condition
+    # number is that of B0's non-zero singular values (exactly zero ones, an input
+    # that does not act, are cut off the same way by both).
+    sv = np.linalg.svd(np.asarray(b[0], np.float64), compute_uv=False)
+    kept = sv[sv > 1e-12 * sv.max(initial=0.0)] if finite(*b) else sv[:0]
+    clean_cut = np.all((sv == 0) | (sv > 1e-12 * sv.max(initial=0.0)))
+    cond = kept.max() / kept.min() if kept.size and clean_cut else np.inf
 
     def run():
         return jaxcmsd.kronecker_gains(jaxcmsd.PolynomialModel(a, b), k1, degree)
@@ -510,16 +588,24 @@ def test_kronecker_gains(mk, degree):
     def check(gains):
         close(gains[0], k1, 0, "K_1")
         if degree == 2 and cond < 1e3:
-            close(gains[1], gains_reference(a, b, k1), 1e3 * tol(k1.dtype) * cond,
-                  "K_2 against numpy.linalg.pinv")  # fmt: skip
+            close(
+                gains[1],
+                gains_reference(a, b, k1),
+                1e3 * tol(k1.dtype) * cond,
+                "K_2 against numpy.linalg.pinv",
+            )
 
-    assert_rule(run, names=("K1", "K_1", "degree", "B_0", "B0", "model", "A_1",
-                            "A_2", "B_1"),
-                invalid=not (finite(*a, *b, k1) and full_rank), check=check)
+    assert_rule(
+        run,
+        names=("K1", "K_1", "degree", "B_0", "B0", "model", "A_1", "A_2", "B_1"),
+        invalid=not finite(*a, *b, k1),
+        check=check,
+    )
 
 
-WEIGHT_CASES = st.sampled_from(["ok", "ok", "r_neg", "r_zero", "q_nan", "q_neg",
-                                "r_inf"])  # fmt: skip
+WEIGHT_CASES = st.sampled_from(
+    ["ok", "ok", "r_neg", "r_zero", "q_nan", "q_neg", "r_inf"]
+)
 
 
 def weights(case, n, m, dtype):
@@ -545,15 +631,18 @@ def test_lqr_design(mk, case, degree):
     a, b, _ = mk
     n, m = b[0].shape
     q, r = weights(case, n, m, b[0].dtype)
-    full_rank = np.linalg.matrix_rank(np.asarray(b[0], np.float64)) == m
 
     def run():
         return jaxcmsd.LQRDesign(jaxcmsd.PolynomialModel(a, b), degree)(q, r)
 
-    assert_rule(run, names=("Q", "R", "model", "B_0", "B0", "A_1", "A_2"),
-                flagged=lambda c: c.status != jaxcmsd.SUCCESS,
-                invalid=case != "ok" or not finite(*a, *b)
-                or (degree > 1 and not full_rank))  # fmt: skip
+    assert_rule(
+        run,
+        names=("Q", "R", "model", "B_0", "B0", "A_1", "A_2"),
+        flagged=lambda c: c.status != jaxcmsd.SUCCESS,
+        # (A B0 without full column rank is not invalid: its gains use B0's
+        # pseudo-inverse, see test_kronecker_gains.)
+        invalid=case != "ok" or not finite(*a, *b),
+    )
 
 
 @budget(10)
@@ -571,8 +660,15 @@ def test_zoh_discretise(n, m, dt, data):
         close(out[0], e[:n, :n], 1e4 * tol(dtype), "Ad against scipy expm")
         close(out[1], e[:n, n:], 1e4 * tol(dtype), "Bd against scipy expm")
 
-    assert_rule(fn, a, b, dt, names=("a", "b", "dt", "A", "B"),
-                invalid=not (dt_valid(dt) and finite(a, b)), check=check)
+    assert_rule(
+        fn,
+        a,
+        b,
+        dt,
+        names=("a", "b", "dt", "A", "B"),
+        invalid=not (dt_valid(dt) and finite(a, b)),
+        check=check,
+    )
 
 
 # --- plants and closed loops ---------------------------------------------------------
@@ -581,18 +677,28 @@ _FIXED = jaxcmsd.Integrator.fixed_step()
 
 
 @budget(8)
-@given(st.sampled_from([0, 1, 3]), st.sampled_from([0.01, 0.0, -0.01, NAN]),
-       st.booleans(), st.data())  # fmt: skip
+@given(
+    st.sampled_from([0, 1, 3]),
+    st.sampled_from([0.01, 0.0, -0.01, NAN]),
+    st.booleans(),
+    st.data(),
+)
 def test_simulate_plant(n_samples, dt, return_status, data):
     x0 = data.draw(arrays((2,), np.float64))
     u = data.draw(arrays((n_samples, 1), np.float64))
     out = assert_rule(
-        jaxcmsd.simulate_plant, Duffing(), x0, u, dt, integrator=_FIXED,
-        return_status=return_status, names=("x0", "u", "dt", "inputs"),
+        jaxcmsd.simulate_plant,
+        Duffing(),
+        x0,
+        u,
+        dt,
+        integrator=_FIXED,
+        return_status=return_status,
+        names=("x0", "u", "dt", "inputs"),
         flagged=(lambda o: o[1] != jaxcmsd.SUCCESS) if return_status else None,
         runtime_errors=not return_status or not (dt_valid(dt) and finite(x0, u)),
         invalid=not (dt_valid(dt) and finite(x0, u)),
-    )  # fmt: skip
+    )
     del out
 
 
@@ -622,11 +728,19 @@ def test_rollout_model(case, n_steps, data):
     k = data.draw(arrays((1, 2), np.float64))
     q, r = weights(case, 2, 1, np.float64)
     valid = case == "ok" and isinstance(n_steps, int) and n_steps >= 1
-    assert_rule(jaxcmsd.rollout_model, _MODEL, jaxcmsd.LinearController(k), x0,
-                n_steps, Q=q, R=r, names=("Q", "R", "x0", "n_steps", "K"),
-                flagged=lambda o: jaxcmsd.run_failed(int(o.status)),
-                invalid=not valid or not finite(x0),
-                check=rollout_cost_check(q, r))  # fmt: skip
+    assert_rule(
+        jaxcmsd.rollout_model,
+        _MODEL,
+        jaxcmsd.LinearController(k),
+        x0,
+        n_steps,
+        Q=q,
+        R=r,
+        names=("Q", "R", "x0", "n_steps", "K"),
+        flagged=lambda o: jaxcmsd.run_failed(int(o.status)),
+        invalid=not valid or not finite(x0),
+        check=rollout_cost_check(q, r),
+    )
 
 
 @budget(5)
@@ -635,17 +749,27 @@ def test_rollout_plant(case, dt, data):
     x0 = data.draw(arrays((2,), np.float64))
     k = data.draw(arrays((1, 2), np.float64))
     q, r = weights(case, 2, 1, np.float64)
-    assert_rule(jaxcmsd.rollout_plant, Duffing(), jaxcmsd.LinearController(k), x0, 3,
-                dt, Q=q, R=r, integrator=_FIXED,
-                names=("Q", "R", "x0", "dt", "K"),
-                flagged=lambda o: jaxcmsd.run_failed(int(o.status)),
-                invalid=case != "ok" or not dt_valid(dt) or not finite(x0),
-                check=rollout_cost_check(q, r))  # fmt: skip
+    assert_rule(
+        jaxcmsd.rollout_plant,
+        Duffing(),
+        jaxcmsd.LinearController(k),
+        x0,
+        3,
+        dt,
+        Q=q,
+        R=r,
+        integrator=_FIXED,
+        names=("Q", "R", "x0", "dt", "K"),
+        flagged=lambda o: jaxcmsd.run_failed(int(o.status)),
+        invalid=case != "ok" or not dt_valid(dt) or not finite(x0),
+        check=rollout_cost_check(q, r),
+    )
 
 
 EXTENTS = st.sampled_from([1.0, 1.5, (1.0, 0.5), NAN, INF, -1.0, 0.0])
-GRID_DTYPES = st.sampled_from([None, np.float64, np.float32, np.int32, np.bool_,
-                               np.float16])  # fmt: skip
+GRID_DTYPES = st.sampled_from(
+    [None, np.float64, np.float32, np.int32, np.bool_, np.float16]
+)
 FLOAT_DTYPES = (None, np.float64, np.float32, np.float16)
 
 
@@ -657,8 +781,12 @@ def extent_valid(extent) -> bool:
 @budget(12)
 @given(EXTENTS, st.sampled_from([1, 2, 3, 0, -1, 2.0]), GRID_DTYPES)
 def test_initial_state_grid(extent, n_grid, dtype):
-    valid = (extent_valid(extent) and isinstance(n_grid, int) and n_grid >= 1
-             and dtype in FLOAT_DTYPES)  # fmt: skip
+    valid = (
+        extent_valid(extent)
+        and isinstance(n_grid, int)
+        and n_grid >= 1
+        and dtype in FLOAT_DTYPES
+    )
 
     def check(x0s):
         assert np.asarray(x0s).dtype.kind == "f", f"{x0s.dtype} initial states"
@@ -669,11 +797,17 @@ def test_initial_state_grid(extent, n_grid, dtype):
         ref[:, 0], ref[:, 2] = mesh[0].ravel(), mesh[1].ravel()
         close(x0s, ref, 10 * tol(x0s.dtype), "the grid (one point: the centre)")
 
-    assert_rule(jaxcmsd.initial_state_grid, extent, n_grid, dtype,
-                names=("extent", "n_grid", "dtype"),
-                invalid=dtype not in FLOAT_DTYPES or not extent_valid(extent)
-                or not (isinstance(n_grid, int) and n_grid >= 1),
-                check=check if valid else None)  # fmt: skip
+    assert_rule(
+        jaxcmsd.initial_state_grid,
+        extent,
+        n_grid,
+        dtype,
+        names=("extent", "n_grid", "dtype"),
+        invalid=dtype not in FLOAT_DTYPES
+        or not extent_valid(extent)
+        or not (isinstance(n_grid, int) and n_grid >= 1),
+        check=check if valid else None,
+    )
 
 
 @budget(10)
@@ -684,10 +818,16 @@ def test_sample_initial_states(extent, n, dtype):
         e = np.broadcast_to(np.asarray(extent, np.float64), (2,))
         assert np.all(np.abs(np.asarray(x0s)[:, [0, 2]]) <= e)
 
-    assert_rule(jaxcmsd.sample_initial_states, jax.random.key(0), n, extent, dtype,
-                names=("extent", "n", "dtype"),
-                invalid=dtype not in FLOAT_DTYPES
-                or not extent_valid(extent) or n < 1, check=check)  # fmt: skip
+    assert_rule(
+        jaxcmsd.sample_initial_states,
+        jax.random.key(0),
+        n,
+        extent,
+        dtype,
+        names=("extent", "n", "dtype"),
+        invalid=dtype not in FLOAT_DTYPES or not extent_valid(extent) or n < 1,
+        check=check,
+    )
 
 
 HUGE = 10**12
@@ -705,8 +845,14 @@ HUGE = 10**12
         ),
         lambda: jaxcmsd.LQRDesign(_MODEL, 60).gains(jnp.eye(2), jnp.eye(1)),
     ],
-    ids=["paper_input", "prbs", "sample_initial_states",
-         "kron_power", "rollout_model", "LQRDesign"],  # fmt: skip
+    ids=[
+        "paper_input",
+        "prbs",
+        "sample_initial_states",
+        "kron_power",
+        "rollout_model",
+        "LQRDesign",
+    ],
     # (initial_state_grid checks its extent with NumPy-on-JAX values, which cannot be
     # traced: its huge grids are fuzzed through `sweep --grid` instead.)
 )
@@ -714,9 +860,11 @@ def test_huge_sizes_are_refused_before_allocation(call):
     """Only traced (`jax.eval_shape`): nothing is allocated. A size whose result
     would not fit in memory must be a `ValueError` naming the argument, from the
     arguments alone."""
-    assert_rule(lambda: jax.eval_shape(call),
-                names=("n_samples", "n_grid", "n", "i", "n_steps", "degree"),
-                invalid=True)  # fmt: skip
+    assert_rule(
+        lambda: jax.eval_shape(call),
+        names=("n_samples", "n_grid", "n", "i", "n_steps", "degree"),
+        invalid=True,
+    )
 
 
 @budget(10)
@@ -727,37 +875,78 @@ def test_paper_input(n_samples, dt):
         s = np.sin(k * np.pi * dt)
         close(u, np.stack([s / 3, s / 5], axis=1), 1e-12, "the paper's input")
 
-    assert_rule(jaxcmsd.paper_input, n_samples, dt, names=("n_samples", "dt"),
-                invalid=n_samples < 0 or not dt_valid(dt), check=check)  # fmt: skip
+    assert_rule(
+        jaxcmsd.paper_input,
+        n_samples,
+        dt,
+        names=("n_samples", "dt"),
+        invalid=n_samples < 0 or not dt_valid(dt),
+        check=check,
+    )
 
 
 @budget(10)
-@given(st.sampled_from([0, 1, 10, 200]), st.sampled_from([0.01, 0.2, NAN, -0.01]),
-       st.sampled_from([0.3, NAN, -1.0, INF]), st.sampled_from([1, 2]))  # fmt: skip
+@given(
+    st.sampled_from([0, 1, 10, 200]),
+    st.sampled_from([0.01, 0.2, NAN, -0.01]),
+    st.sampled_from([0.3, NAN, -1.0, INF]),
+    st.sampled_from([1, 2]),
+)
 def test_multisine(n_samples, dt, amplitude, n_channels):
     def check(u):
         peak = np.max(np.abs(np.asarray(u)), axis=0)
         close(peak, np.full(n_channels, amplitude), 1e-9, "peak amplitude")
 
-    assert_rule(jaxcmsd.multisine, jax.random.key(0), n_samples, dt,
-                n_channels=n_channels, n_tones=2, amplitude=amplitude,
-                names=("n_samples", "dt", "amplitude", "f_min", "f_max",
-                       "n_tones", "n_channels"),
-                invalid=n_samples < 1 or not dt_valid(dt)
-                or not (np.isfinite(amplitude) and amplitude > 0),
-                check=check)  # fmt: skip
+    assert_rule(
+        jaxcmsd.multisine,
+        jax.random.key(0),
+        n_samples,
+        dt,
+        n_channels=n_channels,
+        n_tones=2,
+        amplitude=amplitude,
+        names=(
+            "n_samples",
+            "dt",
+            "amplitude",
+            "f_min",
+            "f_max",
+            "n_tones",
+            "n_channels",
+        ),
+        invalid=n_samples < 1
+        or not dt_valid(dt)
+        or not (np.isfinite(amplitude) and amplitude > 0),
+        check=check,
+    )
 
 
 @budget(10)
-@given(st.sampled_from([0.01, -1.0, 0.0, NAN]), st.sampled_from([1e4, NAN, INF, -1]),
-       st.sampled_from([0.0, -1.0, NAN]), st.sampled_from([0.0, 1.0, NAN]))  # fmt: skip
+@given(
+    st.sampled_from([0.01, -1.0, 0.0, NAN]),
+    st.sampled_from([1e4, NAN, INF, -1]),
+    st.sampled_from([0.0, -1.0, NAN]),
+    st.sampled_from([0.0, 1.0, NAN]),
+)
 def test_closed_loop_objective(dt, penalty, input_weight, time_power):
-    valid = (dt_valid(dt) and np.isfinite(penalty) and input_weight >= 0
-             and np.isfinite(time_power))  # fmt: skip
-    assert_rule(jaxcmsd.ClosedLoopObjective, None, None, dt, time_power=time_power,
-                input_weight=input_weight, failure_penalty=penalty,
-                names=("dt", "failure_penalty", "input_weight", "time_power"),
-                allow=(".input_limit",), invalid=not valid)  # fmt: skip
+    valid = (
+        dt_valid(dt)
+        and np.isfinite(penalty)
+        and input_weight >= 0
+        and np.isfinite(time_power)
+    )
+    assert_rule(
+        jaxcmsd.ClosedLoopObjective,
+        None,
+        None,
+        dt,
+        time_power=time_power,
+        input_weight=input_weight,
+        failure_penalty=penalty,
+        names=("dt", "failure_penalty", "input_weight", "time_power"),
+        allow=(".input_limit",),
+        invalid=not valid,
+    )
 
 
 def sweep_flags(result):
@@ -770,24 +959,35 @@ def sweep_flags(result):
 
 
 @budget(8)
-@given(st.sampled_from([0, 1, 3]), st.sampled_from([1, 3]),
-       st.sampled_from([1, 256, 0]), st.data())  # fmt: skip
+@given(
+    st.sampled_from([0, 1, 3]),
+    st.sampled_from([1, 3]),
+    st.sampled_from([1, 256, 0]),
+    st.data(),
+)
 def test_sweep_and_summarise(size, n_steps, chunk_size, data):
     x0s = data.draw(arrays((size, 2), np.float64))
     k = data.draw(arrays((1, 2), np.float64))
 
     def run():
-        result = jaxcmsd.sweep(jaxcmsd.LinearController(k),
-                               jaxcmsd.Scenarios(x0s, _MODEL), n_steps,
-                               chunk_size=chunk_size, devices=1)  # fmt: skip
+        result = jaxcmsd.sweep(
+            jaxcmsd.LinearController(k),
+            jaxcmsd.Scenarios(x0s, _MODEL),
+            n_steps,
+            chunk_size=chunk_size,
+            devices=1,
+        )
         sweep_flags(result)
         summary = jaxcmsd.summarise(result)
         for key in ("success_rate", "failure_rate"):
             assert np.isfinite(summary[key]), f"summary {key} = {summary[key]}"
         return result.status
 
-    assert_rule(run, names=("x0s", "x0", "chunk_size", "n_steps", "K", "scenarios"),
-                invalid=chunk_size < 1)  # fmt: skip
+    assert_rule(
+        run,
+        names=("x0s", "x0", "chunk_size", "n_steps", "K", "scenarios"),
+        invalid=chunk_size < 1,
+    )
 
 
 @budget(3)
@@ -797,11 +997,21 @@ def test_tune_qr_start(log_qr):
     log_q, log_r = log_qr
     start = jaxcmsd.DiagonalWeights(jnp.full(2, log_q), jnp.full(1, log_r))
     train = jaxcmsd.Scenarios(jnp.array([[0.5, 0.0]]), _MODEL)
-    assert_rule(jaxcmsd.tune_qr, jaxcmsd.LQRDesign(_MODEL, 1),
-                jaxcmsd.quadratic_cost(0.01), start, optax.adam(0.1), train, train,
-                n_steps=3, iterations=1, progress=False, devices=1,
-                names=("weights", "log_q", "log_r", "Q", "R"),
-                invalid=not (np.isfinite(log_q) and np.isfinite(log_r)))  # fmt: skip
+    assert_rule(
+        jaxcmsd.tune_qr,
+        jaxcmsd.LQRDesign(_MODEL, 1),
+        jaxcmsd.quadratic_cost(0.01),
+        start,
+        optax.adam(0.1),
+        train,
+        train,
+        n_steps=3,
+        iterations=1,
+        progress=False,
+        devices=1,
+        names=("weights", "log_q", "log_r", "Q", "R"),
+        invalid=not (np.isfinite(log_q) and np.isfinite(log_r)),
+    )
 
 
 # --- files ---------------------------------------------------------------------------
@@ -823,8 +1033,9 @@ def forge(path, kind: str, arrays: dict):
     meta = {
         "kind": kind,
         "config": {},
-        "arrays": {k: {"dtype": a.dtype.str, "shape": list(a.shape)}
-                   for k, a in arrays.items()},  # fmt: skip
+        "arrays": {
+            k: {"dtype": a.dtype.str, "shape": list(a.shape)} for k, a in arrays.items()
+        },
         "sha256": digest(arrays),
     }
     jaxcmsd.io.save_npz(path, arrays, meta=meta)
@@ -833,23 +1044,34 @@ def forge(path, kind: str, arrays: dict):
 def valid_arrays(kind: str, dtype) -> dict:
     rng = np.random.default_rng(0)
     if kind == "model":
-        return {"A1": (0.5 * np.eye(2)).astype(dtype),
-                "B0": np.array([[0.0], [1.0]], dtype)}  # fmt: skip
+        return {
+            "A1": (0.5 * np.eye(2)).astype(dtype),
+            "B0": np.array([[0.0], [1.0]], dtype),
+        }
     if kind == "gains":
         return {"K1": np.array([[0.5, 1.0]], dtype), "K2": np.zeros((1, 4), dtype)}
     states = rng.normal(size=(6, 2)).astype(dtype)
-    return {"states": states, "inputs": rng.normal(size=(5, 1)).astype(dtype),
-            "dt": np.asarray(0.01, dtype), "clean_states": states}  # fmt: skip
+    return {
+        "states": states,
+        "inputs": rng.normal(size=(5, 1)).astype(dtype),
+        "dt": np.asarray(0.01, dtype),
+        "clean_states": states,
+    }
 
 
-LOADERS = {"model": jaxcmsd.load_model, "gains": jaxcmsd.load_gains,
-           "dataset": jaxcmsd.load_dataset}  # fmt: skip
+LOADERS = {
+    "model": jaxcmsd.load_model,
+    "gains": jaxcmsd.load_gains,
+    "dataset": jaxcmsd.load_dataset,
+}
 
 
 def loaded_arrays(kind, out) -> dict:
     if kind == "model":
-        return {**{f"A{i}": a for i, a in enumerate(out.A, 1)},
-                **{f"B{i}": b for i, b in enumerate(out.B)}}  # fmt: skip
+        return {
+            **{f"A{i}": a for i, a in enumerate(out.A, 1)},
+            **{f"B{i}": b for i, b in enumerate(out.B)},
+        }
     if kind == "gains":
         return {f"K{j}": k for j, k in enumerate(out, 1)}
     return {k: getattr(out, k) for k in ("states", "inputs", "dt", "clean_states")}
@@ -874,8 +1096,13 @@ def test_forged_files_with_valid_checksums(kind, dtype, poison, data):
                 assert np.asarray(a).dtype in (np.float32, np.float64), name
                 assert np.array_equal(np.asarray(a), arrays_[name]), name
 
-        assert_rule(LOADERS[kind], path, names=(str(path),),
-                    invalid=dtype not in FLOATS, check=check)  # fmt: skip
+        assert_rule(
+            LOADERS[kind],
+            path,
+            names=(str(path),),
+            invalid=dtype not in FLOATS,
+            check=check,
+        )
 
 
 @contextlib.contextmanager
@@ -904,8 +1131,9 @@ def corrupt(blob: bytes, how: str, data) -> bytes:
     return blob
 
 
-CORRUPTIONS = st.sampled_from(["truncate", "flip", "flip", "empty", "text", "npy",
-                               "wrong_kind", "none"])  # fmt: skip
+CORRUPTIONS = st.sampled_from(
+    ["truncate", "flip", "flip", "empty", "text", "npy", "wrong_kind", "none"]
+)
 
 
 @budget(20)
@@ -917,8 +1145,11 @@ def test_loaders_on_corrupted_files(kind, how, data):
     with _tmp() as d:
         path, other = d / "f.npz", d / "other.npz"
         forge(path, kind, saved)
-        forge(other, "gains" if kind != "gains" else "model",
-              valid_arrays("gains" if kind != "gains" else "model", np.float64))
+        forge(
+            other,
+            "gains" if kind != "gains" else "model",
+            valid_arrays("gains" if kind != "gains" else "model", np.float64),
+        )
         blob = (other if how == "wrong_kind" else path).read_bytes()
         path.write_bytes(corrupt(blob, how, data))
 
@@ -927,10 +1158,14 @@ def test_loaders_on_corrupted_files(kind, how, data):
                 assert np.array_equal(np.asarray(a), saved[name]), name
 
         for loader in (LOADERS[kind], jaxcmsd.read_header, jaxcmsd.io.load_npz):
-            assert_rule(loader, path, names=(str(path),),
-                        invalid=how in ("empty", "text", "npy", "wrong_kind")
-                        and loader is LOADERS[kind],
-                        check=check if loader is LOADERS[kind] else None)
+            assert_rule(
+                loader,
+                path,
+                names=(str(path),),
+                invalid=how in ("empty", "text", "npy", "wrong_kind")
+                and loader is LOADERS[kind],
+                check=check if loader is LOADERS[kind] else None,
+            )
 
 
 @budget(10)
@@ -953,20 +1188,40 @@ def test_save_then_load(kind, dtype, data):
             if kind == "gains":
                 jaxcmsd.save_gains(path, (arrays_["K1"], arrays_["K2"]))
             elif kind == "model":
-                jaxcmsd.save_model(path, jaxcmsd.PolynomialModel(
-                    (arrays_["A1"],), (arrays_["B0"],)))  # fmt: skip
+                jaxcmsd.save_model(
+                    path, jaxcmsd.PolynomialModel((arrays_["A1"],), (arrays_["B0"],))
+                )
             else:
-                jaxcmsd.save_dataset(path, jaxcmsd.Dataset(
-                    arrays_["states"], arrays_["inputs"], arrays_["dt"]))  # fmt: skip
+                jaxcmsd.save_dataset(
+                    path,
+                    jaxcmsd.Dataset(
+                        arrays_["states"], arrays_["inputs"], arrays_["dt"]
+                    ),
+                )
             return LOADERS[kind](path)
 
         def check(out):
             for k, a in loaded_arrays(kind, out).items():
                 assert np.array_equal(np.asarray(a), arrays_[k]), k
 
-        assert_rule(run, names=("gains", "model", "dataset", "K_1", "K1", "A_1",
-                                "B_0", "states", "inputs", "dt", str(path)),
-                    invalid=invalid, check=check)  # fmt: skip
+        assert_rule(
+            run,
+            names=(
+                "gains",
+                "model",
+                "dataset",
+                "K_1",
+                "K1",
+                "A_1",
+                "B_0",
+                "states",
+                "inputs",
+                "dt",
+                str(path),
+            ),
+            invalid=invalid,
+            check=check,
+        )
 
 
 # --- the command line ----------------------------------------------------------------
@@ -1017,11 +1272,16 @@ def files(tmp_path_factory):
     rng = np.random.default_rng(0)
     states = 0.1 * rng.normal(size=(41, 2))
     f["data"] = d / "data.npz"
-    jaxcmsd.save_dataset(f["data"], jaxcmsd.Dataset(states, rng.normal(size=(40, 1)),
-                                                    0.01))  # fmt: skip
+    jaxcmsd.save_dataset(
+        f["data"], jaxcmsd.Dataset(states, rng.normal(size=(40, 1)), 0.01)
+    )
     f["model"] = d / "model.npz"
-    jaxcmsd.save_model(f["model"], jaxcmsd.PolynomialModel(
-        (np.array([[1.0, 0.01], [-0.01, 0.99]]),), (np.array([[0.0], [0.01]]),)))
+    jaxcmsd.save_model(
+        f["model"],
+        jaxcmsd.PolynomialModel(
+            (np.array([[1.0, 0.01], [-0.01, 0.99]]),), (np.array([[0.0], [0.01]]),)
+        ),
+    )
     f["gains"] = d / "gains.npz"
     jaxcmsd.save_gains(f["gains"], (np.array([[0.5, 1.0]]), np.zeros((1, 4))))
     f["csv"] = d / "u.csv"
@@ -1036,21 +1296,65 @@ def base_argv(command: str, f: dict, out: Path) -> list:
     common = ["--system", "duffing", "--integrator", "fixed"]
     return {
         "simulate": ["simulate", "--inputs", f["csv"], *common, "--out", out],
-        "identify": ["identify", "--data", f["data"], "--structure", "unique:1:0",
-                     "--out", out],  # fmt: skip
+        "identify": [
+            "identify",
+            "--data",
+            f["data"],
+            "--structure",
+            "unique:1:0",
+            "--out",
+            out,
+        ],
         "design": ["design", "--model", f["model"], "--degree", "1", "--out", out],
-        "sweep": ["sweep", "--gains", f["gains"], "--grid", "2", "--steps", "3",
-                  "--extent", "0.1", *common, "--out", out],  # fmt: skip
-        "tune": ["tune", "--model", f["model"], "--train", "1", "--test", "1",
-                 "--iterations", "1", "--steps", "3", "--extent", "0.1", *common,
-                 "--out", out],  # fmt: skip
+        "sweep": [
+            "sweep",
+            "--gains",
+            f["gains"],
+            "--grid",
+            "2",
+            "--steps",
+            "3",
+            "--extent",
+            "0.1",
+            *common,
+            "--out",
+            out,
+        ],
+        "tune": [
+            "tune",
+            "--model",
+            f["model"],
+            "--train",
+            "1",
+            "--test",
+            "1",
+            "--iterations",
+            "1",
+            "--steps",
+            "3",
+            "--extent",
+            "0.1",
+            *common,
+            "--out",
+            out,
+        ],
     }[command]
 
 
-INPUT_FLAG = {"simulate": "--inputs", "identify": "--data", "design": "--model",
-              "sweep": "--gains", "tune": "--model"}  # fmt: skip
-INPUT_FILE = {"simulate": "npz_inputs", "identify": "data", "design": "model",
-              "sweep": "gains", "tune": "model"}  # fmt: skip
+INPUT_FLAG = {
+    "simulate": "--inputs",
+    "identify": "--data",
+    "design": "--model",
+    "sweep": "--gains",
+    "tune": "--model",
+}
+INPUT_FILE = {
+    "simulate": "npz_inputs",
+    "identify": "data",
+    "design": "model",
+    "sweep": "gains",
+    "tune": "model",
+}
 
 
 def check_output(path: Path):
@@ -1122,17 +1426,22 @@ def _stubs(record: dict):
         mock.patch.object(jaxcmsd, name, stop(name))
         for name in ("simulate_plant", "sweep", "tune_qr", "identify")
     ] + [
-        mock.patch.object(jaxcmsd, "paper_input", sized("paper_input",
-                                                        jaxcmsd.paper_input, 0)),
-        mock.patch.object(jaxcmsd, "initial_state_grid",
-                          sized("initial_state_grid", jaxcmsd.initial_state_grid, 1,
-                                2)),
-        mock.patch.object(jaxcmsd, "sample_initial_states",
-                          sized("sample_initial_states",
-                                jaxcmsd.sample_initial_states, 1)),
+        mock.patch.object(
+            jaxcmsd, "paper_input", sized("paper_input", jaxcmsd.paper_input, 0)
+        ),
+        mock.patch.object(
+            jaxcmsd,
+            "initial_state_grid",
+            sized("initial_state_grid", jaxcmsd.initial_state_grid, 1, 2),
+        ),
+        mock.patch.object(
+            jaxcmsd,
+            "sample_initial_states",
+            sized("sample_initial_states", jaxcmsd.sample_initial_states, 1),
+        ),
         mock.patch.object(jaxcmsd, "LQRDesign", design),
         mock.patch.object(jaxcmsd.paper, "reproduce", stop("reproduce")),
-    ]  # fmt: skip
+    ]
 
 
 def run_until_work(argv):
@@ -1153,22 +1462,63 @@ def run_until_work(argv):
 # (>= the "huge" floor) must be refused from the arguments (issue 12, Build 4); the
 # exact limits are the CLI's, anything between a small valid value and the floor may
 # go either way.
-TEXTS = ["1", "2", "3", "0", "-1", "2.5", "nan", "inf", "-inf", "1e-300", "1e308",
-         "0.2", "100000", "1000000000000", "99999999999999999999999", "1_0",
-         "x"]  # fmt: skip
-COUNTS = {"--samples": 10**10, "--grid": 10**5, "--random": 10**9,
-          "--steps": 10**10, "--train": 10**9, "--test": 10**9, "--degree": 40,
-          "--iterations": 10**9}
+TEXTS = [
+    "1",
+    "2",
+    "3",
+    "0",
+    "-1",
+    "2.5",
+    "nan",
+    "inf",
+    "-inf",
+    "1e-300",
+    "1e308",
+    "0.2",
+    "100000",
+    "1000000000000",
+    "99999999999999999999999",
+    "1_0",
+    "x",
+]
+COUNTS = {
+    "--samples": 10**10,
+    "--grid": 10**5,
+    "--random": 10**9,
+    "--steps": 10**10,
+    "--train": 10**9,
+    "--test": 10**9,
+    "--degree": 40,
+    "--iterations": 10**9,
+}
 POSITIVE = ("--dt", "--extent", "--learning-rate")
 OPTIONS = {
     "simulate": ["--dt", "--seed", "--samples", "--x0"],
     "identify": ["--structure"],
     "design": ["--degree", "--q-diag", "--r-diag"],
-    "sweep": ["--grid", "--random", "--steps", "--dt", "--extent", "--u-max", "--seed",
-              "--coords"],
-    "tune": ["--train", "--test", "--iterations", "--learning-rate", "--steps", "--dt",
-             "--extent", "--u-max", "--seed", "--degree"],
-}  # fmt: skip
+    "sweep": [
+        "--grid",
+        "--random",
+        "--steps",
+        "--dt",
+        "--extent",
+        "--u-max",
+        "--seed",
+        "--coords",
+    ],
+    "tune": [
+        "--train",
+        "--test",
+        "--iterations",
+        "--learning-rate",
+        "--steps",
+        "--dt",
+        "--extent",
+        "--u-max",
+        "--seed",
+        "--degree",
+    ],
+}
 
 
 def must_refuse(flag: str, text: str) -> bool:
@@ -1212,11 +1562,24 @@ def test_cli_options_are_checked_before_the_work(files, command, data):
     values are refused (one line, exit 2) before any work starts; never a
     traceback."""
     flag = data.draw(st.sampled_from(OPTIONS[command]))
-    text = data.draw(st.sampled_from(TEXTS + (["unique:0:0", "unique:2:x", "paper",
-                                               "unique:6:0", "0,1", "0,0", "1,-1"]
-                                              if flag in ("--structure", "--coords",
-                                                          "--x0", "--q-diag",
-                                                          "--r-diag") else [])))
+    text = data.draw(
+        st.sampled_from(
+            TEXTS
+            + (
+                [
+                    "unique:0:0",
+                    "unique:2:x",
+                    "paper",
+                    "unique:6:0",
+                    "0,1",
+                    "0,0",
+                    "1,-1",
+                ]
+                if flag in ("--structure", "--coords", "--x0", "--q-diag", "--r-diag")
+                else []
+            )
+        )
+    )
     with _tmp() as d:
         out = d / ("out.json" if command in ("sweep", "tune") else "out.npz")
         argv = set_option(base_argv(command, files, out), flag, text)
@@ -1231,9 +1594,18 @@ def test_cli_options_are_checked_before_the_work(files, command, data):
 
 
 @budget(12)
-@given(st.sampled_from(["--tuning-train", "--tuning-test", "--tuning-iterations",
-                        "--tuning-seeds", "--tuning-learning-rate"]),
-       st.sampled_from(TEXTS))  # fmt: skip
+@given(
+    st.sampled_from(
+        [
+            "--tuning-train",
+            "--tuning-test",
+            "--tuning-iterations",
+            "--tuning-seeds",
+            "--tuning-learning-rate",
+        ]
+    ),
+    st.sampled_from(TEXTS),
+)
 def test_cli_reproduce_checks_its_sizes_first(flag, text):
     """`reproduce` (stubbed): a bad size is refused before the study starts."""
     with _tmp() as d:
@@ -1246,8 +1618,11 @@ def test_cli_reproduce_checks_its_sizes_first(flag, text):
         if flag == "--tuning-learning-rate":
             bad = not (np.isfinite(value) and value > 0)
         else:
-            bad = not (value.is_integer() and 1 <= value < 10**9) if np.isfinite(
-                value) else True  # fmt: skip
+            bad = (
+                not (value.is_integer() and 1 <= value < 10**9)
+                if np.isfinite(value)
+                else True
+            )
         if bad:
             assert code == 2, f"reproduce {flag} {text}: not refused ({code})"
 
@@ -1285,11 +1660,22 @@ def csv_rows(draw_values, m):
 
 @budget(12)
 @given(
-    st.lists(st.lists(st.floats(-1, 1), min_size=2, max_size=2), min_size=1,
-             max_size=5),
-    st.sampled_from(["none", "header", "trailing_letter", "trailing_comma", "nul",
-                     "bom", "underscore", "bom_header"]),
-)  # fmt: skip
+    st.lists(
+        st.lists(st.floats(-1, 1), min_size=2, max_size=2), min_size=1, max_size=5
+    ),
+    st.sampled_from(
+        [
+            "none",
+            "header",
+            "trailing_letter",
+            "trailing_comma",
+            "nul",
+            "bom",
+            "underscore",
+            "bom_header",
+        ]
+    ),
+)
 def test_cli_csv_inputs(rows, first):
     """`simulate --inputs u.csv` on the CMSD (m = 2), with the first line malformed:
     refused with one line, or every data row read (the stubbed simulation sees

@@ -19,6 +19,8 @@ import time
 import zipfile
 from pathlib import Path
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_cli_commands import _run
@@ -254,13 +256,15 @@ def test_saving_nan_or_inf_is_refused_naming_the_array(tmp_path, what):
             "K2",
         )
     elif what == "model":
-        A = [np.eye(4), np.zeros((4, 16))]
-        A[1][0, 3] = np.inf
-        save, value, name = (
-            jaxcmsd.save_model,
-            jaxcmsd.PolynomialModel(A, [np.ones((4, 2))]),
-            "A2",
+        # PolynomialModel refuses a concrete inf itself; one put in afterwards (as a
+        # traced estimate could be) must still not be saved.
+        model = jaxcmsd.PolynomialModel(
+            [np.eye(4), np.zeros((4, 16))], [np.ones((4, 2))]
         )
+        bad = eqx.tree_at(
+            lambda m: m.A[1], model, jnp.zeros((4, 16)).at[0, 3].set(np.inf)
+        )
+        save, value, name = (jaxcmsd.save_model, bad, "A2")
     else:
         states = np.zeros((6, 4))
         states[2, 1] = np.nan

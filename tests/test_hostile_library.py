@@ -344,3 +344,97 @@ def test_tune_qr_refuses_starting_weights_without_a_design(weights, match):
     with pytest.raises(ValueError, match=match):
         jc.tune_qr(design, jc.quadratic_cost(DT), weights, optax.adam(0.1), train,
                    n_steps=5, dt=DT, iterations=1, progress=False)  # fmt: skip
+
+
+# --- Found by the fuzz harness (tests/test_fuzz.py), beyond the list -------
+
+
+def test_integer_data_in_a_dataset_become_floats_and_keep_dt():
+    # An int32 dataset used to cast dt = 0.01 to the int 0 (and inf to an
+    # OverflowError).
+    data = jc.Dataset(np.ones((11, 2), np.int32), np.ones((10, 1), np.int32), DT)
+    assert jnp.issubdtype(data.states.dtype, jnp.floating)
+    assert jnp.issubdtype(data.inputs.dtype, jnp.floating)
+    assert float(data.dt) == DT
+    with pytest.raises(ValueError, match="dt must be positive and finite"):
+        jc.Dataset(np.ones((11, 2), np.int32), np.ones((10, 1), np.int32), np.inf)
+
+
+def test_vaf_of_a_constant_column_is_its_limit_not_nan():
+    y = np.stack([np.linspace(0.0, 1.0, 20), np.full(20, 3.0)], axis=1)
+    exact = np.asarray(jc.vaf(y, y))
+    off = np.asarray(jc.vaf(y, y + np.stack([np.zeros(20), np.sin(np.arange(20))], 1)))
+    np.testing.assert_array_equal(exact, [100.0, 100.0])
+    assert off[0] == 100.0 and off[1] == 0.0
+
+
+def test_metrics_refuse_non_finite_or_empty_data():
+    y = jnp.ones((5, 2))
+    with pytest.raises(ValueError, match="y_hat must be finite"):
+        jc.mse(y, y.at[1, 1].set(jnp.nan))
+    with pytest.raises(ValueError, match="no samples"):
+        jc.vaf(np.ones((0, 2)), np.ones((0, 2)))
+    with pytest.raises(RUNTIME_ERRORS, match="y must be finite"):
+        jax.block_until_ready(jax.jit(jc.vaf)(y.at[0, 0].set(np.nan), y))
+
+
+def test_a_model_or_a_discretisation_with_no_states_is_refused():
+    with pytest.raises(ValueError, match="n >= 1"):
+        jc.PolynomialModel([np.zeros((0, 0))], [np.zeros((0, 1))])
+    with pytest.raises(ValueError, match="n >= 1"):
+        # Under jit the dt check on an empty result was compiled away.
+        jax.jit(jc.zoh_discretise)(np.zeros((0, 0)), np.zeros((0, 1)), 0.0)
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.bool_, np.complex64])
+def test_initial_states_must_be_floating(dtype):
+    with pytest.raises(ValueError, match="dtype must be a floating dtype"):
+        jc.initial_state_grid(1.0, 3, dtype)
+    with pytest.raises(ValueError, match="dtype must be a floating dtype"):
+        jc.sample_initial_states(jax.random.key(0), 3, 1.0, dtype)
+
+
+@pytest.mark.parametrize(
+    "call, match",
+    [
+        (lambda: jc.paper_input(10**12), "paper_input: n_samples=10"),
+        (lambda: jc.prbs(jax.random.key(0), 10**12), "prbs: n_samples=10"),
+        (lambda: jc.kron_power(jnp.zeros(4), 40), "kron_power: i=40"),
+        (lambda: jc.initial_state_grid(1.0, 10**7), "initial_state_grid: n_grid="),
+        (
+            lambda: jc.sample_initial_states(jax.random.key(0), 10**12),
+            "sample_initial_states: n=",
+        ),
+        (
+            lambda: jc.rollout_model(
+                _model(), jc.LinearController(jnp.zeros((2, 4))), X0, 10**12
+            ),
+            "rollout_model: n_steps=",
+        ),
+        (
+            lambda: jc.kronecker_gains(_model(), jnp.zeros((2, 4)), 40),
+            "kronecker_gains: degree=40",
+        ),
+    ],
+    ids=["paper_input", "prbs", "kron_power", "grid", "sample", "rollout", "gains"],
+)
+def test_sizes_beyond_memory_are_refused_before_allocating(call, match):
+    # Traced only: nothing is allocated, the refusal comes from the sizes alone.
+    with pytest.raises(ValueError, match=match + ".*more than the .* of memory"):
+        jax.eval_shape(call)
+
+
+def test_an_empty_sweep_is_refused_and_summarise_never_gives_nan_rates():
+    empty = jc.Scenarios(jnp.zeros((0, 4)), _model())
+    with pytest.raises(ValueError, match="scenarios holds no initial states"):
+        jc.sweep(jc.LinearController(jnp.zeros((2, 4))), empty, 3, devices=1)
+    result = jc.sweep(
+        jc.LinearController(jnp.zeros((2, 4))),
+        jc.Scenarios(X0[None], _model()),
+        3,
+        devices=1,
+    )
+    summary = jc.summarise(result)
+    assert np.isfinite(summary["success_rate"]) and np.isfinite(summary["failure_rate"])
+    with pytest.raises(ValueError, match="no runs"):
+        jc.summarise(jax.tree.map(lambda a: a[:0], result))

@@ -33,8 +33,9 @@ class UserError(Exception):
 # --- Load limits ---------------------------------------------------------------------
 # The largest sizes the command line accepts, checked from the arguments (and the
 # shapes in a file's header) before anything is allocated, so that a typo cannot
-# exhaust the machine's memory. The library has no such limits: past them, call it
-# from Python (`jaxcmsd.sweep` runs large batches in chunks).
+# exhaust the machine's memory. The library has no fixed limits (it refuses only an
+# array larger than the device's memory): past them, call it from Python
+# (`jaxcmsd.sweep` runs large batches in chunks).
 
 #: ``simulate``: samples N (``--samples``, or the rows of ``--inputs``).
 MAX_SAMPLES = 1_000_000
