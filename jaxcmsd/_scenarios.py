@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import check_fits, checked, floating_dtype
+from ._custom_types import check_fits, checked, floating_dtype, is_concrete
 from ._model import PolynomialModel
 from ._system import (
     AbstractSystem,
@@ -126,6 +126,15 @@ class Scenarios(eqx.Module):
         n, _ = plant_dims(plant)
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
+        if is_concrete(x0s):
+            # Said here, naming the rows: inside the vmapped runs the same check
+            # could only abort the whole batch without saying which member.
+            bad = np.nonzero(~np.all(np.isfinite(np.asarray(x0s)), axis=1))[0]
+            if bad.size:
+                raise ValueError(
+                    f"x0s is not finite in {bad.size} of {x0s.shape[0]} rows (the "
+                    f"first: {bad[:5].tolist()})"
+                )
         if per_scenario_plant is not None and not isinstance(per_scenario_plant, bool):
             raise ValueError(
                 f"per_scenario_plant must be None, True or False, got "

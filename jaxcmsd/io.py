@@ -351,7 +351,16 @@ def read_npz(path, *, max_bytes: int | None = None) -> dict:
                         )
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+    except (
+        OSError,
+        ValueError,
+        EOFError,
+        zipfile.BadZipFile,
+        zlib.error,
+        # A damaged zip directory can claim an unknown method or encryption.
+        NotImplementedError,
+        RuntimeError,
+    ) as e:
         raise ValueError(f"{path}: not a readable .npz file ({e})") from None
 
 

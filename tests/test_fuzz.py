@@ -466,6 +466,16 @@ def dare_check(a, b, q, r):
             ref = scipy.linalg.solve_discrete_are(a, b, q, r)
         except (ValueError, np.linalg.LinAlgError):
             return
+        # SciPy's Schur method can return a wrong "solution" for a nearly rank
+        # deficient B (found by the nightly profile: A = 0, where X = Q exactly, and
+        # SciPy gave an asymmetric X off by 680); it is the reference only where it
+        # solves the DARE itself.
+        k_ref = np.linalg.solve(r + b.T @ ref @ b, b.T @ ref @ a)
+        res_ref = a.T @ ref @ a - a.T @ ref @ b @ k_ref + q - ref
+        if np.max(np.abs(res_ref)) > 1e-8 * (
+            1 + np.max(np.abs(ref))
+        ) or not np.allclose(ref, ref.T):
+            return
         close(x, ref, max(eps, 1e-6), "X against scipy.linalg.solve_discrete_are")
 
     return check
@@ -608,6 +618,11 @@ WEIGHT_CASES = st.sampled_from(
 )
 
 
+# The weight cases that are a valid rollout cost (Q, R finite, symmetric, PSD); an
+# LQR design needs R positive definite as well, so only "ok" is valid for it.
+COST_OK = ("ok", "r_zero")
+
+
 def weights(case, n, m, dtype):
     q, r = np.eye(n, dtype=dtype), 0.01 * np.eye(m, dtype=dtype)
     if case == "r_neg":
@@ -727,7 +742,8 @@ def test_rollout_model(case, n_steps, data):
     x0 = data.draw(arrays((2,), np.float64))
     k = data.draw(arrays((1, 2), np.float64))
     q, r = weights(case, 2, 1, np.float64)
-    valid = case == "ok" and isinstance(n_steps, int) and n_steps >= 1
+    # A cost needs Q, R positive semi-definite only: R = 0 (inputs free) is valid.
+    valid = case in COST_OK and isinstance(n_steps, int) and n_steps >= 1
     assert_rule(
         jaxcmsd.rollout_model,
         _MODEL,
@@ -761,7 +777,7 @@ def test_rollout_plant(case, dt, data):
         integrator=_FIXED,
         names=("Q", "R", "x0", "dt", "K"),
         flagged=lambda o: jaxcmsd.run_failed(int(o.status)),
-        invalid=case != "ok" or not dt_valid(dt) or not finite(x0),
+        invalid=case not in COST_OK or not dt_valid(dt) or not finite(x0),
         check=rollout_cost_check(q, r),
     )
 

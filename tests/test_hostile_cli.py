@@ -301,6 +301,7 @@ LIMIT_CASES = [
     ("design --model {m} --degree 40 --out {o}", "--degree 40: gains of"),
     ("tune --model {m} --degree 40 --out {o}", "--degree 40: gains of"),
     ("tune --model {m} --train 100000 --test 1 --out {o}", "100,001 runs"),
+    ("tune --model {m} --iterations 1000000000000 --out {o}", "--iterations 10"),
     ("simulate --multisine --samples 2000000 --out {o}", "--samples 2000000"),
     ("simulate --system chain:100000 --multisine --out {o}", "200000 states"),
     ("identify --data {d} --structure unique:40:1 --out {o}", "unique:40:1: a model"),
@@ -339,6 +340,10 @@ def test_reproduce_arguments_are_checked_before_any_stage(tmp_path, no_work):
     _user_error(["reproduce", "--out", out, "--tuning-train", "0"], "must be >= 1")
     _user_error(
         ["reproduce", "--out", out, "--tuning-test", "1000000"], "1,000,000 runs"
+    )
+    _user_error(
+        ["reproduce", "--out", out, "--tuning-iterations", "1000000000000"],
+        "1,000,000,000,000 iterations: more than",
     )
     assert not out.exists()
     with pytest.raises(ValueError, match="tuning_learning_rate must be a finite"):
@@ -568,3 +573,33 @@ def test_ctrl_c_during_a_sweep_is_one_line_exit_130(files, tmp_path):
     assert proc.returncode == 130, err
     assert err.strip() == "jaxcmsd sweep: interrupted", err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("damage", ["unknown-method", "encrypted"])
+def test_a_zip_claiming_an_unknown_method_or_encryption_is_a_clear_error(
+    tmp_path, damage
+):
+    # Found by the fuzz harness's nightly profile: one flipped bit in the zip
+    # directory made loading raise NotImplementedError or RuntimeError.
+    path = tmp_path / "g.npz"
+    jaxcmsd.save_gains(path, (np.ones((2, 4)),))
+    blob = bytearray(path.read_bytes())
+    for signature, flags_at, method_at in (
+        (b"PK\x03\x04", 6, 8),
+        (b"PK\x01\x02", 8, 10),
+    ):
+        start = 0
+        while (i := blob.find(signature, start)) >= 0:
+            if damage == "encrypted":
+                blob[i + flags_at] |= 1
+            else:
+                blob[i + method_at : i + method_at + 2] = (99).to_bytes(2, "little")
+            start = i + 4
+    path.write_bytes(bytes(blob))
+    for load in (jaxcmsd.load_gains, jaxcmsd.read_header, jaxcmsd.io.load_npz):
+        with pytest.raises(ValueError, match=f"{path}: not a readable .npz file"):
+            load(path)
+    _user_error(
+        ["sweep", "--gains", path, "--grid", "2", "--out", tmp_path / "s.json"],
+        "not a readable",
+    )

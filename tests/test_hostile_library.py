@@ -438,3 +438,24 @@ def test_an_empty_sweep_is_refused_and_summarise_never_gives_nan_rates():
     assert np.isfinite(summary["success_rate"]) and np.isfinite(summary["failure_rate"])
     with pytest.raises(ValueError, match="no runs"):
         jc.summarise(jax.tree.map(lambda a: a[:0], result))
+
+
+def test_an_lqr_design_with_an_indefinite_q_fails_the_design():
+    # With A = 0 the DARE has the stabilising solution X = Q even for Q = -I; that is
+    # no LQR design (its cost can be negative), so the design is flagged.
+    model = jc.PolynomialModel([jnp.zeros((1, 1))], [jnp.full((1, 1), 0.5)])
+    for q in (-jnp.eye(1), jnp.array([[jnp.nan]])):
+        gains, ok = jc.LQRDesign(model, 1).gains(q, jnp.eye(1))
+        assert not bool(ok) and np.all(np.asarray(gains[0]) == 0)
+        assert int(jc.LQRDesign(model, 1)(q, jnp.eye(1)).status) == jc.DESIGN_FAILED
+    _, ok = jc.LQRDesign(model, 1).gains(jnp.zeros((1, 1)), jnp.eye(1))
+    assert bool(ok)  # Q = 0 is positive semi-definite: a valid (trivial) design
+
+
+def test_non_finite_initial_states_are_named_by_row():
+    x0s = np.zeros((10, 4))
+    x0s[3, 1], x0s[7, 0] = np.nan, np.inf
+    with pytest.raises(
+        ValueError, match=r"x0s is not finite in 2 of 10 rows.*\[3, 7\]"
+    ):
+        jc.Scenarios(x0s, _model())

@@ -428,10 +428,15 @@ def _reproduce(args) -> int:
         if name in sizes:
             raise UserError(f"--{name.replace('_', '-')} {rest}") from None
         raise UserError(str(e)) from None
-    for name in ("tuning_train", "tuning_test"):
+    for name, maximum, unit in (
+        ("tuning_train", _args.MAX_RUNS, "runs"),
+        ("tuning_test", _args.MAX_RUNS, "runs"),
+        ("tuning_iterations", _args.MAX_ITERATIONS, "iterations"),
+        ("tuning_seeds", _args.MAX_SEEDS, "seeds"),
+    ):
         value = getattr(config, name)
         flag = f"--{name.replace('_', '-')}"
-        _args.limit(value, _args.MAX_RUNS, f"{flag} {value}: {value:,} runs")
+        _args.limit(value, maximum, f"{flag} {value}: {value:,} {unit}")
     reproduce(out, config)
     return 0
 

@@ -53,6 +53,11 @@ MAX_VALUES = 100_000_000
 #: CMSD: r <= 10); ``identify --structure unique:D:I``: the entries of A_1..A_D,
 #: B_0..B_I.
 MAX_ENTRIES = 10_000_000
+#: ``tune --iterations``, ``reproduce --tuning-iterations``: optimizer steps (each is
+#: a whole batch of closed loops, and the history keeps every one).
+MAX_ITERATIONS = 100_000
+#: ``reproduce --tuning-seeds``: tuning runs per objective.
+MAX_SEEDS = 1_000
 #: Seeds of ``jax.random.key``: ``0 <= SEED < 2**32``.
 MAX_SEED = 2**32
 
@@ -64,7 +69,8 @@ BEYOND = (
 
 LIMITS_HELP = (
     f"load limits: samples <= {MAX_SAMPLES:,}, states <= {MAX_STATES:,}, steps <= "
-    f"{MAX_STEPS:,}, runs <= {MAX_RUNS:,}, runs x steps and samples x states <= "
+    f"{MAX_STEPS:,}, runs <= {MAX_RUNS:,}, iterations <= {MAX_ITERATIONS:,}, "
+    f"runs x steps and samples x states <= "
     f"{MAX_VALUES:,}, entries of the gains or model arrays <= {MAX_ENTRIES:,}, "
     "0 <= seed < 2**32; input files <= 1 GiB uncompressed (JAXCMSD_MAX_FILE_BYTES)"
 )

@@ -600,7 +600,11 @@ def tune_command(args) -> int:
     degree = _at_least(args.degree, 1, "--degree")
     n_train = _at_least(args.train, 1, "--train")
     n_test = _at_least(args.test, 1, "--test")
-    iterations = _at_least(args.iterations, 0, "--iterations")
+    iterations = _args.limit(
+        _at_least(args.iterations, 0, "--iterations"),
+        _args.MAX_ITERATIONS,
+        f"--iterations {args.iterations}",
+    )
     lr = _positive(args.learning_rate, "--learning-rate")
     n_steps = _limit_steps(args.steps)
     dt = _positive(args.dt, "--dt")
