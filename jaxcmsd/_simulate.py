@@ -22,7 +22,6 @@ and one explicit switch to a fixed step (`Integrator.fixed_step()`).
 """
 
 from collections.abc import Callable
-from numbers import Real
 
 import diffrax
 import equinox as eqx
@@ -31,6 +30,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._custom_types import positive_finite
 from ._system import AbstractSystem, as_parameters
 
 _DEFAULT_TOLERANCES = {
@@ -167,15 +167,11 @@ def check_state(x0, n: int, name: str = "x0"):
 
 
 def check_dt(dt):
-    """A scalar `dt` (trace time), positive if concrete."""
+    """A scalar `dt` (trace time), positive and finite if concrete (a traced one is
+    checked by `prepared`)."""
     if dt is None:
         raise ValueError("dt (sample time) is required for sampled inputs")
-    if isinstance(dt, Real) and not dt > 0:
-        raise ValueError(f"dt must be positive, got {dt}")
-    dt = jnp.asarray(dt)
-    if dt.shape != ():
-        raise ValueError(f"dt must be a scalar, got shape {dt.shape}")
-    return dt
+    return positive_finite(dt, "dt")
 
 
 def prepared(system, x0, dt, dtype):
@@ -185,7 +181,9 @@ def prepared(system, x0, dt, dtype):
     x0 = check_finite(x0.astype(dtype), "x0")
     if dt is not None:
         dt = dt.astype(dtype)
-        dt = eqx.error_if(dt, ~(dt > 0), "dt must be positive and finite")
+        dt = eqx.error_if(
+            dt, ~(jnp.isfinite(dt) & (dt > 0)), "dt must be positive and finite"
+        )
     return system, x0, dt
 
 
