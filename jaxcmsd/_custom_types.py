@@ -69,10 +69,19 @@ def checked(value, bad, message: str, dtype=None):
     # Evaluated now even inside a jit trace, where operations on a closed-over
     # constant would otherwise give tracers.
     with jax.ensure_compile_time_eval():
-        x = jnp.asarray(value, dtype)
+        try:
+            x = jnp.asarray(value, dtype)
+        except OverflowError:  # a Python int beyond int64: as a float
+            x = jnp.asarray(np.asarray(value, dtype or float))
         failed = bool(bad(x))
     if failed:
-        raise ValueError(f"{message}, got {_shown(np.asarray(x))}")
+        # The value as given where NumPy can read it (a cast to `dtype` may have
+        # made it inf).
+        try:
+            shown = np.asarray(value)
+        except Exception:
+            shown = np.asarray(x)
+        raise ValueError(f"{message}, got {_shown(shown)}")
     return x
 
 

@@ -195,6 +195,19 @@ def _check_extent(extent, k: int):
     return jnp.broadcast_to(e, (k,))
 
 
+def _representable(extent, dtype):
+    """`extent` in `dtype`, checked small enough that the box's width ``2 extent``
+    is finite (``uniform(-e, e)`` and ``linspace(-e, e)`` compute it)."""
+    big = float(jnp.finfo(dtype).max) / 4
+    return checked(
+        extent,
+        lambda e: ~jnp.all(e.astype(float) <= big),
+        f"extent must be at most {big:.3g} in {jnp.dtype(dtype).name} (the box's "
+        "width must be finite)",
+        dtype,
+    )
+
+
 def initial_state_grid(
     extent, n_grid: int, dtype=None, *, n_states: int = 4, coords=(0, 2)
 ):
@@ -221,6 +234,7 @@ def initial_state_grid(
         (n_grid ** len(coords), n_states),
         dtype,
     )
+    extent = _representable(extent, dtype)
     # linspace(-e, e, 1) would be the corner -e; one point belongs at the centre.
     axes = [
         jnp.linspace(-e, e, n_grid, dtype=dtype) if n_grid > 1 else jnp.zeros(1, dtype)
@@ -245,7 +259,7 @@ def sample_initial_states(
     extent = _check_extent(extent, len(coords))
     dtype = floating_dtype(dtype)
     check_fits(f"sample_initial_states: n={n}", (n, n_states), dtype)
-    extent = extent.astype(dtype)
+    extent = _representable(extent, dtype)
     x = jax.random.uniform(key, (n, len(coords)), dtype, -extent, extent)
     return _embed(x, n_states, coords)
 

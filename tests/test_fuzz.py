@@ -452,15 +452,19 @@ def dare_check(a, b, q, r):
     a, b, q, r = (np.asarray(v, np.float64) for v in (a, b, q, r))
 
     def check(x):
+        # The tolerance of the dtype computed in (float32 problems are solved in
+        # float32), taken before the comparison in float64.
+        eps = 1e4 * tol(np.asarray(x).dtype)
         x = np.asarray(x, np.float64)
-        eps = 1e4 * tol(x.dtype if x.dtype != np.float64 else np.float64)
         if a.shape[0] == 0:
             assert x.shape == (0, 0)
             return
         k = np.linalg.solve(r + b.T @ x @ b, b.T @ x @ a)
         residual = a.T @ x @ a - a.T @ x @ b @ k + q - x
         scale = 1 + np.max(np.abs(x))
-        assert np.max(np.abs(residual)) <= 1e-6 * scale * (1 + np.max(np.abs(a)) ** 2)
+        assert np.max(np.abs(residual)) <= max(eps, 1e-6) * scale * (
+            1 + np.max(np.abs(a)) ** 2
+        )
         assert np.max(np.abs(np.linalg.eigvals(a - b @ k))) < 1
         try:
             ref = scipy.linalg.solve_discrete_are(a, b, q, r)
@@ -1393,7 +1397,8 @@ def test_cli_corrupted_input_files(files, command, how, data):
     with _tmp() as d:
         source = files[INPUT_FILE[command]]
         bad = d / source.name
-        other = files["gains" if command in ("identify", "design", "tune") else "data"]
+        # A saved result of another kind (a dataset is a valid --inputs of simulate).
+        other = files["data" if command == "sweep" else "gains"]
         blob = (other if how == "wrong_kind" else source).read_bytes()
         bad.write_bytes(corrupt(blob, how, data))
         before = bad.read_bytes()

@@ -603,3 +603,23 @@ def test_a_zip_claiming_an_unknown_method_or_encryption_is_a_clear_error(
         ["sweep", "--gains", path, "--grid", "2", "--out", tmp_path / "s.json"],
         "not a readable",
     )
+
+
+def test_an_unused_seed_is_still_checked(files, tmp_path, no_work):
+    _user_error(
+        f"sweep --gains {files / 'gains.npz'} --grid 2 --seed 99999999999999999999999 "
+        f"--out {tmp_path / 's.json'}".split(),
+        r"--seed 99999999999999999999999: must be in \[0, 2\*\*32\)",
+    )
+
+
+def test_a_value_only_the_library_can_judge_is_one_line(files, tmp_path):
+    # --extent 1e308 passes the CLI's own checks (finite, > 0); the library refuses
+    # the box (its width overflows), and that is one line, not a traceback.
+    text = _user_error(
+        f"sweep --gains {files / 'gains.npz'} --random 2 --steps 2 --extent 1e308 "
+        f"--out {tmp_path / 's.json'}".split(),
+        "extent must be at most",
+    )
+    assert "Traceback" not in text
+    assert not (tmp_path / "s.json").exists()

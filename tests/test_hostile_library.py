@@ -459,3 +459,16 @@ def test_non_finite_initial_states_are_named_by_row():
         ValueError, match=r"x0s is not finite in 2 of 10 rows.*\[3, 7\]"
     ):
         jc.Scenarios(x0s, _model())
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_an_extent_whose_box_overflows_is_refused(dtype):
+    # Found by the nightly fuzz profile: uniform(-e, e) and linspace(-e, e) compute
+    # 2 e, which is inf for e = 1e308, and the states came out non-finite.
+    big = 1e308 if dtype == jnp.float64 else 1e38
+    with pytest.raises(ValueError, match="extent must be at most .* box's width"):
+        jc.sample_initial_states(jax.random.key(0), 3, big, dtype)
+    with pytest.raises(ValueError, match="extent must be at most .* box's width"):
+        jc.initial_state_grid(big, 3, dtype)
+    x0s = jc.sample_initial_states(jax.random.key(0), 3, big / 10, dtype)
+    assert np.all(np.isfinite(np.asarray(x0s)))

@@ -15,9 +15,13 @@ from files to files, on the paper's CMSD or any shipped system (``--system``):
 """
 
 import argparse
+import os
 import sys
 import textwrap
 from pathlib import Path
+
+import equinox as eqx
+import jax
 
 from jaxcmsd.io import check_writable
 
@@ -464,3 +468,22 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 2
+    except (ValueError, eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError) as e:
+        # The last line of defence: the commands check their arguments first, but a
+        # value only the library can judge (it names the argument) is still one
+        # line, not a traceback. JAXCMSD_TRACEBACK=1 shows the traceback.
+        if os.environ.get("JAXCMSD_TRACEBACK"):
+            raise
+        print(f"jaxcmsd {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+
+
+def _one_line(error: Exception) -> str:
+    """The message of a library error on one line (for a run-time check, the
+    message given to `eqx.error_if`, without JAX's explanation around it)."""
+    text = str(error)
+    marker = "EquinoxRuntimeError: "
+    if marker in text:
+        text = text[text.index(marker) + len(marker) :]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__

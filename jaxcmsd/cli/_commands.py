@@ -488,13 +488,13 @@ def design_command(args) -> int:
 
 def _n_runs(args, n_steps: int) -> int:
     """The runs of ``--grid N`` (N * N) or ``--random N``, within the load limits."""
+    _args.seed(args.seed)  # checked even where unused: a typo is still a typo
     if args.grid is not None:
         n = _at_least(args.grid, 1, "--grid")
         runs, what = n * n, f"--grid {n}: {n * n:,} runs"
     else:
         runs = _at_least(args.random, 1, "--random")
         what = f"--random {runs}: {runs:,} runs"
-        _args.seed(args.seed)
     _args.limit(runs, _args.MAX_RUNS, what)
     _args.limit(runs * n_steps, _args.MAX_VALUES, f"{what} x {n_steps:,} steps")
     return runs
