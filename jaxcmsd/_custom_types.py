@@ -38,8 +38,8 @@ Times = Float[Array, "T"]
 
 
 def is_concrete(x) -> bool:
-    """Whether `x` has a value now (is not a JAX tracer)."""
-    return not isinstance(x, jax.core.Tracer)
+    """Whether `x` has a value now: no leaf of it (e.g. of a tuple) is a JAX tracer."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x))
 
 
 def _shown(x: np.ndarray) -> str:

@@ -34,6 +34,7 @@ which the tests check against a batch solve.
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -227,11 +228,13 @@ def _bad_rows(x):
 
 
 def _check_concrete_rows(x, name):
-    """Eager check (concrete arrays): `ValueError` naming the first bad sample. In
-    NumPy, so that it also runs on data closed over by a jitted function (on which
-    JAX operations would give tracers)."""
-    x = np.asarray(x)
-    bad = np.nonzero(~np.all(np.isfinite(x), axis=tuple(range(1, x.ndim))))[0]
+    """Eager check (concrete arrays): `ValueError` naming the first bad sample.
+    Evaluated now also on data closed over by a jitted function (on which JAX
+    operations would otherwise give tracers); a JAX array is reduced where it lives,
+    so only one boolean per sample comes back to the host."""
+    with jax.ensure_compile_time_eval():
+        rows = _bad_rows(jnp.asarray(x))
+    bad = np.nonzero(np.asarray(rows))[0]
     if bad.size:
         raise ValueError(
             f"{name} is not finite at sample {int(bad[0])} (and {bad.size - 1} more)"

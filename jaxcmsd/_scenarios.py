@@ -122,14 +122,19 @@ class Scenarios(eqx.Module):
     per_scenario_plant: bool = eqx.field(static=True)
 
     def __init__(self, x0s, plant, per_scenario_plant: bool | None = None):
+        # Asked of the argument as given: inside a jit trace even jnp.asarray of a
+        # closed-over array can give a tracer.
+        raw, concrete = x0s, is_concrete(x0s)
         x0s = jnp.asarray(x0s)
         n, _ = plant_dims(plant)
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
-        if is_concrete(x0s):
+        if concrete:
             # Said here, naming the rows: inside the vmapped runs the same check
             # could only abort the whole batch without saying which member.
-            bad = np.nonzero(~np.all(np.isfinite(np.asarray(x0s)), axis=1))[0]
+            with jax.ensure_compile_time_eval():
+                rows = ~jnp.all(jnp.isfinite(jnp.asarray(raw)), axis=1)
+            bad = np.nonzero(np.asarray(rows))[0]
             if bad.size:
                 raise ValueError(
                     f"x0s is not finite in {bad.size} of {x0s.shape[0]} rows (the "
@@ -187,6 +192,8 @@ def _embed(values, n_states, coords):
 
 def _check_extent(extent, k: int):
     what = f"extent must be positive and finite, a scalar or one per coordinate ({k},)"
+    if not is_concrete(extent):  # e.g. a tuple of tracers: one traced array
+        extent = jnp.asarray(extent)
     if np.shape(extent) not in ((), (k,)):
         raise ValueError(f"{what}, got shape {np.shape(extent)}")
     # `checked`, not `bool(...)`: also under jit (a traced extent gets a run-time

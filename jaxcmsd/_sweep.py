@@ -28,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
 
 from . import _status as st
+from ._custom_types import positive_finite
 from ._model import PolynomialModel
 from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
 from ._scenarios import Scenarios, initial_state_grid, plant_dims
@@ -47,7 +48,7 @@ def check_scenarios(scenarios, dt):
         raise ValueError("scenarios holds no initial states (x0s of shape (0, n))")
     if not isinstance(scenarios.plant, PolynomialModel) and dt is None:
         raise ValueError("dt (the sample time) is required to run the true plant")
-    return None if dt is None else jnp.asarray(dt)
+    return None if dt is None else positive_finite(dt, "dt")
 
 
 def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, integrator):

@@ -47,7 +47,9 @@ def check_weight(w, name: str, *, definite: bool = False, dtype=None):
     kind = "positive definite" if definite else "positive semi-definite"
     return checked(
         w,
-        lambda x: weight_is_bad(x, definite=definite),
+        # Compiled once per shape: eagerly, the factorisation's loop would be
+        # traced and compiled anew on every call (~75 ms).
+        lambda x: _weight_is_bad_jit(x, definite=definite),
         f"{name} must be finite, symmetric and {kind}",
         dtype,
     )
@@ -67,6 +69,9 @@ def weight_is_bad(w, *, definite: bool = False):
         | (jnp.max(jnp.abs(x - x.T)) > tol)
         | ~jnp.all(jnp.isfinite(low))
     )
+
+
+_weight_is_bad_jit = jax.jit(weight_is_bad, static_argnames="definite")
 
 
 def _float_param(x):

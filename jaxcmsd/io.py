@@ -7,16 +7,20 @@ What every write guarantees:
   ``.NAME.XXXXXXXX.jaxcmsd-tmp``, fsynced and moved into place with `os.replace`, so
   an interrupted run never leaves a half-written file under the final name.
 - **No leftovers.** An exception (``KeyboardInterrupt`` from Ctrl-C included), and
-  SIGTERM or SIGHUP arriving during the write (in the main thread), remove the
-  temporary file; the signal is then re-delivered, so the process ends as it would
-  have. Nothing can clean up after SIGKILL or a power cut: the next write to the same
-  destination removes that destination's temporary files older than
-  `STALE_TMP_SECONDS` (younger ones may belong to a write still running).
+  SIGTERM or SIGHUP arriving during the write (in the main thread, where their
+  handler is the default one), remove the temporary file; the signal is then
+  re-delivered, so the process ends as it would have. A handler the application
+  installed is left in place: it runs, and the write completes (or cleans up, if
+  the handler raises). Nothing can clean up after SIGKILL or a power cut: the next
+  write to the same destination removes that destination's temporary files (and
+  staging folders) older than `STALE_TMP_SECONDS` (younger ones may belong to a
+  write still running).
 - **Permissions as ``open(path, "w")``**: a new file gets ``0o666 & ~umask``; a file
   that is overwritten keeps its mode (as editors do).
-- **Several files together** (`write_together`): all are written to temporary names
-  first and moved into place only when every one of them was written, so a failure
-  leaves none of them (and an existing file keeps its old content).
+- **Several files together** (`write_together`): all are written into private
+  staging folders first and moved into place only when every one of them was
+  written, so a failure leaves none of them (and an existing file keeps its old
+  content).
 
 What every read guarantees (`read_npz`, `load_npz`): no pickle, and no archive is
 decompressed beyond `max_file_bytes()` (1 GiB by default, or the environment
@@ -29,6 +33,7 @@ import contextlib
 import json
 import os
 import re
+import shutil
 import signal
 import stat
 import tempfile
@@ -121,7 +126,8 @@ def _tmp_pattern(path: Path) -> re.Pattern:
 
 
 def _remove_stale_tmp(path: Path) -> None:
-    """Remove the temporary files of `path` left by writes killed long ago."""
+    """Remove the temporary files (and `write_together`'s staging folders) of
+    `path` left by writes killed long ago."""
     pattern = _tmp_pattern(path)
     cutoff = time.time() - STALE_TMP_SECONDS
     try:
@@ -132,7 +138,11 @@ def _remove_stale_tmp(path: Path) -> None:
         if not pattern.fullmatch(entry.name):
             continue
         with contextlib.suppress(OSError):
-            if entry.is_file(follow_symlinks=False) and entry.stat().st_mtime < cutoff:
+            if entry.stat(follow_symlinks=False).st_mtime >= cutoff:
+                continue
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path)
+            elif entry.is_file(follow_symlinks=False):
                 os.unlink(entry.path)
 
 
@@ -144,8 +154,12 @@ class _Signalled(BaseException):
 
 @contextlib.contextmanager
 def _signals_raise():
-    """SIGTERM/SIGHUP raise `_Signalled` inside the block (main thread only); after
-    it, the old handlers are back and a caught signal is re-delivered to them."""
+    """SIGTERM/SIGHUP, where they would end the process (their handler is the
+    default), raise `_Signalled` inside the block (main thread only), so that the
+    write can remove its temporary file; after it, the default handlers are back
+    and a caught signal is re-delivered, so the process ends as it would have. A
+    handler of the application's own is left alone (it runs as usual; if it
+    raises, the write cleans up on that exception)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -155,8 +169,8 @@ def _signals_raise():
         raise _Signalled(signum)
 
     for signum in _CLEANUP_SIGNALS:
-        if signal.getsignal(signum) is signal.SIG_IGN:
-            continue  # the process ignores it: so does the write
+        if signal.getsignal(signum) is not signal.SIG_DFL:
+            continue  # ignored, or the application's own handler: left as it is
         with contextlib.suppress(OSError, ValueError):
             old[signum] = signal.signal(signum, handler)
     caught = None
@@ -168,21 +182,33 @@ def _signals_raise():
         for signum, previous in old.items():
             signal.signal(signum, previous)
     if caught is not None:
-        # The process ends (or its own handler runs) as it would have without us.
+        # The default action: the process ends as it would have without us.
         os.kill(os.getpid(), caught)
         raise InterruptedError(f"interrupted by signal {caught}")
 
 
-def _tmp_beside(path: Path) -> str:
-    """A new, empty temporary file beside `path` (its mode set as `path`'s will be)."""
+def _tmp_beside(path: Path, created: list) -> str:
+    """A new, empty temporary file beside `path` (its mode set as `path`'s will be),
+    appended to `created` as soon as it exists (so that a signal arriving in
+    between cannot leak it)."""
     fd, tmp = tempfile.mkstemp(
         dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX
     )
+    created.append(tmp)
     try:
         os.fchmod(fd, _new_file_mode(path))
     finally:
         os.close(fd)
     return tmp
+
+
+def _remove(paths) -> None:
+    for p in paths:
+        with contextlib.suppress(OSError):
+            if os.path.isdir(p) and not os.path.islink(p):
+                shutil.rmtree(p)
+            else:
+                os.unlink(p)
 
 
 def atomic_write(path: Path, write) -> Path:
@@ -196,17 +222,17 @@ def atomic_write(path: Path, write) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(path)
+    created = []
     with _signals_raise():
-        tmp = _tmp_beside(path)
         try:
+            tmp = _tmp_beside(path, created)
             with open(tmp, "wb") as f:
                 write(f)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
         except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
+            _remove(created)
             raise
     return path
 
@@ -214,33 +240,37 @@ def atomic_write(path: Path, write) -> Path:
 def write_together(writes) -> list[Path]:
     """Write several files, all or none: ``writes`` is a sequence of
     ``(path, save)``, where ``save(tmp_path)`` writes a file (e.g.
-    ``lambda p: save_json(p, obj)``). Each is written to a temporary name beside its
-    `path`; only once all of them are written are they moved into place, so a failure
-    in any leaves none of them, and the existing files untouched. (The moves are
-    renames within each folder; if one of those fails, e.g. the folder's permissions
-    changed meanwhile, the files moved before it stay.)
+    ``lambda p: save_json(p, obj)``). Each is written into a private staging folder
+    beside its `path` (``.NAME.XXXXXXXX.jaxcmsd-tmp/``, created by `tempfile.mkdtemp`:
+    exclusive, mode 0700, so nobody can plant a link in it); only once all of them
+    are written are they moved into place, so a failure in any leaves none of them,
+    and the existing files untouched. (The moves are renames within each folder; if
+    one of those fails, e.g. the folder's permissions changed meanwhile, the files
+    moved before it stay.) The staging folders are removed; after a SIGKILL, by the
+    next write to the same destination, as `atomic_write`'s temporary files are.
 
     **Returns:** the paths. **Raises:** what a `save` raises; `OSError`."""
     writes = [(Path(p), save) for p, save in writes]
-    staged = []
+    created, staged = [], []
     with _signals_raise():
         try:
             for path, save in writes:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 _remove_stale_tmp(path)
-                tmp = _tmp_beside(path)
-                staged.append(tmp)
-                os.unlink(tmp)  # `save` writes it anew (atomically, by its own rules)
+                folder = tempfile.mkdtemp(
+                    dir=path.parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX
+                )
+                created.append(folder)
+                tmp = os.path.join(folder, path.name)
                 save(tmp)
                 os.chmod(tmp, _new_file_mode(path))
-            for (path, _), tmp in zip(writes, list(staged)):
+                staged.append(tmp)
+            for (path, _), tmp in zip(writes, staged):
                 os.replace(tmp, path)
-                staged.remove(tmp)
         except BaseException:
-            for tmp in staged:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp)
+            _remove(created)
             raise
+        _remove(created)
     return [p for p, _ in writes]
 
 

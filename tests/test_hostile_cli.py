@@ -623,3 +623,72 @@ def test_a_value_only_the_library_can_judge_is_one_line(files, tmp_path):
     )
     assert "Traceback" not in text
     assert not (tmp_path / "s.json").exists()
+
+
+# --- Found by the review of this change ----------------------------------------------
+
+_HANDLED_WRITER = """
+import signal, sys, time
+from jaxcmsd.io import atomic_write
+
+got = []
+signal.signal(signal.SIGTERM, lambda s, f: got.append(s))  # e.g. "checkpoint, go on"
+
+def write(f):
+    f.write(b"kept")
+    f.flush()
+    print("writing", flush=True)
+    time.sleep(2)  # the SIGTERM arrives here
+
+atomic_write(sys.argv[1], write)
+print("handled", got, flush=True)
+"""
+
+
+def test_an_application_sigterm_handler_is_left_alone_and_the_write_kept(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HANDLED_WRITER, str(tmp_path / "a.txt")],
+        stdout=subprocess.PIPE, text=True, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "writing"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+        assert proc.stdout.readline().strip() == f"handled [{int(signal.SIGTERM)}]"
+    finally:
+        proc.kill()
+        proc.stdout.close()
+    assert (tmp_path / "a.txt").read_bytes() == b"kept"
+    assert [p.name for p in tmp_path.iterdir()] == ["a.txt"]
+
+
+def test_a_stale_staging_folder_of_write_together_is_removed_next_time(tmp_path):
+    from jaxcmsd.io import save_json, write_together
+
+    # What a SIGKILL during write_together leaves: its private staging folder,
+    # holding the nested temporary file of the saver.
+    stale = tmp_path / ".r.json.abcd1234.jaxcmsd-tmp"
+    stale.mkdir()
+    (stale / ".r.json.efgh5678.jaxcmsd-tmp").write_bytes(b"half")
+    hour_ago = time.time() - 3600
+    os.utime(stale, (hour_ago, hour_ago))
+    write_together([(tmp_path / "r.json", lambda p: save_json(p, [1]))])
+    assert [p.name for p in tmp_path.iterdir()] == ["r.json"]
+    assert json.loads((tmp_path / "r.json").read_text()) == [1]
+
+
+def test_a_symlink_loop_as_an_output_is_one_line(files, tmp_path):
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    _user_error(
+        ["design", "--model", files / "model.npz", "--out", loop], "--out .*loop"
+    )
+
+
+@pytest.mark.parametrize("argv", [["bogus"], []], ids=["bogus", "nothing"])
+def test_top_level_usage_errors_are_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxcmsd: error: "), lines

@@ -14,6 +14,7 @@ import optax
 import pytest
 
 import jaxcmsd as jc
+import jaxcmsd.systems
 
 # Under plain jax.jit an eqx.error_if surfaces as a JaxRuntimeError with our message.
 RUNTIME_ERRORS = (eqx.EquinoxRuntimeError, jax.errors.JaxRuntimeError)
@@ -472,3 +473,29 @@ def test_an_extent_whose_box_overflows_is_refused(dtype):
         jc.initial_state_grid(big, 3, dtype)
     x0s = jc.sample_initial_states(jax.random.key(0), 3, big / 10, dtype)
     assert np.all(np.isfinite(np.asarray(x0s)))
+
+
+# --- Found by the review of this change ----------------------------------------------
+
+
+def test_a_tuple_of_traced_extents_works_under_jit():
+    grid = jax.jit(lambda e: jc.initial_state_grid((e, 2 * e), 2))(1.0)
+    np.testing.assert_array_equal(
+        np.asarray(grid)[:, [0, 2]], [[-1, -2], [-1, 2], [1, -2], [1, 2]]
+    )
+
+
+def test_closed_over_non_finite_initial_states_are_named_under_jit():
+    bad = jnp.zeros((3, 4)).at[1, 0].set(jnp.nan)
+    with pytest.raises(ValueError, match=r"x0s is not finite in 1 of 3 rows.*\[1\]"):
+        jax.jit(lambda: jc.Scenarios(bad, _model()).x0s.sum())()
+
+
+def test_a_concrete_bad_dt_of_a_sweep_is_refused_before_compiling():
+    scenarios = jc.Scenarios(X0[None], jc.systems.CMSDParams())
+    controller = jc.LinearController(jnp.zeros((2, 4)))
+    for dt in (-0.01, 0.0, float("inf")):
+        with pytest.raises(ValueError, match="dt must be positive and finite"):
+            jc.sweep(controller, scenarios, 3, dt=dt, devices=1)
+        with pytest.raises(ValueError, match="dt must be positive and finite"):
+            jc.closed_loop_runs(controller, scenarios, 3, dt=dt)

@@ -53,10 +53,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jaxcmsd",
         description="Identify and control nonlinear systems (by default the paper's "
         "coupled mass-spring-damper) with Kronecker-power polynomial models (JAX).",
+        one_line_errors=True,
     )
     sub = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_Parser
@@ -476,6 +477,16 @@ def main(argv=None) -> int:
             raise
         print(f"jaxcmsd {args.command}: error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except Exception as e:  # a bug: still one line, exit code 1, and how to see more
+        if os.environ.get("JAXCMSD_TRACEBACK"):
+            raise
+        print(
+            f"jaxcmsd {args.command}: internal error: {type(e).__name__}: "
+            f"{_one_line(e)} (JAXCMSD_TRACEBACK=1 shows the traceback; please report "
+            "it)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 def _one_line(error: Exception) -> str:
