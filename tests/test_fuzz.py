@@ -1247,9 +1247,11 @@ def test_save_then_load(kind, dtype, data):
 # --- the command line ----------------------------------------------------------------
 
 
-class _WorkStarted(Exception):
+class _WorkStarted(BaseException):
     """Raised by the stubs of the library's heavy calls: the command reached its
-    work, so every argument check is behind it."""
+    work, so every argument check is behind it. (A BaseException, as
+    KeyboardInterrupt is, so that the CLI's last-resort ``except Exception`` for
+    bugs does not turn it into an "internal error".)"""
 
 
 def run_cli(argv) -> tuple[int, str, str]:
