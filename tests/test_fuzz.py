@@ -54,6 +54,7 @@ import jaxcmsd
 import jaxcmsd.io
 import jaxcmsd.paper
 from jaxcmsd import cli
+from jaxcmsd.cli import _args as cli_args
 from jaxcmsd.systems import Duffing
 
 # --- budgets -------------------------------------------------------------------------
@@ -1504,15 +1505,17 @@ TEXTS = [
     "1_0",
     "x",
 ]
+# The smallest value each count must be refused at: the CLI's documented load
+# limits (README, "Command line"; the constants of jaxcmsd.cli._args) plus one.
 COUNTS = {
-    "--samples": 10**10,
-    "--grid": 10**5,
-    "--random": 10**9,
-    "--steps": 10**10,
-    "--train": 10**9,
-    "--test": 10**9,
-    "--degree": 40,
-    "--iterations": 10**9,
+    "--samples": cli_args.MAX_SAMPLES + 1,
+    "--grid": math.isqrt(cli_args.MAX_RUNS) + 1,
+    "--random": cli_args.MAX_RUNS + 1,
+    "--steps": cli_args.MAX_STEPS + 1,
+    "--train": cli_args.MAX_RUNS + 1,
+    "--test": cli_args.MAX_RUNS + 1,
+    "--degree": 40,  # the limit is on the gains' entries, which depend on n and m
+    "--iterations": cli_args.MAX_ITERATIONS + 1,
 }
 POSITIVE = ("--dt", "--extent", "--learning-rate")
 OPTIONS = {
@@ -1557,7 +1560,7 @@ def must_refuse(flag: str, text: str) -> bool:
     if flag == "--u-max":
         return not (np.isfinite(value) and value >= 0)
     if flag == "--seed":
-        return not value.is_integer() or abs(value) >= 2**63
+        return not value.is_integer() or not 0 <= value < cli_args.MAX_SEED
     return False
 
 
@@ -1641,8 +1644,10 @@ def test_cli_reproduce_checks_its_sizes_first(flag, text):
         if flag == "--tuning-learning-rate":
             bad = not (np.isfinite(value) and value > 0)
         else:
+            # Zero iterations is valid: the tuning then evaluates its start only.
+            low = 0 if flag == "--tuning-iterations" else 1
             bad = (
-                not (value.is_integer() and 1 <= value < 10**9)
+                not (value.is_integer() and low <= value < 10**9)
                 if np.isfinite(value)
                 else True
             )
