@@ -27,6 +27,7 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from . import _status as st
@@ -167,11 +168,13 @@ def check_state(x0, n: int, name: str = "x0"):
 
 
 def check_dt(dt):
-    """A scalar `dt` (trace time), positive and finite if concrete (a traced one is
-    checked by `prepared`)."""
+    """`dt` given and a scalar (trace time); its value is checked by `prepared`, in
+    the run's dtype."""
     if dt is None:
         raise ValueError("dt (sample time) is required for sampled inputs")
-    return positive_finite(dt, "dt")
+    if np.ndim(dt) != 0:
+        raise ValueError(f"dt must be a scalar, got shape {np.shape(dt)}")
+    return dt
 
 
 def prepared(system, x0, dt, dtype):
@@ -180,10 +183,8 @@ def prepared(system, x0, dt, dtype):
     system = system.check().astype(dtype)
     x0 = check_finite(x0.astype(dtype), "x0")
     if dt is not None:
-        dt = dt.astype(dtype)
-        dt = eqx.error_if(
-            dt, ~(jnp.isfinite(dt) & (dt > 0)), "dt must be positive and finite"
-        )
+        # In `dtype`: a dt finite in float64 can overflow float32.
+        dt = positive_finite(dt, "dt", dtype)
     return system, x0, dt
 
 

@@ -1316,52 +1316,16 @@ def files(tmp_path_factory):
 
 def base_argv(command: str, f: dict, out: Path) -> list:
     """A small, valid command line on the Duffing plant."""
-    common = ["--system", "duffing", "--integrator", "fixed"]
+    common = "--system duffing --integrator fixed".split()
     return {
-        "simulate": ["simulate", "--inputs", f["csv"], *common, "--out", out],
-        "identify": [
-            "identify",
-            "--data",
-            f["data"],
-            "--structure",
-            "unique:1:0",
-            "--out",
-            out,
-        ],
-        "design": ["design", "--model", f["model"], "--degree", "1", "--out", out],
-        "sweep": [
-            "sweep",
-            "--gains",
-            f["gains"],
-            "--grid",
-            "2",
-            "--steps",
-            "3",
-            "--extent",
-            "0.1",
-            *common,
-            "--out",
-            out,
-        ],
-        "tune": [
-            "tune",
-            "--model",
-            f["model"],
-            "--train",
-            "1",
-            "--test",
-            "1",
-            "--iterations",
-            "1",
-            "--steps",
-            "3",
-            "--extent",
-            "0.1",
-            *common,
-            "--out",
-            out,
-        ],
-    }[command]
+        "simulate": ["simulate", "--inputs", f["csv"], *common],
+        "identify": ["identify", "--data", f["data"], "--structure", "unique:1:0"],
+        "design": ["design", "--model", f["model"], "--degree", "1"],
+        "sweep": ["sweep", "--gains", f["gains"], *"--grid 2 --steps 3".split()]
+        + ["--extent", "0.1", *common],
+        "tune": ["tune", "--model", f["model"], *"--train 1 --test 1".split()]
+        + [*"--iterations 1 --steps 3 --extent 0.1".split(), *common],
+    }[command] + ["--out", out]
 
 
 INPUT_FLAG = {

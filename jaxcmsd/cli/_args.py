@@ -134,16 +134,21 @@ def integer(text: str) -> int:
 decimal.__name__, integer.__name__ = "float", "int"
 
 
-def floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
-    """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
+def _decimals(
+    text: str, what: str, expected: str, finite: str = "the numbers must be finite"
+) -> np.ndarray:
+    """Comma-separated finite decimals; a `UserError` "`what`: ..." otherwise."""
     try:
-        values = np.array([decimal(v.strip()) for v in text.split(",")], np.float64)
+        return np.array([decimal(v.strip()) for v in text.split(",")], np.float64)
     except ValueError as e:
         if "finite" in str(e):
-            raise UserError(f"{flag} {text}: the numbers must be finite") from None
-        raise UserError(
-            f"{flag} {text}: expected comma-separated numbers, e.g. 1,0.5"
-        ) from None
+            raise UserError(f"{what}: {finite}") from None
+        raise UserError(f"{what}: expected {expected}") from None
+
+
+def floats(text: str, flag: str, size: int | None = None) -> np.ndarray:
+    """A comma-separated list of finite numbers, e.g. ``"0.7,0,0.1,0"``."""
+    values = _decimals(text, f"{flag} {text}", "comma-separated numbers, e.g. 1,0.5")
     if size is not None and values.size != size:
         raise UserError(f"{flag} {text}: expected {size} numbers, got {values.size}")
     return values
@@ -385,15 +390,12 @@ def _param_value(system, name: str, text: str, item: str):
         )
     shape = np.shape(current)
     size = int(np.prod(shape))
-    try:
-        values = np.array([decimal(v.strip()) for v in text.split(",")], np.float64)
-    except ValueError as e:
-        if "finite" in str(e):
-            raise UserError(f"--param {item}: the value must be finite") from None
-        raise UserError(
-            f"--param {item}: expected a number (or comma-separated numbers for an "
-            "array parameter)"
-        ) from None
+    values = _decimals(
+        text,
+        f"--param {item}",
+        "a number (or comma-separated numbers for an array parameter)",
+        finite="the value must be finite",
+    )
     if values.size not in {1, size}:
         raise UserError(
             f"--param {item}: {name!r} has {size} elements; give 1 or {size} numbers"
