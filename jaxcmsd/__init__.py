@@ -35,6 +35,12 @@ from ._gains import (
     closed_loop_coefficients as closed_loop_coefficients,
     kronecker_gains as kronecker_gains,
 )
+from ._greybox import (
+    Identifiability as Identifiability,
+    ParameterFit as ParameterFit,
+    fit_parameters as fit_parameters,
+    parameter_identifiability as parameter_identifiability,
+)
 from ._identify import (
     ModelFit as ModelFit,
     evaluate_model as evaluate_model,

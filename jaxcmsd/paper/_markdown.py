@@ -165,6 +165,59 @@ def _noise_section(ns) -> str:
     )
 
 
+def _greybox_section(gb) -> str:
+    fields = list(gb["recovery"]["printed"]["true"])
+    rec = gb["recovery"]
+    rows = [
+        [
+            c,
+            r["status"],
+            r["steps"],
+            _g(r["max_relative_error"], 2),
+            _g(r["seconds"], 3),
+        ]
+        for c, r in rec.items()
+    ]
+    out = [
+        gb["method"] + "\n\nNoise-free recovery of Table I from a start 30 % off:\n\n",
+        _table(["convention", "status", "steps", "max rel. error", "s"], rows),
+    ]
+    ny, cov, t3 = gb["noisy"], gb["coverage"], gb["table3_plant"]
+    out.append(
+        f"\nOne noisy experiment (noise std {_g(ny['noise_std'])}, the first "
+        "replicate; the initial state fitted too), and the coverage "
+        f"of the nominal 95 % intervals over {cov['replicates']} replicates "
+        f"({cov['samples']} samples each, {cov['failed']} failed):\n\n"
+    )
+    out.append(
+        _table(
+            ["parameter", "true", "estimate ± 1.96 se", "coverage", "spread / se"],
+            [
+                [
+                    f,
+                    _g(ny["true"][f]),
+                    f"{_g(ny['estimate'][f], 5)} ± {_g(1.96 * ny['stderr'][f], 2)}",
+                    _g(cov["coverage"][f], 3),
+                    _g(cov["spread_over_stderr"][f], 3),
+                ]
+                for f in fields
+            ],
+        )
+    )
+    out.append("\nThe plant the paper's Table III model implies:\n\n")
+    out.append(
+        _table(
+            ["parameter", "Table I (printed)", "fitted to Table III's model", "se"],
+            [
+                [f, _g(t3["start"][f]), _g(t3["fitted"][f], 4), _g(t3["stderr"][f], 2)]
+                for f in fields
+            ],
+        )
+    )
+    out.append("\n" + t3["finding"] + "\n")
+    return "".join(out)
+
+
 def _matrix(m, digits=4) -> str:
     return "<br>".join("[" + ", ".join(_g(v, digits) for v in row) + "]" for row in m)
 
@@ -331,6 +384,9 @@ def report_markdown(report: dict) -> str:
     parts.append(_beyond_section(report["beyond_paper"]))
     parts.append("\n## Measurement noise and forgetting\n")
     parts.append(_noise_section(report["noise_study"]))
+    if "greybox" in report:
+        parts.append("\n## Gray-box: the physical parameters from data\n")
+        parts.append(_greybox_section(report["greybox"]))
     if "K1" in report:
         parts.append("\n## Control: K1, K2, closed loops (eq. (18), (20), (23))\n")
         parts.append(_control_section(report))

@@ -19,6 +19,7 @@ from jaxcmsd.systems import CMSDParams
 
 from . import _control_studies as cs, _studies, _tuning_study as tst
 from ._constants import CONTROL_CONVENTION
+from ._greybox_study import GreyboxStudy, greybox_study
 
 __all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
 
@@ -54,6 +55,7 @@ class ReproduceConfig:
     tuning_iterations: int = 7
     tuning_seeds: int = 5
     tuning_learning_rate: float = 0.1
+    greybox_replicates: int = 200
 
     def __post_init__(self):
         if self.precision != "float64":
@@ -71,6 +73,7 @@ class ReproduceConfig:
             "tuning_test",
             "tuning_iterations",
             "tuning_seeds",
+            "greybox_replicates",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -95,7 +98,15 @@ class ReproduceConfig:
                 self, "tuning_iterations", min(self.tuning_iterations, 2)
             )
             object.__setattr__(self, "tuning_seeds", min(self.tuning_seeds, 2))
-        for name in ("tuning_train", "tuning_test", "tuning_seeds"):
+            object.__setattr__(
+                self, "greybox_replicates", min(self.greybox_replicates, 16)
+            )
+        for name in (
+            "tuning_train",
+            "tuning_test",
+            "tuning_seeds",
+            "greybox_replicates",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.tuning_iterations < 0:
@@ -194,6 +205,7 @@ class Reproduction:
     identifications: dict[str, _studies.PaperIdentification]
     beyond_paper: _studies.BeyondPaper
     noise_study: _studies.NoiseStudy
+    greybox: GreyboxStudy
     multisine_models: cs.MultisineModels
     gains: cs.Gains
     closed_loop: cs.PaperLoop
@@ -215,6 +227,7 @@ class Reproduction:
             "diagnostics": diagnostics,
             "beyond_paper": self.beyond_paper.to_json(),
             "noise_study": self.noise_study.to_json(),
+            "greybox": self.greybox.to_json(),
             "K1": self.gains.k1.to_json(),
             "K2": self.gains.k2.to_json(),
             "closed_loop": self.closed_loop.to_json(),
@@ -313,6 +326,17 @@ def reproduce(
         n_realisations=config.n_realisations,
     )
 
+    greybox = stages.run(
+        f"gray-box: Table I from the paper's experiment by simulation error, "
+        f"coverage over {config.greybox_replicates} noisy replicates (vmapped), the "
+        "plant Table III implies",
+        greybox_study,
+        n,
+        config.greybox_replicates,
+        dtype,
+        config.seed,
+    )
+
     # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
     ms_models = stages.run(
         "multisine identification on the Table III plant: paper structure, degree 3",
@@ -383,6 +407,7 @@ def reproduce(
         identifications=idents,
         beyond_paper=beyond,
         noise_study=noise,
+        greybox=greybox,
         multisine_models=ms_models,
         gains=gains,
         closed_loop=closed_loop,

@@ -1,0 +1,242 @@
+"""The gray-box study of the report (``report.json`` key ``greybox``): Table I's
+physical parameters recovered from the paper's experiment by simulation error
+(`jaxcmsd.fit_parameters`), their uncertainty checked by Monte-Carlo, and the plant
+that the paper's own Table III model implies."""
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxcmsd as jc
+from jaxcmsd.systems import CMSDParams
+
+from ._constants import TE, X0, table3_matrices
+from ._experiment import paper_experiment
+
+__all__ = ["GreyboxStudy", "greybox_study"]
+
+FIELDS = ("m1", "m2", "k1", "k2", "delta1", "delta2", "mu1", "mu2")
+#: The start of every recovery: each parameter 30 % above Table I.
+START_FACTOR = 1.3
+#: Measurement noise (m and m/s, every state) of the noisy fits and the coverage study.
+NOISE_STD = 0.01
+#: Samples of each coverage replicate (the paper's input and initial state).
+COVERAGE_SAMPLES = 1000
+_Z95 = 1.959964
+
+
+def _values(params: CMSDParams) -> np.ndarray:
+    return np.array([float(getattr(params, f)) for f in FIELDS])
+
+
+def _fit(guess, data, **kw):
+    # Every field is positive in Table I except none: all are fitted positive (the
+    # masses must be; the others keep their sign, which the data do not dispute).
+    return jc.fit_parameters(guess, data, free=FIELDS, positive=FIELDS, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Recovery:
+    """Noise-free recovery of Table I in one mass convention."""
+
+    convention: str
+    true: dict
+    fitted: dict
+    max_relative_error: float
+    status: str
+    steps: int
+    seconds: float
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class NoisyFit:
+    """One noisy experiment (the coverage study's first replicate): estimates
+    with their nominal 95 % intervals."""
+
+    noise_std: float
+    true: dict
+    estimate: dict
+    stderr: dict
+    inside_95: dict
+    status: str
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Coverage:
+    """How often the nominal 95 % intervals contain the truth over replicates."""
+
+    replicates: int
+    samples: int
+    noise_std: float
+    coverage: dict
+    spread_over_stderr: dict
+    failed: int
+    seconds: float
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpliedPlant:
+    """The CMSD that best explains trajectories of the paper's Table III model."""
+
+    start: dict
+    fitted: dict
+    stderr: dict
+    rms_state_error: list
+    weak_directions: list
+    status: str
+    finding: str
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class GreyboxStudy:
+    recovery: dict
+    noisy: NoisyFit
+    coverage: Coverage
+    table3_plant: ImpliedPlant
+
+    def to_json(self) -> dict:
+        return {
+            "recovery": {c: r.to_json() for c, r in self.recovery.items()},
+            "noisy": self.noisy.to_json(),
+            "coverage": self.coverage.to_json(),
+            "table3_plant": self.table3_plant.to_json(),
+            "method": (
+                "jaxcmsd.fit_parameters: Levenberg-Marquardt (optimistix) on the "
+                "simulation error of the CMSD integrated by diffrax, Jacobian by "
+                "forward-mode differentiation; all eight fields fitted through a "
+                "log transform (positive); covariance s^2 (J^T J)^-1."
+            ),
+        }
+
+
+def _named(values) -> dict:
+    return {f: float(v) for f, v in zip(FIELDS, np.asarray(values))}
+
+
+def _recovery(convention: str, n_samples: int, dtype) -> Recovery:
+    true = CMSDParams.paper(convention)
+    data = paper_experiment(convention=convention, n_samples=n_samples, dtype=dtype)
+    guess = jc.replace_params(
+        true, {f: START_FACTOR * getattr(true, f) for f in FIELDS}
+    )
+    start = time.perf_counter()
+    fit = _fit(guess, data)
+    values = np.asarray(fit.values)
+    seconds = time.perf_counter() - start
+    return Recovery(
+        convention=convention,
+        true=_named(_values(true)),
+        fitted=_named(values),
+        max_relative_error=float(np.max(np.abs(values / _values(true) - 1))),
+        status=str(jc.status_name(fit.status)),
+        steps=int(fit.num_steps),
+        seconds=round(seconds, 3),
+    )
+
+
+def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, NoisyFit]:
+    true = CMSDParams.paper()
+    # The fixed step (the same steps for data and model) keeps 200 fits cheap; the
+    # covariance is what is under test, not the integrator.
+    integrator = jc.Integrator.fixed_step()
+    clean = paper_experiment(n_samples=n_samples, dtype=dtype, integrator=integrator)
+
+    def one(k):
+        noisy = clean.states + NOISE_STD * jax.random.normal(
+            k, clean.states.shape, dtype
+        )
+        data = jc.Dataset(noisy, clean.inputs, clean.dt)
+        return _fit(
+            true, data, fit_x0=True, integrator=integrator, rtol=1e-7, atol=1e-9
+        )
+
+    start = time.perf_counter()
+    fits = jax.jit(jax.vmap(one))(jax.random.split(key, replicates))
+    values = np.asarray(fits.values)
+    seconds = time.perf_counter() - start
+    ok = ~np.asarray(jc.run_failed(fits.status))
+    se = np.sqrt(np.diagonal(np.asarray(fits.covariance), axis1=1, axis2=2))[ok]
+    inside = np.abs(values[ok] - _values(true)) <= _Z95 * se
+    spread = values[ok].std(axis=0) / se.mean(axis=0)
+    coverage = Coverage(
+        replicates=replicates,
+        samples=n_samples,
+        noise_std=NOISE_STD,
+        coverage=_named(inside.mean(axis=0)),
+        spread_over_stderr=_named(spread),
+        failed=int((~ok).sum()),
+        seconds=round(seconds, 3),
+    )
+    # The first replicate, shown with its intervals.
+    first = jax.tree.map(lambda a: a[0], fits)
+    se0, est, truth = first.stderr, _named(first.values), _named(_values(true))
+    noisy = NoisyFit(
+        noise_std=NOISE_STD,
+        true=truth,
+        estimate=est,
+        stderr={f: float(se0[f]) for f in FIELDS},
+        inside_95={f: bool(abs(est[f] - truth[f]) <= _Z95 * se0[f]) for f in FIELDS},
+        status=str(jc.status_name(first.status)),
+    )
+    return coverage, noisy
+
+
+def _table3_plant(n_samples: int, dtype) -> ImpliedPlant:
+    a1, a2, b0 = (jnp.asarray(m, dtype) for m in table3_matrices(3000))
+    # B1 is garbled in print (docs/ERRATA.md): the model is A1, A2, B0, as the
+    # paper's own closed-loop gains use it.
+    model = jc.PolynomialModel([a1, a2], [b0])
+    u = jc.paper_input(n_samples, TE, dtype)
+    states = model.simulate(jnp.asarray(X0, dtype), u)
+    start = CMSDParams.paper("printed")
+    fit = _fit(start, jc.Dataset(states, u, TE))
+    fitted = _named(fit.values)
+    se = fit.stderr
+    finding = (
+        f"The Table III model behaves like a CMSD with m2 = {fitted['m2']:.3f} "
+        f"(+- {se['m2']:.1g}) and m1 = {fitted['m1']:.3f}: the printed equations "
+        "with m2 = 2 do not produce it, the errata's mass convention (the second "
+        "equation multiplied by m2, i.e. m2 = 0.5) does. The cubic coefficients "
+        f"come out mu1 = {fitted['mu1']:.3g} and mu2 = {fitted['mu2']:.3g} (Table "
+        "I: 1/6 and 0.1); the Table III model has quadratic, not cubic, terms "
+        "(eq. (22)), so what it implies about the cubic springs is not a "
+        "measurement of them."
+    )
+    return ImpliedPlant(
+        start=_named(_values(start)),
+        fitted=fitted,
+        stderr={f: float(se[f]) for f in FIELDS},
+        rms_state_error=np.asarray(fit.rmse).tolist(),
+        weak_directions=fit.identifiability.weak(),
+        status=str(jc.status_name(fit.status)),
+        finding=finding,
+    )
+
+
+def greybox_study(n_samples: int, replicates: int, dtype, seed: int) -> GreyboxStudy:
+    """The study: recovery in both conventions, a noisy fit, the coverage of its
+    intervals over `replicates` noisy experiments (seeded by `seed`, as the test
+    suite's coverage test), the plant Table III implies."""
+    n_cov = min(COVERAGE_SAMPLES, n_samples)
+    coverage, noisy = _coverage(replicates, n_cov, dtype, jax.random.key(seed))
+    return GreyboxStudy(
+        recovery={c: _recovery(c, n_samples, dtype) for c in ("printed", "table3")},
+        noisy=noisy,
+        coverage=coverage,
+        table3_plant=_table3_plant(n_samples, dtype),
+    )
