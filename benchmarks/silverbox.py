@@ -25,20 +25,17 @@ xlag = ylag = 14, degree 3, `err_tol=0.9999`, `n_terms=80` (the tolerance stops 
 at 10 terms), fitted on the same training part; `predict` is its free run from the
 first 14 outputs.
 
-Gray-box baseline: the shipped `jaxcmsd.systems.Duffing`, m x'' + c x' + k x + alpha
-x^3 = u_c + u0, y = x + y0, seven parameters: m, c, k, alpha, the two offsets, and
-w, where the input held over sample k is u_c = u[k] + w (u[k+1] - u[k]). The
-measured input is a band-limited signal, not a staircase: holding u[k] (w = 0)
-delays it by half a sample, 20 degrees at the 69 Hz resonance, and costs the fit an
-order of magnitude (13.4 mV against 1.9 mV on the full arrow, measured with
-`--greybox-zoh`); the fit finds w close to 1/2 (the mean of the sample's two ends,
-the hold equivalent to linear interpolation). Fitted by Levenberg-Marquardt
-(optimistix) on the free runs of 200-sample segments of the training record, each
-started from the measured output and its central-difference velocity, integrated
-with one Tsit5 step per sample (diffrax, forward-mode sensitivities), started from a
-linear output-error ARX(2, 2) fit; the test initial state is fitted on the first 50
-test samples. This is a baseline: fitting any system's parameters is the gray-box
-identification's work (`fit_parameters`).
+Gray-box model: the shipped `jaxcmsd.systems.Duffing`, m x'' + c x' + k x + alpha
+x^3 = u_c + offset, y = x, its five parameters fitted by `jaxcmsd.fit_parameters`
+(Levenberg-Marquardt through diffrax, one Tsit5 step per sample): multiple shooting
+over segments of 2000 samples (`--greybox-segment`) with their initial states
+fitted, then single shooting over the whole training record, started from a linear
+output-error ARX(2, 2) fit; the test initial state is fitted on the first 50 test
+samples. The input held over sample k is u_c = (u[k] + u[k+1]) / 2, the mean of
+the sample's two ends: the measured input is band-limited, not a staircase, and
+holding u[k] instead delays it by half a sample, 20 degrees at the 69 Hz resonance
+(`--greybox-zoh` measures the cost). The mass and the input's gain cannot both be
+fitted (only their ratio is determined), so the gain stays 1.
 
 `--save-model FILE` saves the refined model with `jaxcmsd.save_model`, expressed on
 the raw signals in volts (`NARXModel.unstandardise`: the same free run, more terms),
@@ -59,7 +56,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import diffrax
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -72,6 +68,7 @@ VALIDATION = slice(40650 + 65062, 127400)
 ARROW = slice(100, 40575)
 ARROW_NO_EXTRAPOLATION = slice(100, 32100)
 SKIP = 50
+GREYBOX_FREE = ("m", "c", "k", "alpha", "offset")
 TARGETS = {"full_mV": 0.30, "no_extrapolation_mV": 0.20, "terms": 100, "fit_s": 60.0}
 
 
@@ -175,103 +172,82 @@ def sysidentpy_frols(u, y):
 
 
 def duffing_greybox(u, y, segment, zoh=False):
-    """The shipped Duffing, 7 parameters, fitted on free-run segments; see the
-    module docstring."""
+    """The shipped Duffing with a force offset, fitted by `jaxcmsd.fit_parameters`
+    (multiple shooting, then single shooting); see the module docstring."""
     dt = 1.0 / FS
-    du = np.concatenate([np.diff(u), [0.0]])  # u[k+1] - u[k]
-    train = jc.IODataset(y[TRAIN], u[TRAIN], dt)
+    # The input held over each sample interval: the mean of its two ends (or u[k]).
+    held = u if zoh else 0.5 * (u + np.concatenate([u[1:], u[-1:]]))
+    yt = y[TRAIN]
     t0 = time.perf_counter()
     # A linear output-error model gives the resonance, damping and static gain.
-    arx = jc.fit_narx(train, jc.NARXStructure.polynomial(2, 2, 1))
-    arx = jc.refine_free_run(arx, train, segments=500, max_steps=(10,), windows=())
-    th = np.asarray(arx.model.theta[:, 0])
+    train_u = jc.IODataset(yt, u[TRAIN], dt)
+    arx = jc.fit_narx(train_u, jc.NARXStructure.polynomial(2, 2, 1))
+    th = np.asarray(arx.theta[:, 0])
     pole = np.log(np.roots([1.0, -th[1], -th[2]])[0]) / dt
     wn, zeta = abs(pole), -pole.real / abs(pole)
     k0 = (1.0 - th[1] - th[2]) / th[3:6].sum()
-    m0, c0 = k0 / wn**2, 2 * zeta * wn * k0 / wn**2
-    integrator = jc.Integrator.fixed_step()
-
-    def unpack(p):
-        system = jc.systems.Duffing(
-            m=m0 * jnp.exp(p[0]),
-            c=c0 * (1 + p[1]),
-            k=k0 * jnp.exp(p[2]),
-            alpha=p[3] * k0 / 0.05**2,
-        )
-        return system, 0.01 * p[4], 0.01 * p[5], 0.0 if zoh else p[6]
-
-    def outputs(p, x0, inputs, steps):
-        system, u0, y0, w = unpack(p)
-        xs, _ = jc.simulate_plant(
-            system,
-            x0,
-            inputs + w * steps + u0,
-            dt,
-            integrator=integrator,
-            adjoint=diffrax.ForwardMode(),
-            return_status=True,
-        )
-        return xs[:-1, 0] + y0
-
-    yt, ut, dut = y[TRAIN], u[TRAIN], du[TRAIN]
-    starts = 1 + np.arange((len(yt) - 2) // segment) * segment
-    index = starts[:, None] + np.arange(segment)[None, :]
-    ys, us, dus = (jnp.asarray(a[index]) for a in (yt, ut, dut))
-    v0 = jnp.asarray((yt[starts + 1] - yt[starts - 1]) / (2 * dt))
-
-    def residual(p, _):
-        y0 = 0.01 * p[5]
-
-        def one(y_seg, u_seg, du_seg, v):
-            x0 = jnp.stack([y_seg[0] - y0, v])
-            return outputs(p, x0, u_seg[:, None], du_seg[:, None]) - y_seg
-
-        return jax.vmap(one)(ys, us, dus, v0).reshape(-1) / np.sqrt(ys.size)
-
-    p0 = jnp.zeros(7).at[5].set(float(yt.mean()) / 0.01).at[6].set(0.5)
-    solve = eqx.filter_jit(
-        lambda p: optx.least_squares(
-            residual, optx.LevenbergMarquardt(1e-8, 1e-10), p, max_steps=60, throw=False
-        )
+    guess = jc.systems.Duffing(
+        m=k0 / wn**2,
+        c=2 * zeta * k0 / wn,
+        k=k0,
+        alpha=k0 / 0.1**2,  # a cubic force equal to the linear one at 0.1 V
+        offset=k0 * float(yt.mean()),
     )
-    sol = solve(p0)
-    jax.block_until_ready(sol.value)
+    fit = jc.fit_parameters(
+        guess,
+        jc.IODataset(yt, held[TRAIN], dt),
+        free=GREYBOX_FREE,
+        positive=("m", "k"),
+        measure=(0,),
+        x0=jnp.array([yt[0], (yt[1] - yt[0]) / dt]),
+        fit_x0=True,
+        shooting=segment,
+        integrator=jc.Integrator.fixed_step(),
+        max_steps=60,
+        rtol=1e-8,
+        atol=1e-10,
+    )
+    jax.block_until_ready(fit.values)
     t_fit = time.perf_counter() - t0
-    p = sol.value
-    system, u0, y0, w = unpack(p)
+    system = fit.system
+    # The test's initial state from its first SKIP samples (forward mode: the
+    # Jacobian of a fixed-step run needs ForwardMode).
+    integrator = jc.Integrator.fixed_step().replace(adjoint=diffrax.ForwardMode())
+
+    def outputs(x0, inputs):
+        xs, _ = jc.simulate_plant(
+            system, x0, inputs, dt, integrator=integrator, return_status=True
+        )
+        return xs[:-1, 0]
 
     def score(part):
-        uu, dd = jnp.asarray(u[part, None]), jnp.asarray(du[part, None])
-        yy = jnp.asarray(y[part])
+        uu, yy = jnp.asarray(held[part, None]), jnp.asarray(y[part])
 
         def r0(x0, _):
-            return outputs(p, x0, uu[:SKIP], dd[:SKIP]) - yy[:SKIP]
+            return outputs(x0, uu[:SKIP]) - yy[:SKIP]
 
         x0 = optx.least_squares(
             r0,
             optx.LevenbergMarquardt(1e-10, 1e-12),
-            jnp.stack([yy[0] - y0, 0.0]),
+            jnp.stack([yy[0], 0.0]),
             max_steps=50,
             throw=False,
         ).value
-        return rmse_mv(yy, outputs(p, x0, uu, dd))
+        return rmse_mv(yy, outputs(x0, uu))
 
     return {
-        "parameters": 7,
+        "parameters": len(GREYBOX_FREE),
         "segment": segment,
         "fit_s": t_fit,
-        "lm_steps": int(sol.stats["num_steps"]),
+        "lm_steps": int(fit.num_steps),
+        "status": str(jc.status_name(fit.status)),
+        "method": fit.method,
         "full_mV": score(ARROW),
         "no_extrapolation_mV": score(ARROW_NO_EXTRAPOLATION),
-        "fitted": {
-            "m": float(system.m),
-            "c": float(system.c),
-            "k": float(system.k),
-            "alpha": float(system.alpha),
-            "input_offset": float(u0),
-            "output_offset": float(y0),
-            "input_interpolation": float(w),
-        },
+        "training_mV": 1e3 * float(fit.rmse[0]),
+        "fitted": {n: float(v) for n, v in zip(fit.names, np.asarray(fit.values))},
+        "stderr": fit.stderr,
+        "weak_directions": fit.identifiability.weak(),
     }
 
 
@@ -287,11 +263,11 @@ def main():
     parser.add_argument("--segment", type=int, default=500)
     parser.add_argument("--segment-steps", type=int, default=10)
     parser.add_argument("--record-steps", type=int, default=4)
-    parser.add_argument("--greybox-segment", type=int, default=200)
+    parser.add_argument("--greybox-segment", type=int, default=2000)
     parser.add_argument(
         "--greybox-zoh",
         action="store_true",
-        help="hold u[k] over each sample (w = 0): the half-sample delay's cost",
+        help="hold u[k] over each sample: the half-sample delay's cost",
     )
     parser.add_argument("--no-peer", action="store_true", help="skip SysIdentPy")
     parser.add_argument(
@@ -355,7 +331,7 @@ def main():
         rows.append(("SysIdentPy 0.9.0 FROLS", peer["terms"], peer["fit_s"], peer))
     grey = results.get("duffing_greybox")
     if grey:
-        rows.append(("Duffing gray-box (7 parameters)", 7, grey["fit_s"], grey))
+        rows.append(("shipped Duffing, gray-box (5)", 5, grey["fit_s"], grey))
     for name, terms, secs, s in rows:
         print(
             f"{name:<34} {terms:>6} {secs:>7.1f} {s['full_mV']:>8.3f} "

@@ -536,12 +536,26 @@ def _tolerances(dtype, rtol, atol):
     return (default[0] if rtol is None else rtol, default[1] if atol is None else atol)
 
 
+def _lm_solver(rtol, atol):
+    """optimistix's Levenberg-Marquardt with a bolder trust region: its damping
+    falls 100-fold after a step that achieves over 75 % of the predicted reduction
+    (optimistix's default: 3.5-fold above 99 %), so that it becomes Gauss-Newton
+    within a few steps on a well-posed fit. Measured on the paper's experiment from
+    30 % off: 8 iterations instead of 21, to the same 1e-14 (a rejected step still
+    shrinks the region 4-fold)."""
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    region = optx.ClassicalTrustRegion(high_cutoff=0.75, high_constant=100.0)
+    return eqx.tree_at(lambda s: s.search, solver, region)
+
+
 def _levenberg_marquardt(residual, z0, max_steps: int, rtol, atol):
     """`optimistix.LevenbergMarquardt`, stepped by hand so that the loss of every
     iteration is kept. Returns ``(z, history, steps, converged)``."""
     import optimistix as optx
 
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    solver = _lm_solver(rtol, atol)
     fn = eqx.filter_closure_convert(lambda z, args: (residual(z), None), z0, None)
     f_struct, aux_struct = fn.out_struct
     opts, tags = {}, frozenset()
@@ -832,6 +846,8 @@ def _fit(
         cov_z, undetermined, jac, m_res = _assess(
             lambda z: single_residual(z, forward), z
         )
+        ident = _identifiability(names, jac[:, :q], z[:q], transform)
+        n_fitted = q + (n if fit_x0 else 0)
         x0_var = jnp.diagonal(cov_z)[q:] * x_scale**2 if fit_x0 else None
         x0_bad = undetermined[q:] if fit_x0 else None
     else:
@@ -870,7 +886,7 @@ def _fit(
         )  # fmt: skip
         static = (free, shapes, length)
 
-        def shooting_parts(z, integ=None):
+        def shooting_parts(z):
             sys = system_of(z[:q])
             s = states_of(z)
             ys, ends = _shoot(z[:q], s, ctx, static=static)  # (S, L+1, ny), (S, n)
@@ -878,8 +894,8 @@ def _fit(
             defects = (ends[:-1] - s[1:]) * c_weight
             return err, defects, sys, s
 
-        def shooting_residual(z, integ=integrator):
-            err, defects, _, _ = shooting_parts(z, integ)
+        def shooting_residual(z):
+            err, defects, _, _ = shooting_parts(z)
             return jnp.concatenate([err.reshape(-1), defects.reshape(-1)])
 
         zs, hist_s, steps_s, conv_s = run(
@@ -892,16 +908,22 @@ def _fit(
             .at[windows.reshape(-1)]
             .add(err_s.reshape(-1, err_s.shape[-1]))
         )
-        cov_s, und_s, _, _ = _assess(lambda z: shooting_residual(z, forward), zs)
+        cov_s, und_s, jac_s, _ = _assess(shooting_residual, zs)
+        ident = _identifiability(names, jac_s[:, :q], zs[:q], transform)
         start_s = s_fit[0]
         seg0 = slice(q, q + n)
         x0_var_s = jnp.diagonal(cov_s)[seg0] * scale**2
         method = "multiple shooting"
         z, history, steps, converged = zs[:q], hist_s, steps_s, conv_s
         err, fitted, start, polished = err_s, fitted_s, start_s, jnp.asarray(False)
-        code = jnp.asarray(st.SUCCESS, jnp.int32)
+        # The segments' own statuses at the solution (a failed one holds its
+        # states, so the residual alone would not say).
+        codes = jax.vmap(
+            lambda t0, s_j: problem.simulate(fitted_s, s_j, t0, length, integrator)[1]
+        )(jnp.asarray(starts), s_fit)
+        code = jnp.max(codes).astype(jnp.int32)
+        n_fitted = q + n * n_seg - (0 if fit_x0 else n)
         cov_z, undetermined = cov_s, und_s
-        jac = None
         x0_var, x0_bad = x0_var_s, und_s[seg0]
         if polish:
             method = "multiple shooting, then single shooting"
@@ -915,7 +937,8 @@ def _fit(
                 code_ms == st.SUCCESS, jnp.sum(single_residual(z_ms) ** 2), jnp.inf
             )
             keep = (code_p == st.SUCCESS) & (jnp.sum(err_p**2) <= base)
-            cov_p, und_p, _, _ = _assess(lambda z: single_residual(z, forward), z_p)
+            cov_p, und_p, jac_p, _ = _assess(lambda z: single_residual(z, forward), z_p)
+            ident_p = _identifiability(names, jac_p[:, :q], z_p[:q], transform)
 
             def pick(a, b):
                 return jax.tree.map(lambda u, v: jnp.where(keep, u, v), a, b)
@@ -929,6 +952,8 @@ def _fit(
             if fit_x0:
                 x0_var = pick(jnp.diagonal(cov_p)[q:] * x_scale**2, x0_var_s)
                 x0_bad = pick(und_p[q:], x0_bad)
+            ident = pick(ident_p, ident)
+            n_fitted = jnp.where(keep, q + (n if fit_x0 else 0), n_fitted)
             polished = keep
             code = jnp.where(keep, code_p, code)
 
@@ -941,22 +966,13 @@ def _fit(
         x0_se = jnp.sqrt(jnp.where(x0_bad, jnp.inf, x0_var))
     else:
         x0_se = jnp.zeros((n,), dtype)
-    z_tail = (start - x0) / x_scale if fit_x0 else jnp.zeros((0,), dtype)
-    ident = _identifiability(
-        names,
-        lambda zp: single_residual(jnp.concatenate([zp, z_tail]), forward),
-        z[:q],
-        transform,
-    )
     raw = err / jnp.where(problem.weights > 0, problem.weights, 1.0)
     rmse = jnp.sqrt(jnp.mean(raw**2, axis=0))
-    n_fitted = q + (n if fit_x0 else 0)
     dof = jnp.maximum(err.size - n_fitted, 1)
     noise_std = jnp.sqrt(jnp.sum(err**2) / dof)
     status = jnp.where(
         code != st.SUCCESS, code, jnp.where(converged, st.SUCCESS, st.NOT_CONVERGED)
     ).astype(jnp.int32)
-    del jac
     return ParameterFit(
         system=fitted,
         x0=start,
@@ -1047,11 +1063,11 @@ def _assess(residual, z):
     return cov, bad, jac, r.size
 
 
-def _identifiability(names, residual, z_p, transform) -> Identifiability:
-    """Singular values of the relative Jacobian ``p dr/dp / sqrt(M)``."""
+def _identifiability(names, jac, z_p, transform) -> Identifiability:
+    """Singular values of the relative Jacobian ``p dr/dp / sqrt(M)`` from the
+    Jacobian `jac` `(M, q)` with respect to the transformed parameters `z_p`."""
     p = transform(z_p)
     dp = jax.jacfwd(transform)(z_p).diagonal()
-    jac = jax.jacfwd(residual)(z_p)  # dr/dz
     safe = jnp.where(dp != 0, dp, 1.0)
     # d r / d log p = p dr/dp = (p / dp) dr/dz; a zero parameter: dr/dp itself.
     col = jnp.where(p == 0, 1.0, p) / safe
@@ -1062,7 +1078,8 @@ def _identifiability(names, residual, z_p, transform) -> Identifiability:
 def _gauss_newton_covariance(jac, rss, m_res, rtol=None):
     """``s^2 (J^T J)^-1`` by the SVD of `J` `(M, q)`, and which of the `q` entries
     load on a direction the data do not determine (``sigma <= rtol sigma_max``,
-    default ``rtol = sqrt(eps)``)."""
+    default ``rtol = sqrt(eps)``): their variance is infinite, not the pseudo-
+    inverse's zero."""
     q = jac.shape[1]
     eps = jnp.finfo(jac.dtype).eps
     rtol = jnp.sqrt(eps) if rtol is None else rtol

@@ -200,12 +200,14 @@ def test_coverage_of_the_nominal_intervals_by_monte_carlo():
     clean = paper_experiment(n_samples=1000, integrator=FIXED)
     keys = jax.random.split(jax.random.key(0), 200)
 
-    def one(k):
+    def one(k, clean, start):
         noisy = clean.states + 0.01 * jax.random.normal(k, clean.states.shape)
         data = jc.Dataset(noisy, clean.inputs, clean.dt)
-        return _fit_cmsd(true, data, fit_x0=True, rtol=1e-7, atol=1e-9)
+        return _fit_cmsd(start, data, fit_x0=True, rtol=1e-7, atol=1e-9)
 
-    fits = jax.jit(jax.vmap(one))(keys)
+    # The experiment and the start are arguments, not constants closed over: XLA
+    # would constant-fold through them, which makes the compile many times slower.
+    fits = jax.jit(jax.vmap(one, in_axes=(0, None, None)))(keys, clean, true)
     assert np.all(np.asarray(fits.status) == jc.SUCCESS)
     truth = np.array([getattr(true, f) for f in CMSD_FREE])
     se = np.sqrt(np.diagonal(np.asarray(fits.covariance), axis1=1, axis2=2))
@@ -230,11 +232,13 @@ def test_transforms_change_the_path_not_the_estimate(duffing_data, key):
     for fit in (positive, boxed):
         np.testing.assert_allclose(fit.values, plain.values, rtol=1e-7)
         np.testing.assert_allclose(fit.covariance, plain.covariance, rtol=1e-5)
-    # A bound the optimum lies outside of holds the estimate inside it.
+    # A bound the optimum lies outside of holds the estimate inside it (at the
+    # bound, where the sigmoid saturates).
     tight = _fit_duffing(
         jc.replace_params(DUFFING, {"k": 1.9}), data, x0=x0, bounds={"k": (1.5, 1.95)}
     )
-    assert 1.5 < float(tight.values[2]) < 1.95
+    assert 1.5 <= float(tight.values[2]) <= 1.95
+    assert float(tight.values[2]) == pytest.approx(1.95, abs=1e-3)
 
 
 # --- multiple shooting -------------------------------------------------------------
@@ -242,9 +246,9 @@ def test_transforms_change_the_path_not_the_estimate(duffing_data, key):
 
 def test_multiple_shooting_fits_where_single_shooting_escapes(cmsd_data):
     """With mu1 = 2 the softening spring of mass 1 loses its restoring force at
-    0.32 m, inside the experiment's 0.7 m: the single-shooting run from this
-    guess escapes, and the fit is flagged (finite values, no NaN). Shooting from
-    the measured states at 100-sample segments converges."""
+    sqrt(k1 / mu1) = 0.45 m, inside the experiment's 0.7 m: the single-shooting
+    run from this guess escapes, and the fit is flagged (finite values, no NaN).
+    Shooting from the measured states at 100-sample segments converges."""
     true = jc.CMSDParams.paper()
     guess = jc.replace_params(true, {"mu1": 2.0})
     single = _fit_cmsd(guess, cmsd_data)

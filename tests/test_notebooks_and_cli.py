@@ -1,13 +1,14 @@
 """The notebooks run, the command line works, files round-trip safely."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import silverbox_path
+from helpers import SILVERBOX, silverbox_path
 
 from jaxcmsd import cli
 from jaxcmsd.io import atomic_write, load_npz, save_json, save_npz
@@ -20,6 +21,12 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 def test_notebook_runs(path, monkeypatch):
     if path.stem == "05_silverbox":
         # Real data: skipped naming the file when it is missing, failed under CI.
+        monkeypatch.setenv("SILVERBOX_CSV", str(silverbox_path()))
+    elif path.stem == "06_greybox" and (
+        os.environ.get("CI") == "true" or (SILVERBOX / "SNLS80mV.csv").is_file()
+    ):
+        # Its CMSD sections run everywhere; its Silverbox section where the data
+        # are (and must be, under CI).
         monkeypatch.setenv("SILVERBOX_CSV", str(silverbox_path()))
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

@@ -168,3 +168,17 @@ def test_the_readme_example_of_a_new_system_runs():
     exec(compile(code, "README.md", "exec"), namespace)
     assert 0.0 < namespace["roa"].fraction <= 1.0
     assert namespace["tuned"].best_loss <= namespace["tuned"].history.loss[0]
+
+
+def test_the_readme_example_of_gray_box_fitting_runs():
+    import pathlib
+    import re
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("## Gray-box identification", 1)[1].split("\n## ", 1)[0]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    namespace = {}
+    exec(compile(code, "README.md", "exec"), namespace)
+    fit = namespace["fit"]
+    assert jc.status_name(fit.status) == "success"
+    assert 0 < fit.stderr["m2"] < 0.05 and fit.identifiability.weak() == []

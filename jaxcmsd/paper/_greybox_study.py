@@ -128,6 +128,11 @@ def _named(values) -> dict:
     return {f: float(v) for f, v in zip(FIELDS, np.asarray(values))}
 
 
+def _stderr_json(stderr: dict) -> dict:
+    """Standard errors for JSON: an undetermined parameter's (infinite) is null."""
+    return {f: float(stderr[f]) if np.isfinite(stderr[f]) else None for f in FIELDS}
+
+
 def _recovery(convention: str, n_samples: int, dtype) -> Recovery:
     true = CMSDParams.paper(convention)
     data = paper_experiment(convention=convention, n_samples=n_samples, dtype=dtype)
@@ -156,17 +161,20 @@ def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, No
     integrator = jc.Integrator.fixed_step()
     clean = paper_experiment(n_samples=n_samples, dtype=dtype, integrator=integrator)
 
-    def one(k):
+    def one(k, clean, start):
         noisy = clean.states + NOISE_STD * jax.random.normal(
             k, clean.states.shape, dtype
         )
         data = jc.Dataset(noisy, clean.inputs, clean.dt)
         return _fit(
-            true, data, fit_x0=True, integrator=integrator, rtol=1e-7, atol=1e-9
+            start, data, fit_x0=True, integrator=integrator, rtol=1e-7, atol=1e-9
         )
 
     start = time.perf_counter()
-    fits = jax.jit(jax.vmap(one))(jax.random.split(key, replicates))
+    # The experiment and the start are arguments, not closed-over constants (XLA
+    # constant-folds through constants, a much slower compile).
+    batch = jax.jit(jax.vmap(one, in_axes=(0, None, None)))
+    fits = batch(jax.random.split(key, replicates), clean, true)
     values = np.asarray(fits.values)
     seconds = time.perf_counter() - start
     ok = ~np.asarray(jc.run_failed(fits.status))
@@ -189,7 +197,7 @@ def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, No
         noise_std=NOISE_STD,
         true=truth,
         estimate=est,
-        stderr={f: float(se0[f]) for f in FIELDS},
+        stderr=_stderr_json(se0),
         inside_95={f: bool(abs(est[f] - truth[f]) <= _Z95 * se0[f]) for f in FIELDS},
         status=str(jc.status_name(first.status)),
     )
@@ -209,7 +217,7 @@ def _table3_plant(n_samples: int, dtype) -> ImpliedPlant:
     se = fit.stderr
     finding = (
         f"The Table III model behaves like a CMSD with m2 = {fitted['m2']:.3f} "
-        f"(+- {se['m2']:.1g}) and m1 = {fitted['m1']:.3f}: the printed equations "
+        f"(se {se['m2']:.1g}) and m1 = {fitted['m1']:.3f}: the printed equations "
         "with m2 = 2 do not produce it, the errata's mass convention (the second "
         "equation multiplied by m2, i.e. m2 = 0.5) does. The cubic coefficients "
         f"come out mu1 = {fitted['mu1']:.3g} and mu2 = {fitted['mu2']:.3g} (Table "
@@ -220,7 +228,7 @@ def _table3_plant(n_samples: int, dtype) -> ImpliedPlant:
     return ImpliedPlant(
         start=_named(_values(start)),
         fitted=fitted,
-        stderr={f: float(se[f]) for f in FIELDS},
+        stderr=_stderr_json(se),
         rms_state_error=np.asarray(fit.rmse).tolist(),
         weak_directions=fit.identifiability.weak(),
         status=str(jc.status_name(fit.status)),

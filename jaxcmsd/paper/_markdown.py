@@ -165,6 +165,10 @@ def _noise_section(ns) -> str:
     )
 
 
+def _se(se, factor=1.0) -> str:
+    return "undetermined" if se is None else _g(factor * se, 2)
+
+
 def _greybox_section(gb) -> str:
     fields = list(gb["recovery"]["printed"]["true"])
     rec = gb["recovery"]
@@ -196,7 +200,7 @@ def _greybox_section(gb) -> str:
                 [
                     f,
                     _g(ny["true"][f]),
-                    f"{_g(ny['estimate'][f], 5)} ± {_g(1.96 * ny['stderr'][f], 2)}",
+                    f"{_g(ny['estimate'][f], 5)} ± {_se(ny['stderr'][f], 1.96)}",
                     _g(cov["coverage"][f], 3),
                     _g(cov["spread_over_stderr"][f], 3),
                 ]
@@ -209,7 +213,7 @@ def _greybox_section(gb) -> str:
         _table(
             ["parameter", "Table I (printed)", "fitted to Table III's model", "se"],
             [
-                [f, _g(t3["start"][f]), _g(t3["fitted"][f], 4), _g(t3["stderr"][f], 2)]
+                [f, _g(t3["start"][f]), _g(t3["fitted"][f], 4), _se(t3["stderr"][f])]
                 for f in fields
             ],
         )
