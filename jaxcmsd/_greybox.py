@@ -696,7 +696,10 @@ def fit_parameters(
       Jacobian is taken forwards, also for the covariance).
 
     **Returns:** a [`jaxcmsd.ParameterFit`][] (`.system`, `.stderr`, `.status`,
-    ...), in the data's dtype. `vmap` it over datasets for a batch of fits.
+    ...), in the data's dtype. `vmap` it over datasets for a batch of fits; inside
+    your own `jax.jit`, pass the system and the data as arguments rather than
+    closing over them (closed-over arrays become constants that XLA folds through
+    the simulation: measured 10x slower compiles).
 
     **Raises:** `ValueError` at trace time for an unknown or non-floating
     parameter, shapes that do not fit, a missing `x0`, a transform on a

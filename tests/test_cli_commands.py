@@ -333,7 +333,14 @@ def test_duffing_simulate_is_run_experiment(duffing):
     config = jaxcmsd.read_header(f["data"]).config
     assert config["system"] == "duffing" and "convention" not in config
     assert config["inputs"] == {"multisine": _design(SMALL, 1), "seed": 0}
-    assert config["params"] == {"m": 1.0, "c": 0.2, "k": 1.0, "alpha": 0.5}
+    assert config["params"] == {
+        "m": 1.0,
+        "c": 0.2,
+        "k": 1.0,
+        "alpha": 0.5,
+        "gain": 1.0,
+        "offset": 0.0,
+    }
     assert config["integrator"] == "adaptive"
     assert "(dt = 0.01 s, duffing plant)" in out["simulate"][0]
     # --integrator fixed: one Tsit5 step per sample instead of adaptive Dopri8.
