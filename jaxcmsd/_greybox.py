@@ -255,7 +255,7 @@ class _Problem(eqx.Module):
     u_fn: Callable | None = eqx.field(static=True)
     measure: Callable = eqx.field(static=True)
     indices: tuple[int, ...] | None = eqx.field(static=True)
-    x_data: jax.Array | None  # measured full states (for shooting starts), or None
+    x_data: jax.Array | None  # the full states when every one is measured, else None
 
     @property
     def n_times(self) -> int:
@@ -401,10 +401,10 @@ def _problem(system, data, ts, states, outputs, u_fn, measure, weights) -> _Prob
         dtype = jnp.result_type(float, y, ts_)
         y, ts_ = y.astype(dtype), ts_.astype(dtype)
         inputs, dt = None, None
-        if x_data is not None:
-            x_data = x_data.astype(dtype)
+    # Full states only where every state is measured: the unmeasured columns of a
+    # Dataset are not data (shooting starts and scales come from a simulation).
     if x_data is not None:
-        x_data = x_data.astype(dtype)
+        x_data = x_data.astype(dtype) if idx == tuple(range(n)) else None
     y = all_finite(y, "fit_parameters: the measured data")
     ny = y.shape[1]
     if idx is None:
@@ -740,7 +740,7 @@ def fit_parameters(
     problem = _cast(problem, work)
     n = system.n_states
     if x0 is None:
-        if problem.x_data is None or problem.indices != tuple(range(n)):
+        if problem.x_data is None:
             raise ValueError(
                 "x0 is required when the data do not measure every state (give the "
                 "initial state, or a guess of it with fit_x0=True)"
@@ -858,14 +858,16 @@ def _fit(
         n_seg = len(starts)
         # Segment starts: the measured states where the data have them, else a run at
         # the initial guess (held finite if it escapes).
-        guess, _ = problem.simulate(system, x0, 0, T - 1, integrator)
-        s_init = guess[starts]
-        if problem.x_data is not None:
-            s_init = problem.x_data[starts]
-        elif problem.indices is not None:
-            s_init = s_init.at[:, np.asarray(problem.indices)].set(problem.y[starts])
+        if problem.x_data is None:
+            data_states, _ = problem.simulate(system, x0, 0, T - 1, integrator)
+            s_init = data_states[starts]
+            if problem.indices is not None:
+                idx = np.asarray(problem.indices)
+                s_init = s_init.at[:, idx].set(problem.y[starts])
+        else:
+            data_states = problem.x_data
+            s_init = data_states[starts]
         s_init = s_init.at[0].set(x0)
-        data_states = guess if problem.x_data is None else problem.x_data
         scale = jnp.maximum(
             jnp.max(data_states, 0) - jnp.min(data_states, 0), jnp.asarray(1e-6, dtype)
         )

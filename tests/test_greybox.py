@@ -44,6 +44,13 @@ def _duffing_inputs(n=150, seed=0):
     return jnp.asarray(0.8 * u)[:, None]
 
 
+_U = _duffing_inputs()
+# The Duffing record of every Duffing test (the fixture and the hypothesis test).
+_DUFFING_DATA = jc.Dataset(
+    jc.simulate_plant(DUFFING, jnp.array([0.5, 0.0]), _U, DT, integrator=FIXED), _U, DT
+)
+
+
 @pytest.fixture(scope="module")
 def cmsd_data():
     return paper_experiment(n_samples=1000, integrator=FIXED)
@@ -51,10 +58,7 @@ def cmsd_data():
 
 @pytest.fixture(scope="module")
 def duffing_data():
-    u = _duffing_inputs()
-    x0 = jnp.array([0.5, 0.0])
-    xs = jc.simulate_plant(DUFFING, x0, u, DT, integrator=FIXED)
-    return jc.Dataset(xs, u, DT)
+    return _DUFFING_DATA
 
 
 def _fit_cmsd(guess, data, **kw):
@@ -428,12 +432,6 @@ def test_any_start_within_thirty_percent_converges_or_is_flagged(factors):
     assert _all_finite(fit)
     if jc.status_name(fit.status) == "success":
         assert _relative_error(fit.values, DUFFING, DUFFING_FREE) <= 1e-6
-
-
-_U = _duffing_inputs()
-_DUFFING_DATA = jc.Dataset(
-    jc.simulate_plant(DUFFING, jnp.array([0.5, 0.0]), _U, DT, integrator=FIXED), _U, DT
-)
 
 
 # --- errors ------------------------------------------------------------------------
