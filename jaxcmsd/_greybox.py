@@ -552,7 +552,17 @@ def _lm_solver(rtol, atol):
 
 def _levenberg_marquardt(residual, z0, max_steps: int, rtol, atol):
     """`optimistix.LevenbergMarquardt`, stepped by hand so that the loss of every
-    iteration is kept. Returns ``(z, history, steps, converged)``."""
+    iteration is kept. Returns ``(z, history, steps, converged)``.
+
+    Besides optimistix's own test (an accepted step that changes the parameters and
+    the residual by less than ``atol + rtol |.|``), the fit has converged when it
+    has *stalled at its rounding floor*: the two steps tried since the last accepted
+    one were both rejected, and that step lowered the loss by at most `rtol`
+    relative or left every residual within `atol` (an exact fit). At a
+    least-squares minimum the predicted reductions fall below the loss's rounding
+    error, every further trial is rejected and the trust region shrinks 4-fold at a
+    time until optimistix's test passes: measured on the noisy coverage fits, 30 of
+    40 iterations changed nothing (the loss identical to the last digit)."""
     import optimistix as optx
 
     solver = _lm_solver(rtol, atol)
@@ -563,23 +573,37 @@ def _levenberg_marquardt(residual, z0, max_steps: int, rtol, atol):
     dynamic, static = eqx.partition(state, eqx.is_array)
     loss0 = jnp.sum(residual(z0) ** 2)
     history = jnp.full((max_steps + 1,), loss0)
+    inf = jnp.asarray(jnp.inf, loss0.dtype)
 
     def cond(carry):
-        _, _, k, done, _ = carry
+        _, _, k, done, _, _ = carry
         return (~done) & (k < max_steps)
 
     def body(carry):
-        z, dynamic, k, _, history = carry
+        z, dynamic, k, _, history, drop = carry
         state = eqx.combine(static, dynamic)
         z, state, _ = solver.step(fn, z, None, opts, state, tags)
         done, result = solver.terminate(fn, z, None, opts, state, tags)
-        done = done | (result != optx.RESULTS.successful)
-        history = history.at[k + 1].set(jnp.sum(residual(z) ** 2))
+        # The loss at the accepted point (optimistix keeps its residual): no extra
+        # simulation for the history.
+        loss = jnp.sum(state.f_info.residual**2)
+        previous = history[k]
+        changed = loss < previous
+        drop = jnp.where(changed, (previous - loss) / jnp.maximum(previous, 1e-300),
+                         drop)  # fmt: skip
+        floor = (drop <= rtol) | (jnp.max(jnp.abs(state.f_info.residual)) <= atol)
+        stalled = (
+            (state.num_accepted_steps >= 2)
+            & (state.num_steps_since_acceptance >= 2)
+            & floor
+        )
+        done = done | stalled | (result != optx.RESULTS.successful)
+        history = history.at[k + 1].set(loss)
         dynamic = eqx.partition(state, eqx.is_array)[0]
-        return z, dynamic, k + 1, done, history
+        return z, dynamic, k + 1, done, history, drop
 
-    init = (z0, dynamic, jnp.asarray(0), jnp.asarray(False), history)
-    z, _, k, done, history = lax.while_loop(cond, body, init)
+    init = (z0, dynamic, jnp.asarray(0), jnp.asarray(False), history, inf)
+    z, _, k, done, history, _ = lax.while_loop(cond, body, init)
     history = jnp.where(jnp.arange(max_steps + 1) > k, history[k], history)
     return z, history, k, done
 

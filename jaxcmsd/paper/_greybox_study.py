@@ -6,6 +6,7 @@ that the paper's own Table III model implies."""
 import dataclasses
 import time
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,6 +27,11 @@ NOISE_STD = 0.01
 #: Samples of each coverage replicate (the paper's input and initial state).
 COVERAGE_SAMPLES = 1000
 _Z95 = 1.959964
+#: The integrator of the recovery and Table III fits: one Dopri8 step per sample
+#: interval. The data come from the default adaptive integrator; at Te = 0.01 s one
+#: eighth-order step reproduces them to rounding (the recovery errors, ~1e-14, show
+#: it) and compiles about 3x faster than the adaptive loop (13 s against 4 s here).
+_STEP = jc.Integrator.fixed_step(diffrax.Dopri8())
 
 
 def _values(params: CMSDParams) -> np.ndarray:
@@ -117,8 +123,10 @@ class GreyboxStudy:
             "table3_plant": self.table3_plant.to_json(),
             "method": (
                 "jaxcmsd.fit_parameters: Levenberg-Marquardt (optimistix) on the "
-                "simulation error of the CMSD integrated by diffrax, Jacobian by "
-                "forward-mode differentiation; all eight fields fitted through a "
+                "simulation error of the CMSD integrated by diffrax (one Dopri8 step "
+                "per sample for the recoveries and the Table III plant, one Tsit5 "
+                "step for the coverage replicates), Jacobian by forward-mode "
+                "differentiation; all eight fields fitted through a "
                 "log transform (positive); covariance s^2 (J^T J)^-1."
             ),
         }
@@ -140,7 +148,7 @@ def _recovery(convention: str, n_samples: int, dtype) -> Recovery:
         true, {f: START_FACTOR * getattr(true, f) for f in FIELDS}
     )
     start = time.perf_counter()
-    fit = _fit(guess, data)
+    fit = _fit(guess, data, integrator=_STEP)
     values = np.asarray(fit.values)
     seconds = time.perf_counter() - start
     return Recovery(
@@ -212,7 +220,7 @@ def _table3_plant(n_samples: int, dtype) -> ImpliedPlant:
     u = jc.paper_input(n_samples, TE, dtype)
     states = model.simulate(jnp.asarray(X0, dtype), u)
     start = CMSDParams.paper("printed")
-    fit = _fit(start, jc.Dataset(states, u, TE))
+    fit = _fit(start, jc.Dataset(states, u, TE), integrator=_STEP)
     fitted = _named(fit.values)
     se = fit.stderr
     finding = (
