@@ -10,6 +10,10 @@ System using Polynomial Structures" (equation numbers in the docstrings refer to
 it), is an application on top: `jaxcmsd.paper`, with the command line `jaxcmsd.cli`.
 """
 
+from ._cache import (
+    compilation_cache_dir as compilation_cache_dir,
+    enable_compilation_cache as enable_compilation_cache,
+)
 from ._closed_loop import (
     BatchRollout as BatchRollout,
     PolynomialClosedLoop as PolynomialClosedLoop,

@@ -28,6 +28,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
 
 from . import _status as st
+from ._checkpoint import Checkpoint, fingerprint
 from ._custom_types import positive_finite
 from ._model import PolynomialModel
 from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
@@ -230,6 +231,8 @@ def sweep(
     solver=None,
     stepsize_controller=None,
     max_steps=None,
+    checkpoint_dir=None,
+    checkpoint_every: int = 16,
 ) -> SweepResult:
     """Run `controller` in every scenario; keep per-run summaries only.
 
@@ -242,6 +245,16 @@ def sweep(
     - `chunk_size`: runs vmapped at once (per device); the chunks run in sequence.
     - `devices`: the devices to shard over: `None` (default) means all of
       `jax.devices()`, a sequence of devices, or `1` for no sharding.
+    - `checkpoint_dir`: optional directory. The sweep then runs in blocks of
+      `checkpoint_every` chunks per device (the last block padded, so that every
+      block runs one compiled program), and each finished block's results are
+      written there atomically (`block-NNNNNN.npz`). Started again with the same
+      arguments after an interruption (even SIGKILL), it computes only the blocks
+      that are missing and returns the result an uninterrupted checkpointed run
+      gives, bitwise on the same machine (tested by killing a process); a
+      checkpoint of other arguments is refused with a `ValueError`. (Blocked runs
+      agree with an unblocked `sweep` to rounding, not necessarily bitwise: XLA may
+      vectorise a different batch size differently.)
 
     **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
     """
@@ -262,8 +275,67 @@ def sweep(
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
     )
-    return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, integrator,
-                  chunk_size, mesh)  # fmt: skip
+    if checkpoint_dir is None:
+        return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol,
+                      integrator, chunk_size, mesh)  # fmt: skip
+    if (
+        isinstance(checkpoint_every, bool)
+        or not isinstance(checkpoint_every, int)
+        or checkpoint_every < 1
+    ):
+        raise ValueError(
+            f"checkpoint_every must be a positive int, got {checkpoint_every!r}"
+        )
+    block = chunk_size * checkpoint_every * len(devices)
+    checkpoint = Checkpoint(
+        checkpoint_dir,
+        "sweep",
+        fingerprint(
+            controller,
+            objective,
+            scenarios,
+            n_steps,
+            dt,
+            Q,
+            R,
+            tol,
+            integrator,
+            chunk_size,
+            block,
+            len(devices),
+        ),  # fmt: skip
+    )
+    size = scenarios.size
+    parts = []
+    for b, start in enumerate(range(0, size, block)):
+        name = f"block-{b:06d}"
+        saved = checkpoint.load(name)
+        if saved is None:
+            # The last block padded with its last scenario: one compiled program.
+            index = np.minimum(np.arange(start, start + block), size - 1)
+            out = _sweep(controller, objective, scenarios[index], n_steps, dt, Q, R,
+                         tol, integrator, chunk_size, mesh)  # fmt: skip
+            arrays = {
+                k: np.asarray(v)[: min(block, size - start)]
+                for k, v in (
+                    ("cost", out.cost),
+                    ("status", out.status),
+                    ("final_states", out.final_states),
+                    ("value", out.value),
+                )
+                if v is not None
+            }
+            checkpoint.save(name, arrays, {"start": start, "runs": len(arrays["cost"])})
+        else:
+            arrays = saved[0]
+        parts.append(arrays)
+    cat = lambda k: jnp.asarray(np.concatenate([p[k] for p in parts]))  # noqa: E731
+    return SweepResult(
+        cost=cat("cost"),
+        value=cat("value") if objective is not None else None,
+        status=cat("status"),
+        final_states=cat("final_states"),
+    )
 
 
 def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:

@@ -21,6 +21,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _status as st
+from ._checkpoint import Checkpoint, fingerprint, tree_arrays, tree_from
 from ._design import LQRDesign
 from ._progress import ProgressBar
 from ._rollout import check_steps
@@ -82,9 +83,20 @@ class TuningResult:
         return self.stop_reason != "iterations"
 
 
-def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
+def _real_runs(runs, size):
+    """The first `size` runs: the scenarios padded to a multiple of the device count
+    are cut off before the objective sees them, so they count in no mean and get a
+    zero gradient (whatever the objective)."""
+    if size is None or size == runs.status.shape[0]:
+        return runs
+    return jax.tree.map(lambda a: a[:size], runs)
+
+
+def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options,
+              size=None):  # fmt: skip
     controller, ok = design.from_weights(weights)
     runs = vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    runs = _real_runs(runs, size)
     loss = objective(runs)
     if jnp.shape(loss) != ():
         raise ValueError(
@@ -101,16 +113,18 @@ def _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options):
     return loss, aux
 
 
-def _train_value(design, objective, scenarios, n_steps, dt, tol, options, weights):
-    return _evaluate(weights, design, objective, scenarios, n_steps, dt, tol, options)[
-        0
-    ]
+def _train_value(design, objective, scenarios, n_steps, dt, tol, options, size,
+                 weights):  # fmt: skip
+    return _evaluate(
+        weights, design, objective, scenarios, n_steps, dt, tol, options, size
+    )[0]
 
 
 @eqx.filter_jit
-def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, options):
+def _value_and_grad(weights, design, objective, scenarios, n_steps, dt, tol, options,
+                    size=None):  # fmt: skip
     (loss, aux), grads = eqx.filter_value_and_grad(_evaluate, has_aux=True)(
-        weights, design, objective, scenarios, n_steps, dt, tol, options
+        weights, design, objective, scenarios, n_steps, dt, tol, options, size
     )
     finite = jnp.isfinite(loss) & jnp.all(
         jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
@@ -127,7 +141,7 @@ def _run_statics(n_steps, dt, tol, integrator) -> tuple:
 
 
 @eqx.filter_jit
-def _held_out(controller, objective, scenarios, n_steps, dt, tol, options):
+def _held_out(controller, objective, scenarios, n_steps, dt, tol, options, size=None):
     """The held-out evaluation: `(value, status, first)`, the objective of
     `controller`'s closed loops, every run's status `(B,)` and the first run (a
     `Rollout` with a leading axis of 1, for plots; the others' trajectories stay
@@ -135,6 +149,7 @@ def _held_out(controller, objective, scenarios, n_steps, dt, tol, options):
     program serves every design with gains of the same shapes (the main job
     evaluates K1 alone as ``(K1, 0)`` with it too)."""
     runs = vmapped_runs(controller, scenarios, n_steps, dt, None, None, tol, options)
+    runs = _real_runs(runs, size)
     return objective(runs), runs.status, jax.tree.map(lambda a: a[:1], runs)
 
 
@@ -174,25 +189,32 @@ def _update(optimizer, grads, opt_state, weights, value, value_fn):
     return optax.apply_updates(weights, updates), opt_state
 
 
-def _shard(scenarios: Scenarios, devices, name: str) -> Scenarios:
+def _shard(scenarios: Scenarios, devices) -> tuple[Scenarios, int | None]:
     """`scenarios` split over `devices` along the batch axis (GSPMD then partitions
-    the vmapped runs; the objective's mean is an all-reduce)."""
+    the vmapped runs; the objective's mean is an all-reduce), and their number if
+    they were padded (else `None`, so that unpadded calls share one compiled program
+    with `evaluate_controller`). A size that the device count does not divide is
+    padded by repeating the last scenario; `_real_runs` cuts the padding off before
+    the objective."""
     devices = devices_list(devices)
+    size = scenarios.size
     if len(devices) == 1:
-        return scenarios
-    if scenarios.size % len(devices):
-        raise ValueError(
-            f"{name} has {scenarios.size} scenarios, not a multiple of the "
-            f"{len(devices)} devices to shard over; pass devices=1 or a multiple"
-        )
+        return scenarios, None
+    pad = (-size) % len(devices)
+    x0s, plant = scenarios.x0s, scenarios.plant
+    if pad:
+        grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
+        x0s = grow(x0s)
+        if scenarios.per_scenario_plant:
+            arrays, static = eqx.partition(plant, eqx.is_inexact_array)
+            plant = eqx.combine(jax.tree.map(grow, arrays), static)
     mesh = Mesh(np.asarray(devices), ("scenarios",))
     batch = NamedSharding(mesh, P("scenarios"))
-    x0s = jax.device_put(scenarios.x0s, batch)
-    plant = scenarios.plant
+    x0s = jax.device_put(x0s, batch)
     if scenarios.per_scenario_plant:
         arrays, static = eqx.partition(plant, eqx.is_inexact_array)
         plant = eqx.combine(jax.device_put(arrays, batch), static)
-    return Scenarios(x0s, plant, scenarios.per_scenario_plant)
+    return Scenarios(x0s, plant, scenarios.per_scenario_plant), size if pad else None
 
 
 def tune_qr(
@@ -215,6 +237,7 @@ def tune_qr(
     solver=None,
     stepsize_controller=None,
     max_steps=None,
+    checkpoint_dir=None,
 ) -> TuningResult:
     """Tune ``Q``, ``R`` by gradient descent on a closed-loop objective.
 
@@ -239,10 +262,22 @@ def tune_qr(
       before it by more than `min_delta` (`0`: simply the lowest).
     - `progress`: show a progress bar (`False`: silent).
     - `devices`: shard each set of scenarios over these devices (`None`: all of
-      `jax.devices()`; `1`: no sharding). The set sizes must divide evenly.
+      `jax.devices()`; `1`: no sharding). Any set size works: a size the device
+      count does not divide is padded by repeating the last scenario, and the
+      padded runs are cut off before the objective, so they change neither its
+      value nor its gradient (tested).
     - `tol`, `integrator` (and its overrides `solver`, `stepsize_controller`,
       `max_steps`): as [`jaxcmsd.closed_loop_runs`][] (for speed, pass
       `Integrator.fixed_step()` where it is accurate enough).
+    - `checkpoint_dir`: optional directory; after every iteration the run's state
+      (iteration, weights, optimizer state, best-so-far, history) is written there
+      atomically (`tune_qr.npz`). Started again with the same arguments after an
+      interruption (even SIGKILL), the run continues from the last iteration written
+      and ends with the result an uninterrupted run gives, bitwise on the same
+      machine (tested by killing a process). A finished run's checkpoint returns its
+      result at once. A checkpoint of other arguments (a fingerprint of the design,
+      objective, starting weights, optimizer, scenarios, `iterations` and the other
+      settings; `progress` aside) is refused with a `ValueError`.
 
     **Returns:** a `TuningResult` (best iterate, history).
 
@@ -281,8 +316,8 @@ def tune_qr(
     if test is not None:
         check_scenarios(test, dt)
     dt = check_scenarios(train, dt)
-    train = _shard(train, devices, "train")
-    test = None if test is None else _shard(test, devices, "test")
+    train, n_train = _shard(train, devices)
+    test, n_test = (None, None) if test is None else _shard(test, devices)
     integrator = resolve_integrator(
         integrator,
         solver=solver,
@@ -297,20 +332,45 @@ def tune_qr(
     rows = []
     best = (np.inf, 0, weights)
     since_best, stop_reason = 0, "iterations"
+    start = 0
+    checkpoint = None
+    if checkpoint_dir is not None:
+        checkpoint = Checkpoint(
+            checkpoint_dir,
+            "tune_qr",
+            fingerprint(
+                design, objective, weights, optimizer, train, test, statics,
+                iterations, patience, float(min_delta), len(devices_list(devices)),
+            ),
+        )  # fmt: skip
+        saved = checkpoint.load("tune_qr")
+        if saved is not None:
+            (weights, opt_state, best, since_best, stop_reason, start, rows) = _restore(
+                saved, weights, opt_state
+            )
 
     # For optimizers that evaluate the objective themselves (optax.lbfgs's line
     # search): the training objective, as a pytree (`Partial`), so that `_update`
     # is not recompiled for every call of `tune_qr`.
-    value_fn = jax.tree_util.Partial(_train_value, design, objective, train, *statics)
+    value_fn = jax.tree_util.Partial(
+        _train_value, design, objective, train, *statics, n_train
+    )
 
     bar = ProgressBar(iterations, progress)
-    for i in range(iterations + 1):
-        loss, aux, grads = _value_and_grad(weights, design, objective, train, *statics)
+    finished = start > 0 and (stop_reason != "iterations" or start > iterations)
+    for i in range(start, iterations + 1):
+        if finished:
+            break
+        loss, aux, grads = _value_and_grad(
+            weights, design, objective, train, *statics, n_train
+        )
         row = {k: np.asarray(v) for k, v in aux.items()}
         row["loss"] = float(loss)
         if test is not None:
             controller, ok = design.from_weights(weights)
-            test_loss, status, _ = _held_out(controller, objective, test, *statics)
+            test_loss, status, _ = _held_out(
+                controller, objective, test, *statics, n_test
+            )
             row["test_loss"] = float(test_loss)
             row["test_n_failed"] = int(np.sum(st.run_failed(np.asarray(status))))
             accepted = bool(row["accepted"]) and bool(ok)
@@ -343,11 +403,18 @@ def tune_qr(
         weights, opt_state = _update(
             optimizer, grads, opt_state, weights, loss, value_fn
         )
+        if checkpoint is not None:
+            _save(checkpoint, weights, opt_state, best, since_best, stop_reason, i + 1,
+                  rows)  # fmt: skip
         fields = {"loss": row["loss"]}
         if test is not None:
             fields["test"] = row["test_loss"]
         bar.update(i + 1, **fields)
     bar.close()
+    if checkpoint is not None and not finished:
+        # The final state: a rerun returns this result without computing anything.
+        _save(checkpoint, weights, opt_state, best, since_best, stop_reason,
+              iterations + 1, rows)  # fmt: skip
 
     history = TuningHistory(
         loss=np.array([r["loss"] for r in rows]),
@@ -374,3 +441,44 @@ def tune_qr(
         history=history,
         stop_reason=stop_reason,
     )
+
+
+_ROW_KEYS = ("ok", "n_failed", "Q", "R", "K", "accepted", "loss", "test_loss",
+             "test_n_failed")  # fmt: skip
+
+
+def _save(checkpoint, weights, opt_state, best, since_best, stop_reason, next_i, rows):
+    """`tune_qr`'s state after iteration ``next_i - 1`` (rows ``0 .. len(rows)-1``)."""
+    arrays = {
+        **tree_arrays(eqx.filter(weights, eqx.is_array), "w"),
+        **tree_arrays(opt_state, "o"),
+        **tree_arrays(eqx.filter(best[2], eqx.is_array), "b"),
+    }
+    for k in _ROW_KEYS:
+        arrays[f"row_{k}"] = np.stack([np.asarray(r[k]) for r in rows])
+    meta = {
+        "next": int(next_i),
+        "rows": len(rows),
+        "best_loss": float(best[0]),
+        "best_iteration": int(best[1]),
+        "since_best": int(since_best),
+        "stop_reason": stop_reason,
+    }
+    checkpoint.save("tune_qr", arrays, meta)
+
+
+def _restore(saved, weights, opt_state):
+    arrays, meta = saved
+    what = "tune_qr checkpoint"
+    w_arr, w_static = eqx.partition(weights, eqx.is_array)
+    weights_now = eqx.combine(tree_from(arrays, "w", w_arr, what), w_static)
+    best_w = eqx.combine(tree_from(arrays, "b", w_arr, what), w_static)
+    opt_state = tree_from(arrays, "o", opt_state, what)
+    n = int(meta["rows"])
+    rows = [{k: arrays[f"row_{k}"][j] for k in _ROW_KEYS} for j in range(n)]
+    for r in rows:
+        r["loss"], r["test_loss"] = float(r["loss"]), float(r["test_loss"])
+        r["test_n_failed"] = int(r["test_n_failed"])
+    best = (float(meta["best_loss"]), int(meta["best_iteration"]), best_w)
+    return (weights_now, opt_state, best, int(meta["since_best"]),
+            str(meta["stop_reason"]), int(meta["next"]), rows)  # fmt: skip

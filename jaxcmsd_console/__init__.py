@@ -9,10 +9,16 @@ import sys
 
 
 def main(argv=None) -> int:
-    """Run `jaxcmsd.cli.main` with 64-bit JAX (scoped to this call)."""
+    """Run `jaxcmsd.cli.main` with 64-bit JAX (scoped to this call), with JAX's
+    persistent compilation cache on (`jaxcmsd.enable_compilation_cache`: a per-user
+    directory, moved by ``JAXCMSD_CACHE_DIR``, disabled by ``JAXCMSD_CACHE_DIR=off``):
+    the second run of a command compiles nothing it compiled before."""
     import jax
 
+    import jaxcmsd
     from jaxcmsd import cli
+
+    jaxcmsd.enable_compilation_cache()
 
     with jax.enable_x64(True):
         return cli.main(argv)

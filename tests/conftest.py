@@ -8,6 +8,10 @@ from hypothesis import HealthCheck, settings
 # arrays explicitly where float32 behaviour is under test.
 jax.config.update("jax_enable_x64", True)
 
+# The console script turns JAX's persistent compilation cache on (a per-user
+# directory); the suite's subprocesses stay hermetic: no cache unless a test asks.
+os.environ.setdefault("JAXCMSD_CACHE_DIR", "off")
+
 # The fuzzing harness (tests/test_fuzz.py). The default profile is small and
 # derandomized, so every CI run tries the same examples (no example database, no
 # deadline: a JAX compile is slow and variable); `HYPOTHESIS_PROFILE=nightly`

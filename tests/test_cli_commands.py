@@ -701,3 +701,35 @@ def test_user_errors_are_one_line_and_exit_2(chain, line, message, capsys):
     assert "Traceback" not in captured.err
     assert re.search(message, lines[0]), lines[0]
     assert not (bad / "out.npz").exists()
+
+
+def test_sweep_and_tune_checkpoints_resume_and_refuse_other_arguments(chain, tmp_path):
+    f, _ = chain
+    sizes = f"--steps {STEPS} --extent 1 --convention {CONVENTION}"
+    ck = tmp_path / "ck"
+    line = f"sweep --gains {f['gains']} --grid 3 {sizes} --checkpoint {ck} --out "
+    _run(line + str(tmp_path / "a.json"))
+    assert sorted(p.name for p in ck.iterdir()) == ["block-000000.npz"]
+    _run(line + str(tmp_path / "b.json"))  # resumed: every block from the file
+    a, b = (json.loads((tmp_path / n).read_text()) for n in ("a.json", "b.json"))
+    assert a["runs"] == b["runs"] and a["summary"] == b["summary"]
+    plain = json.loads(f["sweep"].read_text())
+    np.testing.assert_allclose(a["runs"]["cost"], plain["runs"]["cost"], rtol=1e-12)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = cli.main(
+            f"sweep --gains {f['gains']} --grid 3 --steps {STEPS + 1} --extent 1 "
+            f"--convention {CONVENTION} --checkpoint {ck} --out {tmp_path / 'c.json'}"
+            .split()
+        )  # fmt: skip
+    assert code == 2
+    assert "other arguments" in err.getvalue() and "\n" not in err.getvalue().strip()
+    tk = tmp_path / "tk"
+    tune = (f"tune --model {f['model']} --train 4 --test 4 --iterations 1 {sizes} "
+            f"--checkpoint {tk} --gains-out {tmp_path / 'g.npz'} --out ")  # fmt: skip
+    _run(tune + str(tmp_path / "t1.json"))
+    assert (tk / "tune_qr.npz").exists()
+    _run(tune + str(tmp_path / "t2.json"))
+    t1, t2 = (json.loads((tmp_path / n).read_text()) for n in ("t1.json", "t2.json"))
+    t1.pop("timings", None), t2.pop("timings", None)
+    assert t1["history"] == t2["history"]

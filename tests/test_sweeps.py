@@ -110,13 +110,28 @@ _SHARDED = textwrap.dedent(
     a1, a2, b0 = paper.table3_matrices(3000)
     design = jc.LQRDesign(jc.PolynomialModel([a1, a2], [b0]), 2, u_max=5.0)
     t = dict(n_steps=100, dt=paper.TE, iterations=2, progress=False)
-    train = sc[:8]
+    # Sizes the 4 devices do not divide (7 training, 3 held-out scenarios): padded,
+    # and the padding changes neither the objective nor its gradient.
+    train, test = sc[:7], sc[7:]
     r4 = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
-                    devices=None, **t)
+                    test, devices=None, **t)
     r1 = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), train,
-                    devices=1, **t)
+                    test, devices=1, **t)
     np.testing.assert_allclose(r4.history.loss, r1.history.loss, rtol=1e-11)
+    np.testing.assert_allclose(r4.history.test_loss, r1.history.test_loss,
+                               rtol=1e-11)
     np.testing.assert_allclose(r4.Q, r1.Q, rtol=1e-10)
+    np.testing.assert_allclose(r4.R, r1.R, rtol=1e-10)
+    # The padded runs are really there (the last scenario repeated) and cut off:
+    # the loss is the mean over the 7, not over 8 with the last counted twice.
+    import equinox as eqx
+    grow = lambda a: jnp.concatenate([a, a[-1:]])  # noqa: E731
+    arrays, static = eqx.partition(train.plant, eqx.is_inexact_array)
+    padded = jc.Scenarios(grow(train.x0s),
+                          eqx.combine(jax.tree.map(grow, arrays), static), True)
+    r8 = tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), padded,
+                 devices=1, **dict(t, iterations=0))
+    assert abs(r8.history.loss[0] - r1.history.loss[0]) > 1e-9 * r1.history.loss[0]
     print("SHARDED-OK", len(jax.devices()))
     """
 )

@@ -447,6 +447,12 @@ def _add_pipeline(sub) -> None:
     _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
     _shared(p, "--system", "--param", "--convention", "--integrator")
     p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
+    p.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="write progress to DIR; rerun the same command to resume after an "
+        "interruption (a checkpoint of other arguments is refused)",
+    )
 
     p = _command(
         sub,
@@ -508,6 +514,12 @@ def _add_pipeline(sub) -> None:
     _shared(p, "--coords", "--extent", "--steps", "--dt", "--u-max")
     _shared(p, "--system", "--param", "--convention", "--integrator")
     p.add_argument("--out", required=True, metavar="FILE", help="JSON to write")
+    p.add_argument(
+        "--checkpoint",
+        metavar="DIR",
+        help="write progress to DIR; rerun the same command to resume after an "
+        "interruption (a checkpoint of other arguments is refused)",
+    )
     p.add_argument(
         "--gains-out",
         default=None,

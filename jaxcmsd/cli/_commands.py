@@ -977,6 +977,7 @@ def sweep_command(args) -> int:
         n_steps,
         dt=dt,
         integrator=_args.integrator(args.integrator),
+        checkpoint_dir=args.checkpoint,
     )
     summary = jc.summarise(result)
     config = {
@@ -1088,6 +1089,7 @@ def tune_command(args) -> int:
         iterations=iterations,
         progress=True,
         integrator=_args.integrator(args.integrator),
+        checkpoint_dir=args.checkpoint,
     )
     h = result.history
     config = {

@@ -1,0 +1,226 @@
+"""Resumable runs: `tune_qr(..., checkpoint_dir=)` and `sweep(..., checkpoint_dir=)`
+killed by SIGKILL mid-run and started again end with the uninterrupted result,
+bitwise; checkpoints of other arguments are refused. Also the compilation cache
+switch and the fingerprint."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jaxcmsd as jc
+from jaxcmsd import paper
+from jaxcmsd._checkpoint import fingerprint
+
+# One script for every process of the kill-and-resume tests: a tuning on the Table
+# III model (a model plant: cheap to compile) over many short iterations, and a
+# sweep in many small blocks, so that a kill lands mid-run.
+_SCRIPT = (
+    textwrap.dedent(
+        """
+    import sys
+    import jax, jax.numpy as jnp, numpy as np, optax
+    jax.config.update("jax_enable_x64", True)
+    import jaxcmsd as jc
+    from jaxcmsd import paper
+    what, directory, out = sys.argv[1:4]
+    a1, a2, b0 = paper.table3_matrices(3000)
+    model = jc.PolynomialModel([a1, a2], [b0])
+    objective = jc.settling_cost(paper.TE)
+    if what == "tune":
+        design = jc.LQRDesign(model, 2, u_max=5.0)
+        sc = jc.Scenarios(jc.sample_initial_states(jax.random.key(0), 12), model)
+        r = jc.tune_qr(design, objective, jc.DiagonalWeights.paper(),
+                       optax.adam(0.02), sc[:8], sc[8:], n_steps=40,
+                       iterations=ITERATIONS, progress=False,
+                       checkpoint_dir=directory)
+        np.savez(out, loss=r.history.loss, test=r.history.test_loss, Q=r.Q, R=r.R,
+                 K=r.history.K, best=r.best_iteration)
+    else:
+        ctrl = jc.LinearController(jnp.asarray(paper.K1), 5.0)
+        sc = jc.Scenarios(jc.sample_initial_states(jax.random.key(3), RUNS), model)
+        r = jc.sweep(ctrl, sc, 60, objective=objective, chunk_size=8,
+                     checkpoint_dir=directory, checkpoint_every=2)
+        np.savez(out, cost=r.cost, value=r.value, status=r.status,
+                 final=r.final_states)
+    print("DONE")
+    """
+    )
+    .replace("ITERATIONS", "300")
+    .replace("RUNS", "4003")
+)
+
+
+def _run(tmp_path, what, directory, out, kill_when=None):
+    """Run the script; with `kill_when(directory)`, SIGKILL it as soon as that is
+    true and return whether it was still running then."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SCRIPT, what, str(directory), str(out)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    if kill_when is None:
+        stdout, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr[-4000:]
+        assert "DONE" in stdout
+        return None
+    deadline = time.monotonic() + 600
+    while not kill_when(directory):
+        assert proc.poll() is None, "the run ended before it could be killed"
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    running = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL or not running
+    return running
+
+
+def _tune_next(directory):
+    path = directory / "tune_qr.npz"
+    if not path.exists():
+        return 0
+    try:
+        return jc.io.load_npz(path)[1]["meta"]["meta"]["next"]
+    except ValueError:  # pragma: no cover - never half written (atomic rename)
+        raise
+
+
+def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    _run(tmp_path, "tune", ref, tmp_path / "ref.npz")
+    # Killed once it has written a few iterations, then started again.
+    running = _run(tmp_path, "tune", cut, tmp_path / "x.npz",
+                   kill_when=lambda d: _tune_next(d) >= 5)  # fmt: skip
+    assert running
+    stopped_at = _tune_next(cut)
+    assert 5 <= stopped_at < 301, stopped_at
+    _run(tmp_path, "tune", cut, tmp_path / "cut.npz")
+    a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
+    assert len(a["loss"]) == 301
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+
+
+def test_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    _run(tmp_path, "sweep", ref, tmp_path / "ref.npz")
+    blocks = lambda d: len(list(d.glob("block-*.npz"))) if d.exists() else 0  # noqa: E731
+    running = _run(tmp_path, "sweep", cut, tmp_path / "x.npz",
+                   kill_when=lambda d: blocks(d) >= 3)  # fmt: skip
+    assert running
+    assert 3 <= blocks(cut) < blocks(ref), (blocks(cut), blocks(ref))
+    _run(tmp_path, "sweep", cut, tmp_path / "cut.npz")
+    a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
+    assert a["cost"].shape == (4003,)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+
+
+@pytest.fixture(scope="module")
+def small():
+    a1, a2, b0 = paper.table3_matrices(3000)
+    model = jc.PolynomialModel([a1, a2], [b0])
+    sc = jc.Scenarios(jc.sample_initial_states(jax.random.key(0), 6), model)
+    return model, sc
+
+
+def test_checkpoints_of_other_arguments_are_refused(tmp_path, small):
+    model, sc = small
+    design = jc.LQRDesign(model, 1, u_max=5.0)
+    obj = jc.settling_cost(paper.TE)
+    kw = dict(n_steps=20, iterations=1, progress=False, checkpoint_dir=tmp_path / "t")
+    r = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), sc, **kw)
+    # The same arguments: the finished result, from the checkpoint.
+    again = jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), sc,
+                       **kw)  # fmt: skip
+    np.testing.assert_array_equal(r.history.loss, again.history.loss)
+    with pytest.raises(ValueError, match="other arguments"):
+        jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.2), sc, **kw)
+    with pytest.raises(ValueError, match="other arguments"):
+        jc.tune_qr(design, obj, jc.DiagonalWeights.paper(), optax.adam(0.1), sc[:5],
+                   **kw)  # fmt: skip
+    ctrl = jc.LinearController(jnp.asarray(paper.K1), 5.0)
+    s = jc.sweep(ctrl, sc, 20, chunk_size=2, checkpoint_dir=tmp_path / "s")
+    plain = jc.sweep(ctrl, sc, 20, chunk_size=2)
+    np.testing.assert_allclose(s.cost, plain.cost, rtol=1e-12)
+    np.testing.assert_array_equal(s.status, plain.status)
+    with pytest.raises(ValueError, match="other arguments"):
+        jc.sweep(ctrl, sc, 21, chunk_size=2, checkpoint_dir=tmp_path / "s")
+    # A tune_qr checkpoint is not a sweep's.
+    with pytest.raises(ValueError, match="not a sweep checkpoint"):
+        import shutil
+
+        shutil.copy(tmp_path / "t" / "tune_qr.npz", tmp_path / "s" / "block-000000.npz")
+        jc.sweep(ctrl, sc, 20, chunk_size=2, checkpoint_dir=tmp_path / "s")
+    with pytest.raises(ValueError, match="checkpoint_every"):
+        jc.sweep(ctrl, sc, 20, checkpoint_dir=tmp_path / "s2", checkpoint_every=0)
+
+
+def test_fingerprint_sees_values_shapes_and_optimizer_hyperparameters():
+    a = jnp.arange(3.0)
+    assert fingerprint(a) == fingerprint(jnp.arange(3.0))
+    assert fingerprint(a) != fingerprint(a + 1e-16 * 0 + jnp.array([0, 0, 1e-12]))
+    assert fingerprint(a) != fingerprint(a.reshape(3, 1))
+    assert fingerprint(a) != fingerprint(a.astype(jnp.float32))
+    assert fingerprint(optax.adam(0.1)) == fingerprint(optax.adam(0.1))
+    assert fingerprint(optax.adam(0.1)) != fingerprint(optax.adam(0.2))
+    assert fingerprint(optax.adam(0.1)) != fingerprint(optax.sgd(0.1))
+    assert fingerprint(1, "x") != fingerprint(1.0, "x")
+
+
+def test_compilation_cache_switch(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXCMSD_CACHE_DIR", "off")
+    assert jc.compilation_cache_dir() is None
+    monkeypatch.setenv("JAXCMSD_CACHE_DIR", str(tmp_path / "c"))
+    assert jc.compilation_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("JAXCMSD_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert jc.compilation_cache_dir() == tmp_path / "xdg" / "jaxcmsd" / "jax"
+    with pytest.raises(ValueError, match="max_bytes"):
+        jc.enable_compilation_cache(tmp_path, max_bytes=0)
+
+
+_CACHE_SCRIPT = textwrap.dedent(
+    """
+    import jax, jax.numpy as jnp
+    import jaxcmsd as jc
+    print("CACHE", jc.enable_compilation_cache(min_compile_seconds=0))
+    f = jax.jit(lambda x: jnp.linalg.matrix_power(x, 7) @ jnp.linalg.inv(x + 3.0))
+    print(float(f(jnp.eye(40)).sum()))
+    """
+)
+
+
+def test_compilation_cache_is_shared_by_concurrent_processes(tmp_path):
+    """Two processes at once on one cache directory, then a third that finds the
+    entry; `off` writes nothing."""
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXCMSD_CACHE_DIR=str(cache))
+    procs = [
+        subprocess.Popen([sys.executable, "-c", _CACHE_SCRIPT], env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]  # fmt: skip
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+        assert f"CACHE {cache}" in out
+    entries = sorted(cache.glob("*-cache"))
+    assert entries, list(cache.iterdir())
+    third = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT], env=env,
+                           capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert sorted(cache.glob("*-cache")) == entries  # found, nothing new
+    off = dict(env, JAXCMSD_CACHE_DIR="off")
+    none = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT], env=off,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert none.returncode == 0 and "CACHE None" in none.stdout
