@@ -140,6 +140,11 @@ from ._status import (
     run_failed as run_failed,
     status_name as status_name,
 )
+from ._stream import (
+    StreamSummary as StreamSummary,
+    load_runs as load_runs,
+    stream_sweep as stream_sweep,
+)
 from ._structure import Structure as Structure
 from ._sweep import (
     RegionOfAttraction as RegionOfAttraction,

@@ -125,6 +125,10 @@ class Scenarios(eqx.Module):
         # Asked of the argument as given: inside a jit trace even jnp.asarray of a
         # closed-over array can give a tracer.
         raw, concrete = x0s, is_concrete(x0s)
+        # A global array of several processes (sharded by `tune_qr` under
+        # jax.distributed) cannot be read here; its rows were checked when the
+        # caller's Scenarios was made.
+        concrete = concrete and getattr(raw, "is_fully_addressable", True)
         x0s = jnp.asarray(x0s)
         n, _ = plant_dims(plant)
         if x0s.ndim != 2 or x0s.shape[1] != n:

@@ -198,6 +198,16 @@ def _pad(x0s, p_arr, batched: bool, pad: int):
     return grow(x0s), jax.tree.map(grow, p_arr) if batched else p_arr
 
 
+def require_single_process(what: str) -> None:
+    """Checkpoints are per process: under `jax.distributed` the processes could
+    disagree about what is done and then wait for each other forever."""
+    if jax.process_count() > 1:
+        raise ValueError(
+            f"{what}: checkpoint_dir is not supported in a multi-process program "
+            f"(jax.process_count() = {jax.process_count()}) yet"
+        )
+
+
 def devices_list(devices) -> list:
     """`None` (all of `jax.devices()`), `1` (no sharding) or a sequence of devices."""
     if devices is None:
@@ -286,6 +296,7 @@ def sweep(
         raise ValueError(
             f"checkpoint_every must be a positive int, got {checkpoint_every!r}"
         )
+    require_single_process("sweep")
     block = chunk_size * checkpoint_every * len(devices)
     checkpoint = Checkpoint(
         checkpoint_dir,

@@ -27,7 +27,7 @@ from ._progress import ProgressBar
 from ._rollout import check_steps
 from ._scenarios import Scenarios
 from ._simulate import Integrator, resolve_integrator
-from ._sweep import check_scenarios, devices_list, vmapped_runs
+from ._sweep import check_scenarios, devices_list, require_single_process, vmapped_runs
 from ._weights import CholeskyWeights, DiagonalWeights, check_weight
 
 
@@ -335,6 +335,7 @@ def tune_qr(
     start = 0
     checkpoint = None
     if checkpoint_dir is not None:
+        require_single_process("tune_qr")
         checkpoint = Checkpoint(
             checkpoint_dir,
             "tune_qr",

@@ -3,6 +3,7 @@ killed by SIGKILL mid-run and started again end with the uninterrupted result,
 bitwise; checkpoints of other arguments are refused. Also the compilation cache
 switch and the fingerprint."""
 
+import json
 import os
 import signal
 import subprocess
@@ -44,6 +45,19 @@ _SCRIPT = (
                        checkpoint_dir=directory)
         np.savez(out, loss=r.history.loss, test=r.history.test_loss, Q=r.Q, R=r.R,
                  K=r.history.K, best=r.best_iteration)
+    elif what == "stream":
+        import json
+        ctrl = jc.LinearController(jnp.asarray(paper.K1), 5.0)
+        key = jax.random.key(5)
+        def sample(idx):
+            x0 = jax.vmap(lambda i: jax.random.uniform(
+                jax.random.fold_in(key, i), (4,), minval=-20.0, maxval=20.0))(idx)
+            return jc.Scenarios(x0, model)
+        s = jc.stream_sweep(ctrl, sample, 40000, 60, objective=objective,
+                            chunk_size=64, chunks_per_block=2, progress=False,
+                            checkpoint_dir=directory)
+        with open(out, "w") as f:
+            json.dump(s.to_json(), f)
     else:
         ctrl = jc.LinearController(jnp.asarray(paper.K1), 5.0)
         sc = jc.Scenarios(jc.sample_initial_states(jax.random.key(3), RUNS), model)
@@ -123,6 +137,27 @@ def test_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
     assert a["cost"].shape == (4003,)
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+
+
+def _stream_blocks(directory):
+    path = directory / "stream.npz"
+    if not path.exists():
+        return 0
+    return jc.io.load_npz(path)[1]["meta"]["meta"]["blocks"]
+
+
+def test_stream_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    _run(tmp_path, "stream", ref, tmp_path / "ref.json")
+    running = _run(tmp_path, "stream", cut, tmp_path / "x.json",
+                   kill_when=lambda d: _stream_blocks(d) >= 5)  # fmt: skip
+    assert running
+    assert 5 <= _stream_blocks(cut) < 313
+    _run(tmp_path, "stream", cut, tmp_path / "cut.json")
+    a = json.loads((tmp_path / "ref.json").read_text())
+    b = json.loads((tmp_path / "cut.json").read_text())
+    assert a["n"] == 40000 and a["blocks"] == 313
+    assert a == b  # every number, to the last bit
 
 
 @pytest.fixture(scope="module")
