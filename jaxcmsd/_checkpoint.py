@@ -19,7 +19,9 @@ naming the directory. What a function computes beyond its name and closure (its
 code changed between runs) is not seen: use a new directory after changing code.
 """
 
+import functools
 import hashlib
+import types
 from pathlib import Path
 
 import jax
@@ -50,14 +52,24 @@ def _feed(h, obj, depth: int, seen: set) -> None:
         h.update(b"<seen>")
         return
     seen = seen | {id(obj)}
-    if callable(obj) and hasattr(obj, "__code__"):
-        h.update(f"fn:{getattr(obj, '__module__', '')}.{obj.__qualname__}".encode())
+    if isinstance(obj, (type, types.ModuleType)):
+        h.update(f"named:{getattr(obj, '__module__', '')}.{obj.__name__}".encode())
+        return
+    if isinstance(obj, types.MethodType):
+        _feed(h, obj.__func__, depth + 1, seen)
+        _feed(h, obj.__self__, depth + 1, seen)
+        return
+    if isinstance(obj, types.FunctionType):
+        h.update(f"fn:{obj.__module__}.{obj.__qualname__}".encode())
         for cell in obj.__closure__ or ():
             try:
                 _feed(h, cell.cell_contents, depth + 1, seen)
             except ValueError:  # an empty cell
                 h.update(b"<empty>")
         _feed(h, obj.__defaults__, depth + 1, seen)
+        return
+    if isinstance(obj, functools.partial):
+        _feed(h, (obj.func, obj.args, obj.keywords), depth + 1, seen)
         return
     if isinstance(obj, (list, tuple)) and not hasattr(obj, "_fields"):
         h.update(f"{type(obj).__name__}[{len(obj)}]".encode())
@@ -75,7 +87,7 @@ def _feed(h, obj, depth: int, seen: set) -> None:
         # Not a pytree: its type, and its attributes if it has any.
         h.update(f"obj:{type(obj).__module__}.{type(obj).__qualname__}".encode())
         fields = getattr(obj, "__dict__", None)
-        if fields:
+        if isinstance(fields, dict) and fields:
             _feed(h, dict(fields), depth + 1, seen)
         return
     h.update(f"tree:{treedef}".encode())

@@ -45,7 +45,13 @@ from ._progress import ProgressBar
 from ._rollout import check_steps
 from ._scenarios import Scenarios
 from ._simulate import Integrator, resolve_integrator
-from ._sweep import SweepResult, _sweep, devices_list, require_single_process
+from ._sweep import (
+    SweepResult,
+    _sweep,
+    devices_list,
+    gathered,
+    require_single_process,
+)
 from .io import atomic_write, load_npz, save_npz
 
 _QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -314,8 +320,12 @@ def stream_sweep(
     reduction = _Reduction(float(accuracy), objective is not None)
     start_block = 0
     checkpoint = None
-    key = fingerprint(controller, objective, sample, n_runs, n_steps, dt, Q, R, tol,
-                      integrator, block, len(devices), float(accuracy))  # fmt: skip
+    key = None
+    if checkpoint_dir is not None or runs_dir is not None:
+        key = fingerprint(
+            controller, objective, sample, n_runs, n_steps, dt, Q, R, tol,
+            integrator, block, len(devices), float(accuracy),
+        )  # fmt: skip
     if checkpoint_dir is not None:
         require_single_process("stream_sweep")
         checkpoint = Checkpoint(checkpoint_dir, "stream_sweep", key)
@@ -339,8 +349,9 @@ def stream_sweep(
     bar = ProgressBar(n_blocks, progress)
     for b in range(start_block, n_blocks):
         start = b * block
-        out = _block(controller, objective, sample, jnp.asarray(start), block, n_steps,
-                     dt_arr, Q, R, tol, integrator, chunk_size, mesh)  # fmt: skip
+        out = gathered(_block(controller, objective, sample, jnp.asarray(start),
+                              block, n_steps, dt_arr, Q, R, tol, integrator,
+                              chunk_size, mesh))  # fmt: skip
         keep = min(block, n_runs - start)
         part = {
             "cost": np.asarray(out.cost)[:keep],

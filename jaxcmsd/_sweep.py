@@ -198,6 +198,21 @@ def _pad(x0s, p_arr, batched: bool, pad: int):
     return grow(x0s), jax.tree.map(grow, p_arr) if batched else p_arr
 
 
+def gathered(tree):
+    """`tree` with every array that spans several processes (a sweep sharded over
+    the devices of all processes under `jax.distributed`) gathered whole into each
+    process: the results are then read as in a single-process program."""
+
+    def gather(a):
+        if isinstance(a, jax.Array) and not a.is_fully_addressable:
+            from jax.experimental import multihost_utils
+
+            return jnp.asarray(multihost_utils.process_allgather(a, tiled=True))
+        return a
+
+    return jax.tree.map(gather, tree)
+
+
 def require_single_process(what: str) -> None:
     """Checkpoints are per process: under `jax.distributed` the processes could
     disagree about what is done and then wait for each other forever."""
@@ -286,8 +301,8 @@ def sweep(
         max_steps=max_steps,
     )
     if checkpoint_dir is None:
-        return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol,
-                      integrator, chunk_size, mesh)  # fmt: skip
+        return gathered(_sweep(controller, objective, scenarios, n_steps, dt, Q, R,
+                               tol, integrator, chunk_size, mesh))  # fmt: skip
     if (
         isinstance(checkpoint_every, bool)
         or not isinstance(checkpoint_every, int)

@@ -36,7 +36,9 @@ def setup():
         return jc.Scenarios(x0, model)
 
     obj = jc.settling_cost(paper.TE)
-    full = jc.sweep(ctrl, sample(jnp.arange(N)), 300, objective=obj, chunk_size=32, tol=0.05)
+    full = jc.sweep(
+        ctrl, sample(jnp.arange(N)), 300, objective=obj, chunk_size=32, tol=0.05
+    )
     return ctrl, sample, obj, full
 
 
@@ -122,3 +124,19 @@ def test_sketch_quantiles_are_within_the_relative_accuracy(values, accuracy):
             assert got == 0.0
         else:
             assert abs(got - want) <= accuracy * abs(want) * (1 + 1e-9), (q, got, want)
+
+
+def test_the_readme_example_of_a_streaming_sweep_runs(capsys):
+    import pathlib
+    import re
+
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split("**Streaming.**", 1)[1].split("**Resuming.**", 1)[0]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    assert "n_runs = 10**7" in code
+    namespace = {}
+    exec(compile(code.replace("n_runs = 10**7", "n_runs = 2000"), "README.md",
+                 "exec"), namespace)  # fmt: skip
+    summary = namespace["summary"]
+    assert summary.n == 2000 and sum(summary.counts.values()) == 2000
+    assert summary.cost_mean > 0
