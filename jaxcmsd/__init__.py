@@ -35,6 +35,20 @@ from ._diagnostics import (
     RegressorDiagnostics as RegressorDiagnostics,
     regressor_diagnostics as regressor_diagnostics,
 )
+from ._estimation import (
+    care as care,
+    ctrb as ctrb,
+    dlqe as dlqe,
+    is_controllable as is_controllable,
+    is_observable as is_observable,
+    lqr as lqr,
+    obsv as obsv,
+)
+from ._filters import (
+    KalmanResult as KalmanResult,
+    extended_kalman_filter as extended_kalman_filter,
+    kalman_filter as kalman_filter,
+)
 from ._gains import (
     closed_loop_coefficients as closed_loop_coefficients,
     kronecker_gains as kronecker_gains,

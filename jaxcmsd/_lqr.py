@@ -38,6 +38,13 @@ def _eigvals(ac):
     )
 
 
+def _scalar_r(R, B):
+    """A scalar `R` for one input becomes ``[[R]]``, as python-control accepts."""
+    if np.ndim(R) == 0 and np.ndim(B) == 2 and np.shape(B)[1] == 1:
+        return jnp.reshape(jnp.asarray(R), (1, 1))
+    return R
+
+
 @eqx.filter_jit
 def _dlqr(a, b, q, r, s, max_steps, throw, eigenvalues, name):
     a, b, q, r, s = prepare(name, a, b, q, r, s)
@@ -88,7 +95,8 @@ def dlqr(
     **Arguments:**
 
     - `A`: `(n, n)`; `B`: `(n, m)`; `Q`: symmetric `(n, n)`; `R`: symmetric
-      positive definite `(m, m)`; `S`: `(n, m)` or `None` (zero).
+      positive definite `(m, m)` (a scalar for one input, as python-control
+      accepts); `S`: `(n, m)` or `None` (zero).
     - `throw`, `return_status`, `max_steps`: as for `jaxcmsd.solve_dare`: `throw`
       defaults to `None`, meaning `not return_status`, so `return_status=True`
       alone never raises on a failed solve; an explicit `throw=True` with it still
@@ -109,6 +117,7 @@ def dlqr(
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
+    R = _scalar_r(R, B)
     k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, True, "dlqr")
     return (k, x, e, ok) if return_status else (k, x, e)
 
@@ -141,5 +150,6 @@ def lqr_gain(
     if int(max_steps) < 1:
         raise ValueError(f"lqr_gain: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
+    R = _scalar_r(R, B)
     k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, False, "lqr_gain")
     return (k, ok) if return_status else k

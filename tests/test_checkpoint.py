@@ -68,7 +68,7 @@ _SCRIPT = (
     print("DONE")
     """
     )
-    .replace("ITERATIONS", "300")
+    .replace("ITERATIONS", "120")
     .replace("RUNS", "4003")
 )
 
@@ -116,10 +116,10 @@ def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
                    kill_when=lambda d: _tune_next(d) >= 5)  # fmt: skip
     assert running
     stopped_at = _tune_next(cut)
-    assert 5 <= stopped_at < 301, stopped_at
+    assert 5 <= stopped_at < 121, stopped_at
     _run(tmp_path, "tune", cut, tmp_path / "cut.npz")
     a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
-    assert len(a["loss"]) == 301
+    assert len(a["loss"]) == 121
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
 

@@ -1,0 +1,263 @@
+"""Control-toolbox basics beside `dlqr`, with python-control's signatures and returns:
+the steady-state Kalman gain `dlqe` (the DARE's dual), the continuous-time `care`
+and `lqr`, and the controllability and observability matrices `ctrb`, `obsv` with
+their rank tests.
+
+All are jit-, vmap- and grad-able in float32 and float64 (the eigenvalues they
+return come from a NumPy host callback, as `jaxcmsd.dlqr`'s do, and carry no
+gradient); the rank tests are eager (they return Python bools).
+
+**CARE.** ``A^T X + X A - (X B + S) R^-1 (B^T X + S^T) + Q = 0`` is solved by the
+matrix sign function of its Hamiltonian (Roberts 1971; Byers 1987): with
+``A_s = A - B R^-1 S^T``, ``G = B R^-1 B^T``, ``Q_s = Q - S R^-1 S^T`` and
+``H = [[A_s, -G], [-Q_s, -A_s^T]]``, the Newton iteration ``Z <- (c Z + (c Z)^-1) / 2``
+(determinant scaling ``c = |det Z|^(-1/2n)``) converges to ``W = sign(H)`` when `H`
+has no eigenvalue on the imaginary axis, and the stabilising solution solves
+``[W12; W22 + I] X = -[W11 + I; W21]`` (least squares, by its normal equations).
+Only matrix products and LU solves (jaxcmsd's own, LAPACK-free): it vmaps on CPU
+without the batched-LAPACK deadlock. A fixed number of iterations (`iterations`,
+default 60: the scaled iteration converges in 10-20 on well-posed problems) makes
+the solve differentiable by reverse and forward mode through the iterations; the
+derivative of the converged iteration is that of the solution. A solve whose CARE
+residual is not small (no stabilising solution: an uncontrollable unstable mode, or
+``R`` not positive definite) is an error, or a flag with ``return_status=True``.
+"""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._linalg import lu_factor, lu_solve, solve
+from ._lqr import _eigvals, dlqr
+
+
+def _matrix(x, name, shape, fn):
+    x = jnp.asarray(x)
+    if x.ndim == 0 and shape[0] == shape[1] == 1:
+        x = x.reshape(1, 1)  # a scalar weight for one input, as python-control
+    if x.shape != shape:
+        raise ValueError(f"{fn}: {name} must have shape {shape}, got {x.shape}")
+    return x
+
+
+def _floats(fn, *arrays):
+    dtype = jnp.result_type(float, *[jnp.asarray(a) for a in arrays if a is not None])
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"{fn}: real floating inputs are required, got {dtype}")
+    return dtype
+
+
+def _square(a, fn, name="A"):
+    a = jnp.asarray(a)
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"{fn}: {name} must be square (n, n), got {a.shape}")
+    return a
+
+
+def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
+    """Steady-state Kalman gain of ``x[k+1] = A x[k] + B u[k] + G w[k]``,
+    ``y[k] = C x[k] + v[k]``, ``cov(w) = QN``, ``cov(v) = RN``, as python-control's
+    `dlqe`: the DARE's dual, ``(L^T, P) = dlqr(A^T, C^T, G QN G^T, RN)``.
+
+    **Returns:** `(L, P, E)`: the gain `L` `(n, q)` of the estimator
+    ``xhat[k+1] = A xhat[k] + B u[k] + L (y[k] - C xhat[k])``, the steady-state
+    prediction error covariance `P` `(n, n)`, and the eigenvalues `E` of ``A - L C``
+    (complex; no gradient). With `return_status=True`, `(L, P, E, ok)`.
+
+    **Raises:** `ValueError` for shapes that do not fit (scalar `QN`, `RN` are
+    accepted for one noise input or one output); a failed DARE as `jaxcmsd.dlqr`.
+    """
+    a = _square(A, "dlqe")
+    n = a.shape[0]
+    g = jnp.asarray(G)
+    g = g.reshape(n, 1) if g.ndim == 1 and n > 0 else g
+    c = jnp.asarray(C)
+    c = c.reshape(1, n) if c.ndim == 1 else c
+    if g.ndim != 2 or g.shape[0] != n:
+        raise ValueError(f"dlqe: G must have shape ({n}, p), got {g.shape}")
+    if c.ndim != 2 or c.shape[1] != n:
+        raise ValueError(f"dlqe: C must have shape (q, {n}), got {c.shape}")
+    p, q = g.shape[1], c.shape[0]
+    qn = _matrix(QN, "QN", (p, p), "dlqe")
+    rn = _matrix(RN, "RN", (q, q), "dlqe")
+    dtype = _floats("dlqe", a, g, c, qn, rn)
+    a, g, c, qn, rn = (m.astype(dtype) for m in (a, g, c, qn, rn))
+    out = dlqr(a.T, c.T, g @ qn @ g.T, rn, throw=throw, return_status=return_status)
+    k, x, e = out[:3]
+    return (k.T, x, e) + tuple(out[3:])
+
+
+def ctrb(A, B):
+    """The controllability matrix ``[B, A B, ..., A^(n-1) B]`` `(n, n m)`, as
+    python-control's `ctrb`."""
+    a = _square(A, "ctrb")
+    b = jnp.asarray(B)
+    b = b.reshape(-1, 1) if b.ndim == 1 else b
+    if b.ndim != 2 or b.shape[0] != a.shape[0]:
+        raise ValueError(f"ctrb: B must have shape ({a.shape[0]}, m), got {b.shape}")
+    dtype = _floats("ctrb", a, b)
+    a, b = a.astype(dtype), b.astype(dtype)
+    blocks = [b]
+    for _ in range(a.shape[0] - 1):
+        blocks.append(a @ blocks[-1])
+    return jnp.concatenate(blocks, axis=1)
+
+
+def obsv(A, C):
+    """The observability matrix ``[C; C A; ...; C A^(n-1)]`` `(n q, n)`, as
+    python-control's `obsv`."""
+    a = _square(A, "obsv")
+    c = jnp.asarray(C)
+    c = c.reshape(1, -1) if c.ndim == 1 else c
+    if c.ndim != 2 or c.shape[1] != a.shape[0]:
+        raise ValueError(f"obsv: C must have shape (q, {a.shape[0]}), got {c.shape}")
+    return ctrb(a.T, c.T).T
+
+
+def _rank(m, tol):
+    s = np.linalg.svd(np.asarray(m, np.float64), compute_uv=False)
+    if s.size == 0:
+        return 0
+    if tol is None:
+        tol = s[0] * max(m.shape) * np.finfo(np.asarray(m).dtype).eps
+    return int(np.sum(s > tol))
+
+
+def is_controllable(A, B, tol=None) -> bool:
+    """Whether ``rank ctrb(A, B) = n`` (singular values above `tol`, default
+    ``s_max max(shape) eps`` as `numpy.linalg.matrix_rank`). Eager."""
+    m = ctrb(A, B)
+    return _rank(m, tol) == m.shape[0]
+
+
+def is_observable(A, C, tol=None) -> bool:
+    """Whether ``rank obsv(A, C) = n`` (as `is_controllable`). Eager."""
+    m = obsv(A, C)
+    return _rank(m, tol) == m.shape[1]
+
+
+def _sign(h, iterations):
+    eye = jnp.eye(h.shape[0], dtype=h.dtype)
+    n2 = h.shape[0]
+
+    def body(_, z):
+        lu, perm = lu_factor(z)
+        zinv = lu_solve(lu, perm, eye)
+        logdet = jnp.sum(jnp.log(jnp.abs(jnp.diagonal(lu))))
+        scale = jnp.exp(-logdet / n2)
+        scale = jnp.where(jnp.isfinite(scale) & (scale > 0), scale, 1.0)
+        return 0.5 * (scale * z + zinv / scale)
+
+    return lax.fori_loop(0, iterations, body, h)
+
+
+@eqx.filter_jit
+def _care(a, b, q, r, s, iterations):
+    n = a.shape[0]
+    r_inv_bt = solve(r, b.T)  # R^-1 B^T
+    r_inv_st = solve(r, s.T)
+    a_s = a - b @ r_inv_st
+    g = b @ r_inv_bt
+    q_s = q - s @ r_inv_st
+    g, q_s = 0.5 * (g + g.T), 0.5 * (q_s + q_s.T)
+    h = jnp.block([[a_s, -g], [-q_s, -a_s.T]])
+    w = _sign(h, iterations)
+    eye = jnp.eye(n, dtype=a.dtype)
+    lhs = jnp.concatenate([w[:n, n:], w[n:, n:] + eye], axis=0)
+    rhs = -jnp.concatenate([w[:n, :n] + eye, w[n:, :n]], axis=0)
+    x = solve(lhs.T @ lhs, lhs.T @ rhs)
+    x = 0.5 * (x + x.T)
+    k = solve(r, b.T @ x + s.T)
+    residual = a.T @ x + x @ a - (x @ b + s) @ k + q
+    size = (
+        jnp.linalg.norm(a.T @ x, ord="fro")
+        + jnp.linalg.norm(q, ord="fro")
+        + jnp.linalg.norm((x @ b + s) @ k, ord="fro")
+    )
+    tol = 1e-8 if a.dtype == jnp.float64 else 1e-3
+    ok = jnp.all(jnp.isfinite(x)) & (
+        jnp.linalg.norm(residual, ord="fro") <= tol * jnp.maximum(size, 1e-30)
+    )
+    ok = ok & jnp.all(jnp.isfinite(k))
+    x = jnp.where(ok, x, 0.0)
+    k = jnp.where(ok, k, 0.0)
+    return x, k, ok
+
+
+def _care_inputs(fn, A, B, Q, R, S):
+    a = _square(A, fn)
+    n = a.shape[0]
+    b = jnp.asarray(B)
+    b = b.reshape(n, 1) if b.ndim == 1 else b
+    if b.ndim != 2 or b.shape[0] != n:
+        raise ValueError(f"{fn}: B must have shape ({n}, m), got {b.shape}")
+    m = b.shape[1]
+    q = _matrix(Q, "Q", (n, n), fn)
+    r = _matrix(R, "R", (m, m), fn)
+    s = None if S is None else _matrix(S, "N" if fn == "lqr" else "S", (n, m), fn)
+    dtype = _floats(fn, a, b, q, r, s)
+    s = jnp.zeros((n, m), dtype) if s is None else s
+    return tuple(x.astype(dtype) for x in (a, b, q, r, s))
+
+
+def _solve(fn, A, B, Q, R, S, iterations, throw, return_status):
+    """`care` and `lqr`: ``(X, E, K, ok)`` with the failure raised or flagged."""
+    if (
+        isinstance(iterations, bool)
+        or not isinstance(iterations, int)
+        or iterations < 1
+    ):
+        raise ValueError(f"{fn}: iterations must be a positive int, got {iterations!r}")
+    a, b, q, r, s = _care_inputs(fn, A, B, Q, R, S)
+    x, k, ok = _care(a, b, q, r, s, iterations)
+    x, k = _finish(fn, x, k, ok, throw, return_status)
+    e = jnp.where(ok, _eigvals(jnp.where(ok, a - b @ k, 0.0)), jnp.nan)
+    return x, e, k, ok
+
+
+def _finish(fn, x, k, ok, throw, return_status):
+    throw = (not return_status) if throw is None else bool(throw)
+    if throw:
+        x = eqx.error_if(
+            x,
+            ~ok,
+            f"{fn}: no stabilising solution of the CARE (an unstable mode that B "
+            "cannot reach, R not positive definite, or a Hamiltonian eigenvalue on "
+            "the imaginary axis)",
+        )
+    return x, k
+
+
+def care(A, B, Q, R, S=None, *, iterations: int = 60, throw=None,
+         return_status=False):  # fmt: skip
+    """The stabilising solution of the continuous-time algebraic Riccati equation
+    ``A^T X + X A - (X B + S) R^-1 (B^T X + S^T) + Q = 0``, as python-control's
+    `care` (see the module docstring for the method).
+
+    **Returns:** `(X, L, G)`: the solution `X` `(n, n)`, the closed-loop
+    eigenvalues `L` of ``A - B G`` (complex; no gradient) and the gain
+    ``G = R^-1 (B^T X + S^T)`` `(m, n)`; with `return_status=True`,
+    `(X, L, G, ok)` (zeros and NaN eigenvalues where `ok` is `False`).
+
+    **Raises:** `ValueError` for shapes that do not fit or `iterations < 1`; a
+    failed solve raises (an `eqx.error_if`, so also under `jit`) unless
+    `return_status=True` (or `throw=False`).
+    """
+    x, e, k, ok = _solve("care", A, B, Q, R, S, iterations, throw, return_status)
+    return (x, e, k, ok) if return_status else (x, e, k)
+
+
+def lqr(A, B, Q, R, N=None, *, iterations: int = 60, throw=None,
+        return_status=False):  # fmt: skip
+    """Continuous-time LQR, as python-control's `lqr`: the law ``u = -K x``
+    minimising ``int x^T Q x + u^T R u + 2 x^T N u dt`` for ``dx/dt = A x + B u``.
+    A scalar `R` is accepted for one input.
+
+    **Returns:** `(K, S, E)`: the gain `K` `(m, n)`, the CARE's solution `S` and the
+    eigenvalues `E` of ``A - B K``; with `return_status=True`, `(K, S, E, ok)`.
+
+    **Raises:** as `care`.
+    """
+    x, e, k, ok = _solve("lqr", A, B, Q, R, N, iterations, throw, return_status)
+    return (k, x, e, ok) if return_status else (k, x, e)

@@ -1,0 +1,278 @@
+"""State estimation from measurements: the time-varying Kalman filter of a linear
+discrete system, and the extended Kalman filter (EKF) of any `AbstractSystem`
+sampled with a zero-order hold.
+
+Both are one `lax.scan` (jit-, vmap- and grad-able, float32 and float64). Each step
+predicts, then corrects with the measurement taken at the new sample:
+
+    x-[k+1] = f(x[k], u[k]),      P-[k+1] = F P[k] F^T + QN
+    S = H P- H^T + RN,   K = P- H^T S^-1,   x[k+1] = x- + K (y[k+1] - h(x-))
+    P[k+1] = (I - K H) P- (I - K H)^T + K RN K^T            (Joseph form)
+
+with ``F = df/dx`` and ``H = dh/dx`` (constant `A`, `C` for the linear filter; for the
+EKF by `jax.jacfwd` through one sample interval of the plant's diffrax integration,
+and through the measurement function). The Joseph form keeps ``P`` symmetric and
+positive semi-definite in float32 too; ``S`` is factored by jaxcmsd's LAPACK-free
+Cholesky. A step whose innovation covariance is not positive definite, or whose
+plant interval fails (escape, solver failure), flags the run's `status` and holds the
+estimate (the rest of the run is the last good estimate), so no NaN is returned.
+"""
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import _status as st
+from ._linalg import cho_solve, cholesky
+from ._simulate import Integrator, simulate_plant
+from ._system import AbstractSystem
+
+
+class KalmanResult(eqx.Module):
+    """A filter's run over ``N`` measurements ``y[1..N]``.
+
+    **Fields:** `states` `(N+1, n)`: the estimates ``x[0] .. x[N]`` (``x[0]`` the
+    prior); `covariances` `(N+1, n, n)`; `innovations` `(N, q)`, ``y[k] - h(x-[k])``;
+    `status` the run's status (`SUCCESS`, or the first failure: `NONFINITE` for an
+    innovation covariance that is not positive definite, or the plant's).
+    """
+
+    states: jax.Array
+    covariances: jax.Array
+    innovations: jax.Array
+    status: jax.Array
+
+
+def _square(x, n, name, fn):
+    x = jnp.asarray(x)
+    if x.ndim == 0 and n == 1:
+        x = x.reshape(1, 1)
+    if x.shape != (n, n):
+        raise ValueError(f"{fn}: {name} must have shape ({n}, {n}), got {x.shape}")
+    return x
+
+
+def _update(x_pred, p_pred, y, h_x, h_jac, rn):
+    """The measurement update (Joseph form); returns (x, P, innovation, ok)."""
+    s = h_jac @ p_pred @ h_jac.T + rn
+    s = 0.5 * (s + s.T)
+    low = cholesky(s)
+    ok = jnp.all(jnp.isfinite(low)) & jnp.all(jnp.diagonal(low) > 0)
+    low = jnp.where(ok, low, jnp.eye(s.shape[0], dtype=s.dtype))
+    gain = cho_solve(low, h_jac @ p_pred).T  # P- H^T S^-1 (S symmetric)
+    innovation = y - h_x
+    x = x_pred + gain @ innovation
+    eye = jnp.eye(p_pred.shape[0], dtype=p_pred.dtype)
+    ikh = eye - gain @ h_jac
+    p = ikh @ p_pred @ ikh.T + gain @ rn @ gain.T
+    return x, 0.5 * (p + p.T), innovation, ok
+
+
+def _filter(step, x0, p0, inputs, outputs):
+    def body(carry, uy):
+        x, p, code = carry
+        u, y = uy
+        x_pred, p_pred, y_pred, h_jac, plant_code = step(x, p, u)
+        x_new, p_new, innovation, ok = _update(x_pred, p_pred, y, y_pred, h_jac,
+                                               step.rn)  # fmt: skip
+        good = (code == st.SUCCESS) & (plant_code == st.SUCCESS) & ok
+        good = good & jnp.all(jnp.isfinite(x_new)) & jnp.all(jnp.isfinite(p_new))
+        new_code = jnp.where(
+            code != st.SUCCESS,
+            code,
+            jnp.where(plant_code != st.SUCCESS, plant_code,
+                      jnp.where(good, st.SUCCESS, st.NONFINITE)),
+        )  # fmt: skip
+        x = jnp.where(good, x_new, x)
+        p = jnp.where(good, p_new, p)
+        innovation = jnp.where(good, innovation, 0.0)
+        return (x, p, new_code.astype(jnp.int32)), (x, p, innovation)
+
+    init = (x0, p0, jnp.asarray(st.SUCCESS, jnp.int32))
+    (_, _, code), (xs, ps, innovations) = lax.scan(body, init, (inputs, outputs))
+    return KalmanResult(
+        states=jnp.concatenate([x0[None], xs]),
+        covariances=jnp.concatenate([p0[None], ps]),
+        innovations=innovations,
+        status=code,
+    )
+
+
+class _LinearStep(eqx.Module):
+    a: jax.Array
+    b: jax.Array
+    c: jax.Array
+    qn: jax.Array
+    rn: jax.Array
+
+    def __call__(self, x, p, u):
+        x_pred = self.a @ x + self.b @ u
+        p_pred = self.a @ p @ self.a.T + self.qn
+        return x_pred, 0.5 * (p_pred + p_pred.T), self.c @ x_pred, self.c, st.SUCCESS
+
+
+def _io(fn, x0, p0, inputs, outputs, n, m, q):
+    x0 = jnp.asarray(x0)
+    if x0.shape != (n,):
+        raise ValueError(f"{fn}: x0 must have shape ({n},), got {x0.shape}")
+    p0 = _square(p0, n, "P0", fn)
+    outputs = jnp.asarray(outputs)
+    if outputs.ndim == 1 and q == 1:
+        outputs = outputs[:, None]
+    if outputs.ndim != 2 or outputs.shape[1] != q:
+        raise ValueError(f"{fn}: outputs must have shape (N, {q}), got {outputs.shape}")
+    big_n = outputs.shape[0]
+    inputs = jnp.zeros((big_n, m)) if inputs is None else jnp.asarray(inputs)
+    if inputs.ndim == 1 and m == 1:
+        inputs = inputs[:, None]
+    if inputs.shape != (big_n, m):
+        raise ValueError(
+            f"{fn}: inputs must have shape ({big_n}, {m}) (one per measurement), got "
+            f"{inputs.shape}"
+        )
+    return x0, p0, inputs, outputs
+
+
+@eqx.filter_jit
+def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanResult:
+    """The time-varying Kalman filter of ``x[k+1] = A x[k] + B u[k] + w[k]``,
+    ``y[k] = C x[k] + v[k]`` (``cov w = QN`` on the state, ``cov v = RN``), from the
+    prior ``x0``, ``P0`` (see the module docstring).
+
+    **Arguments:** `A` `(n, n)`, `B` `(n, m)`, `C` `(q, n)`, `QN` `(n, n)`, `RN`
+    `(q, q)`; `outputs` `(N, q)`: ``y[1] .. y[N]``; `inputs` `(N, m)`:
+    ``u[0] .. u[N-1]`` (default zeros); `x0` `(n,)`, `P0` `(n, n)`.
+
+    **Returns:** a `KalmanResult`. Its covariances equal the Riccati recursion's, and
+    they converge to `jaxcmsd.dlqe`'s steady state (tested).
+
+    **Raises:** `ValueError` at trace time for shapes that do not fit.
+    """
+    a = jnp.asarray(A)
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"kalman_filter: A must be square (n, n), got {a.shape}")
+    n = a.shape[0]
+    b, c = jnp.asarray(B), jnp.asarray(C)
+    if b.ndim != 2 or b.shape[0] != n:
+        raise ValueError(f"kalman_filter: B must have shape ({n}, m), got {b.shape}")
+    if c.ndim != 2 or c.shape[1] != n:
+        raise ValueError(f"kalman_filter: C must have shape (q, {n}), got {c.shape}")
+    m, q = b.shape[1], c.shape[0]
+    qn = _square(QN, n, "QN", "kalman_filter")
+    rn = _square(RN, q, "RN", "kalman_filter")
+    x0, p0, inputs, outputs = _io("kalman_filter", x0, P0, inputs, outputs, n, m, q)
+    dtype = jnp.result_type(float, a, b, c, qn, rn, x0, p0, inputs, outputs)
+    cast = lambda t: t.astype(dtype)  # noqa: E731
+    step = _LinearStep(*(cast(t) for t in (a, b, c, qn, rn)))
+    return _filter(step, cast(x0), cast(p0), cast(inputs), cast(outputs))
+
+
+class _PlantStep(eqx.Module):
+    system: AbstractSystem
+    measure: Callable = eqx.field(static=True)
+    dt: jax.Array
+    qn: jax.Array
+    rn: jax.Array
+    integrator: Integrator
+
+    def transition(self, x, u):
+        xs, code = simulate_plant(
+            self.system, x, u[None], self.dt, integrator=self.integrator,
+            return_status=True,
+        )  # fmt: skip
+        return xs[1], code
+
+    def __call__(self, x, p, u):
+        x_pred, code = self.transition(x, u)
+        f_jac = jax.jacfwd(lambda z: self.transition(z, u)[0])(x)
+        p_pred = f_jac @ p @ f_jac.T + self.qn
+        y_pred = self.measure(x_pred)
+        h_jac = jax.jacfwd(self.measure)(x_pred)
+        return x_pred, 0.5 * (p_pred + p_pred.T), y_pred, h_jac, code
+
+
+def extended_kalman_filter(
+    system: AbstractSystem,
+    outputs,
+    inputs,
+    dt,
+    *,
+    measure,
+    QN,
+    RN,
+    x0,
+    P0,
+    integrator: Integrator | None = None,
+) -> KalmanResult:
+    """The extended Kalman filter of `system` sampled every `dt` with its input held
+    (zero-order hold), measured by ``y[k] = measure(x[k]) + v[k]`` (see the module
+    docstring).
+
+    **Arguments:**
+
+    - `system`: any `jaxcmsd.AbstractSystem`.
+    - `outputs` `(N, q)`: ``y[1] .. y[N]``; `inputs` `(N, m)`: ``u[0] .. u[N-1]``.
+    - `dt`: the sample time.
+    - `measure`: ``x (n,) -> y (q,)``, differentiable (e.g.
+      ``lambda x: x[jnp.array([0, 2])]`` for the CMSD's two positions).
+    - `QN` `(n, n)`: process noise covariance per sample, on the state; `RN`
+      `(q, q)`: measurement noise covariance.
+    - `x0`, `P0`: the prior.
+    - `integrator`: how each interval is integrated (default
+      `Integrator.fixed_step()`: one Tsit5 step per sample, which
+      `jax.jacfwd` differentiates directly; an adaptive integrator gets
+      `diffrax.ForwardMode()` so that its Jacobian can be taken forwards).
+
+    **Returns:** a `KalmanResult` (a failed plant interval flags its status).
+
+    **Raises:** `ValueError` at trace time for shapes that do not fit.
+    """
+    import diffrax
+
+    if not isinstance(system, AbstractSystem):
+        raise ValueError(
+            f"extended_kalman_filter: system must be a jaxcmsd.AbstractSystem, got "
+            f"{type(system).__name__}"
+        )
+    if not callable(measure):
+        raise ValueError("extended_kalman_filter: measure must be a function x -> y")
+    n, m = system.n_states, system.n_inputs
+    y_shape = jax.eval_shape(measure, jax.ShapeDtypeStruct((n,), jnp.float32))
+    if len(y_shape.shape) != 1:
+        raise ValueError(
+            f"extended_kalman_filter: measure must return shape (q,), got "
+            f"{y_shape.shape}"
+        )
+    q = y_shape.shape[0]
+    qn = _square(QN, n, "QN", "extended_kalman_filter")
+    rn = _square(RN, q, "RN", "extended_kalman_filter")
+    x0, p0, inputs, outputs = _io("extended_kalman_filter", x0, P0, inputs, outputs,
+                                  n, m, q)  # fmt: skip
+    if integrator is None:
+        integrator = Integrator.fixed_step()
+    direct = integrator.max_steps == 1 and isinstance(
+        integrator.stepsize_controller, diffrax.ConstantStepSize
+    )
+    if not direct:
+        integrator = integrator.replace(adjoint=diffrax.ForwardMode())
+    elif (
+        isinstance(integrator.solver, diffrax.AbstractRungeKutta)
+        and integrator.solver.scan_kind is None
+    ):
+        # The direct step's stage loop as a plain loop: forward-mode differentiable.
+        solver = eqx.tree_at(lambda s: s.scan_kind, integrator.solver, "lax",
+                             is_leaf=lambda x: x is None)  # fmt: skip
+        integrator = integrator.replace(solver=solver)
+    dtype = jnp.result_type(float, qn, rn, x0, p0, inputs, outputs)
+    cast = lambda t: jnp.asarray(t).astype(dtype)  # noqa: E731
+    return _ekf(system, measure, cast(dt), cast(qn), cast(rn), integrator, cast(x0),
+                cast(p0), cast(inputs), cast(outputs))  # fmt: skip
+
+
+@eqx.filter_jit
+def _ekf(system, measure, dt, qn, rn, integrator, x0, p0, inputs, outputs):
+    step = _PlantStep(system, measure, dt, qn, rn, integrator)
+    return _filter(step, x0, p0, inputs, outputs)
