@@ -99,6 +99,19 @@ def enable_compilation_cache(
             stacklevel=2,
         )
         return None
+    try:  # JAX decides once, at the first compile, whether to use the cache
+        from jax._src import compilation_cache as _jax_cache
+
+        decided = bool(getattr(_jax_cache, "_cache_checked", False))
+    except ImportError:  # pragma: no cover - JAX's internals moved
+        decided = False
+    if decided:
+        warnings.warn(
+            "jaxcmsd: enable_compilation_cache() was called after JAX compiled "
+            "something in this process; JAX only picks the cache up at its first "
+            "compile, so call it first (the jaxcmsd command does)",
+            stacklevel=2,
+        )
     jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
     jax.config.update(
         "jax_persistent_cache_min_compile_time_secs", float(min_compile_seconds)

@@ -11,16 +11,18 @@ rebuilds them on the structure the resumed run makes from its own arguments, and
 refuses a record whose leaves do not fit it.
 
 **Fingerprint.** A SHA-256 over everything that determines the result: array
-contents (bytes, shape, dtype), pytree structures, numbers and strings, and for
-functions their qualified names and what their closures and defaults hold (which is
-where optax keeps an optimizer's hyperparameters: ``adam(0.1)`` and ``adam(0.2)``
-differ). A checkpoint written for other arguments is refused with a `ValueError`
-naming the directory. What a function computes beyond its name and closure (its
-code changed between runs) is not seen: use a new directory after changing code.
+contents (bytes, shape, dtype), pytree structures (without memory addresses),
+numbers and strings, and for functions their qualified names, bytecode and
+constants, what their closures and defaults hold (which is where optax keeps an
+optimizer's hyperparameters: ``adam(0.1)`` and ``adam(0.2)`` differ) and the
+module-level values they read. A checkpoint written for other arguments is refused
+with a `ValueError` naming the directory. What functions they call compute is seen
+only by name: use a new directory after changing a library or helper's code.
 """
 
 import functools
 import hashlib
+import re
 import types
 from pathlib import Path
 
@@ -29,7 +31,7 @@ import numpy as np
 
 from .io import load_npz, save_npz
 
-_MAX_DEPTH = 16
+_MAX_DEPTH = 64
 
 
 def _feed(h, obj, depth: int, seen: set) -> None:
@@ -61,12 +63,23 @@ def _feed(h, obj, depth: int, seen: set) -> None:
         return
     if isinstance(obj, types.FunctionType):
         h.update(f"fn:{obj.__module__}.{obj.__qualname__}".encode())
+        _feed_code(h, obj.__code__)
         for cell in obj.__closure__ or ():
             try:
                 _feed(h, cell.cell_contents, depth + 1, seen)
             except ValueError:  # an empty cell
                 h.update(b"<empty>")
         _feed(h, obj.__defaults__, depth + 1, seen)
+        # The module-level values it reads (a seed, a key, a constant); modules,
+        # classes and functions among them by name only.
+        for name in obj.__code__.co_names:
+            if name in obj.__globals__:
+                value = obj.__globals__[name]
+                if isinstance(value, (types.ModuleType, type, types.FunctionType)):
+                    h.update(f"global:{name}:{getattr(value, '__name__', '')}".encode())
+                else:
+                    h.update(f"global:{name}".encode())
+                    _feed(h, value, depth + 1, seen)
         return
     if isinstance(obj, functools.partial):
         _feed(h, (obj.func, obj.args, obj.keywords), depth + 1, seen)
@@ -90,9 +103,25 @@ def _feed(h, obj, depth: int, seen: set) -> None:
         if isinstance(fields, dict) and fields:
             _feed(h, dict(fields), depth + 1, seen)
         return
-    h.update(f"tree:{treedef}".encode())
+    # The structure without memory addresses (a static function prints as
+    # "<function f at 0x...>", different in every process).
+    h.update(f"tree:{_ADDRESS.sub('', str(treedef))}".encode())
     for x in leaves:
         _feed(h, x, depth + 1, seen)
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+
+
+def _feed_code(h, code) -> None:
+    """A function's code: its bytecode, constants (nested code too) and names."""
+    h.update(code.co_code)
+    h.update(repr(code.co_names).encode())
+    for const in code.co_consts:
+        if isinstance(const, types.CodeType):
+            _feed_code(h, const)
+        else:
+            h.update(repr((type(const).__name__, const)).encode())
 
 
 def fingerprint(*parts) -> str:

@@ -176,8 +176,15 @@ def _care(a, b, q, r, s, iterations):
         + jnp.linalg.norm((x @ b + s) @ k, ord="fro")
     )
     tol = 1e-8 if a.dtype == jnp.float64 else 1e-3
+    # Relative to the equation's terms, with an absolute floor: the sign function's
+    # blocks are O(1), so X carries an absolute rounding error of a few eps whatever
+    # its own scale (a tiny Q gives a tiny X, accurate only to that floor).
+    eps = jnp.finfo(a.dtype).eps
+    floor = (
+        1e4 * eps * (1 + jnp.linalg.norm(a, ord="fro") + jnp.linalg.norm(g, ord="fro"))
+    )
     ok = jnp.all(jnp.isfinite(x)) & (
-        jnp.linalg.norm(residual, ord="fro") <= tol * jnp.maximum(size, 1e-30)
+        jnp.linalg.norm(residual, ord="fro") <= tol * size + floor
     )
     ok = ok & jnp.all(jnp.isfinite(k))
     x = jnp.where(ok, x, 0.0)

@@ -150,7 +150,9 @@ class StreamSummary:
     runs); `cost_mean` (exact, over the runs that did not fail; `None` if all
     failed) and `cost_quantiles` (``{q: value}``, relative error at most
     `accuracy`); `value_mean`, `value_quantiles` likewise for the objective (`None`
-    without one); `accuracy`; `blocks`.
+    without one); `nonfinite` (``{"cost": k, "value": k}``): values of runs that did
+    not fail but are not finite (a user objective's inf), left out of the means and
+    quantiles; `accuracy`; `blocks`.
     """
 
     n: int
@@ -161,6 +163,7 @@ class StreamSummary:
     cost_quantiles: dict | None
     value_mean: float | None
     value_quantiles: dict | None
+    nonfinite: dict
     accuracy: float
     blocks: int
 
@@ -175,6 +178,7 @@ class _Reduction:
         self.sums = {"cost": _Sum(), "value": _Sum()}
         self.sketches = {"cost": _Sketch(accuracy), "value": _Sketch(accuracy)}
         self.with_value = with_value
+        self.nonfinite = {"cost": 0, "value": 0}
         self.blocks = 0
 
     def add(self, part: dict) -> None:
@@ -182,13 +186,21 @@ class _Reduction:
         self.counts += np.bincount(status, minlength=16)[:16].astype(np.int64)
         ok = ~np.asarray(st.run_failed(status))
         for name in ("cost", "value") if self.with_value else ("cost",):
-            v = part[name][ok]
-            self.sums[name].add(v)
-            self.sketches[name].add(v)
+            v = np.asarray(part[name], np.float64)[ok]
+            finite = np.isfinite(v)
+            # A value that is not finite (a user objective's inf) is counted apart:
+            # it would poison the mean and has no bucket.
+            self.nonfinite[name] += int(np.sum(~finite))
+            self.sums[name].add(v[finite])
+            self.sketches[name].add(v[finite])
         self.blocks += 1
 
     def arrays(self) -> dict:
-        out = {"counts": self.counts, "blocks": np.array(self.blocks)}
+        out = {
+            "counts": self.counts,
+            "blocks": np.array(self.blocks),
+            "nonfinite": np.array([self.nonfinite["cost"], self.nonfinite["value"]]),
+        }
         for name in ("cost", "value"):
             s = self.sums[name]
             out[f"{name}_sum"] = np.array([s.total, s.compensation])
@@ -199,6 +211,7 @@ class _Reduction:
     def restore(self, arrays: dict) -> None:
         self.counts = arrays["counts"].astype(np.int64)
         self.blocks = int(arrays["blocks"])
+        self.nonfinite = dict(zip(("cost", "value"), map(int, arrays["nonfinite"])))
         for name in ("cost", "value"):
             s = self.sums[name]
             s.total, s.compensation = (float(x) for x in arrays[f"{name}_sum"])
@@ -226,6 +239,9 @@ class _Reduction:
             cost_quantiles=stats["cost"][1],
             value_mean=stats["value"][0],
             value_quantiles=stats["value"][1],
+            nonfinite=dict(self.nonfinite)
+            if self.with_value
+            else {"cost": self.nonfinite["cost"]},
             accuracy=self.accuracy,
             blocks=self.blocks,
         )
@@ -303,6 +319,11 @@ def stream_sweep(
             raise ValueError(
                 f"stream_sweep: {name} must be a positive int, got {value!r}"
             )
+    if n_runs > np.iinfo(np.int32).max and jnp.asarray(0).dtype == jnp.int32:
+        raise ValueError(
+            f"stream_sweep: n_runs = {n_runs} needs 64-bit run indices; enable "
+            "jax_enable_x64 (or split the sweep)"
+        )
     if not 0 < accuracy < 1:
         raise ValueError(f"stream_sweep: accuracy must be in (0, 1), got {accuracy!r}")
     if not callable(sample):
@@ -361,7 +382,8 @@ def stream_sweep(
         if out.value is not None:
             part["value"] = np.asarray(out.value)[:keep]
         if runs is not None:
-            save_npz(runs / f"runs-{b:06d}.npz", {"index": np.array(start), **part})
+            save_npz(runs / f"runs-{b:06d}.npz", {"index": np.array(start), **part},
+                     {"fingerprint": key})  # fmt: skip
         reduction.add(part)
         if checkpoint is not None:
             checkpoint.save("stream", reduction.arrays(), {"blocks": reduction.blocks})
@@ -386,7 +408,15 @@ def load_runs(runs_dir) -> SweepResult:
         path = runs / f"runs-{b:06d}.npz"
         if not path.exists():
             raise ValueError(f"load_runs: {path} is missing (an unfinished sweep?)")
-        parts.append(load_npz(path)[0])
+        arrays, header = load_npz(path)
+        if header["meta"].get("fingerprint") != manifest["fingerprint"] or int(
+            arrays["index"]
+        ) != b * int(manifest["block"]):
+            raise ValueError(
+                f"load_runs: {path} belongs to another sweep than {runs}/manifest.json "
+                "(a run with other arguments wrote over part of this folder)"
+            )
+        parts.append(arrays)
     cat = lambda k: jnp.asarray(np.concatenate([p[k] for p in parts]))  # noqa: E731
     return SweepResult(
         cost=cat("cost"),

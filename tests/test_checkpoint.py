@@ -259,3 +259,70 @@ def test_compilation_cache_is_shared_by_concurrent_processes(tmp_path):
     none = subprocess.run([sys.executable, "-c", _CACHE_SCRIPT], env=off,
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert none.returncode == 0 and "CACHE None" in none.stdout
+
+
+def test_fingerprint_is_the_same_in_every_process_and_sees_code_and_globals(tmp_path):
+    """A static function (an ODESystem's field) prints with its memory address:
+    the fingerprint must not depend on it, or no run could resume."""
+    script = textwrap.dedent(
+        """
+        import jaxcmsd as jc
+        from jaxcmsd._checkpoint import fingerprint
+        def f(t, x, u, p):
+            return -x + u
+        print(fingerprint(jc.ODESystem(f, 1, 1, {})))
+        """
+    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    outs = {
+        subprocess.run(
+            [sys.executable, "-c", script],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        ).stdout.strip()  # fmt: skip
+        for _ in range(2)
+    }
+    assert len(outs) == 1 and len(next(iter(outs))) == 64, outs
+    # Bytecode, and module-level values a function reads.
+    assert fingerprint(lambda x: x**2) != fingerprint(lambda x: x**3)
+    g1, g2 = {"K": 1}, {"K": 2}
+    exec("def f(x):\n    return x + K", g1)
+    exec("def f(x):\n    return x + K", g2)
+    assert fingerprint(g1["f"]) != fingerprint(g2["f"])
+    # A deeply nested optax chain still sees its learning rate.
+
+    def deep(lr):
+        sched = optax.join_schedules(
+            [optax.constant_schedule(lr), optax.cosine_decay_schedule(lr, 10)], [5]
+        )
+        inner = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(sched))
+        return optax.chain(optax.clip(1.0), optax.apply_if_finite(inner, 3))
+
+    assert fingerprint(deep(0.1)) != fingerprint(deep(0.2))
+    assert fingerprint(deep(0.1)) == fingerprint(deep(0.1))
+
+
+def test_enabling_the_cache_after_a_compile_warns():
+    script = textwrap.dedent(
+        """
+        import warnings, jax, jax.numpy as jnp
+        jax.jit(lambda x: x + 1)(jnp.ones(2))
+        import jaxcmsd as jc
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            jc.enable_compilation_cache(DIR)
+        print("WARNED" if any("first compile" in str(x.message) for x in w) else "NO")
+        """
+    )
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        code = script.replace("DIR", repr(d))
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True,
+            timeout=120,
+        )  # fmt: skip
+    assert "WARNED" in out.stdout, out.stderr[-2000:]

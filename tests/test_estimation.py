@@ -276,3 +276,13 @@ def test_ekf_tracks_the_nonlinear_cmsd_from_positions_only():
                                   measure=lambda x: x[jnp.array([0, 2])],
                                   QN=np.eye(4), RN=np.eye(2), x0=np.zeros(4),
                                   P0=np.eye(4))  # fmt: skip
+
+
+def test_care_of_a_tiny_q_is_solved_not_refused():
+    a = np.array([[-1.0, 0.3], [0.0, -2.0]])
+    b = np.array([[1.0], [0.5]])
+    for scale in (1e-9, 1e-6, 1.0, 1e6):
+        x, _, _, ok = jc.care(a, b, scale * np.eye(2), np.eye(1), return_status=True)
+        assert bool(ok), scale
+        ref = scipy.linalg.solve_continuous_are(a, b, scale * np.eye(2), np.eye(1))
+        np.testing.assert_allclose(x, ref, rtol=1e-6, atol=1e-14 * scale)

@@ -140,3 +140,30 @@ def test_the_readme_example_of_a_streaming_sweep_runs(capsys):
     summary = namespace["summary"]
     assert summary.n == 2000 and sum(summary.counts.values()) == 2000
     assert summary.cost_mean > 0
+
+
+def test_foreign_shards_and_non_finite_values_are_not_passed_on(setup, tmp_path):
+    import shutil
+
+    import equinox as eqx
+
+    ctrl, sample, _, full = setup
+
+    class Capped(eqx.Module):
+        def per_run(self, runs):
+            return jnp.where(runs.cost > 1e4, jnp.inf, runs.cost)
+
+    kw = dict(chunk_size=32, chunks_per_block=4, tol=0.05, progress=False)
+    s = jc.stream_sweep(ctrl, sample, N, 300, objective=Capped(),
+                        runs_dir=tmp_path / "a", **kw)  # fmt: skip
+    ok = ~np.asarray(jc.run_failed(full.status))
+    cost = np.asarray(full.cost)[ok]
+    assert s.nonfinite == {"cost": 0, "value": int(np.sum(cost > 1e4))} != {}
+    assert s.nonfinite["value"] > 0
+    np.testing.assert_allclose(s.value_mean, cost[cost <= 1e4].mean(), rtol=1e-12)
+    assert all(np.isfinite(v) for v in s.value_quantiles.values())
+    # A shard of another sweep copied in is refused.
+    jc.stream_sweep(ctrl, sample, N, 200, runs_dir=tmp_path / "b", **kw)
+    shutil.copy(tmp_path / "b" / "runs-000001.npz", tmp_path / "a" / "runs-000001.npz")
+    with pytest.raises(ValueError, match="another sweep"):
+        jc.load_runs(tmp_path / "a")
