@@ -42,9 +42,7 @@ def _feed(h, obj, depth: int, seen: set) -> None:
         h.update(repr((type(obj).__name__, obj)).encode())
         return
     if isinstance(obj, (np.ndarray, np.generic, jax.Array)):
-        if isinstance(obj, jax.Array) and jax.dtypes.issubdtype(
-            obj.dtype, jax.dtypes.prng_key
-        ):
+        if _is_key(obj):
             obj = jax.random.key_data(obj)
         a = np.asarray(obj)
         h.update(repr((a.shape, a.dtype.str)).encode())
@@ -184,9 +182,7 @@ def tree_arrays(tree, prefix: str) -> dict:
     """The leaves of `tree` as arrays named ``{prefix}{i}``."""
     out = {}
     for i, leaf in enumerate(jax.tree.leaves(tree)):
-        if isinstance(leaf, jax.Array) and jax.dtypes.issubdtype(
-            leaf.dtype, jax.dtypes.prng_key
-        ):
+        if _is_key(leaf):
             leaf = jax.random.key_data(leaf)
         out[f"{prefix}{i}"] = np.asarray(leaf)
     return out

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._estimation import _matrix
 from ._linalg import cho_solve, cholesky
 from ._simulate import Integrator, simulate_plant
 from ._system import AbstractSystem
@@ -44,15 +45,6 @@ class KalmanResult(eqx.Module):
     covariances: jax.Array
     innovations: jax.Array
     status: jax.Array
-
-
-def _square(x, n, name, fn):
-    x = jnp.asarray(x)
-    if x.ndim == 0 and n == 1:
-        x = x.reshape(1, 1)
-    if x.shape != (n, n):
-        raise ValueError(f"{fn}: {name} must have shape ({n}, {n}), got {x.shape}")
-    return x
 
 
 def _update(x_pred, p_pred, y, h_x, h_jac, rn):
@@ -118,7 +110,7 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
     x0 = jnp.asarray(x0)
     if x0.shape != (n,):
         raise ValueError(f"{fn}: x0 must have shape ({n},), got {x0.shape}")
-    p0 = _square(p0, n, "P0", fn)
+    p0 = _matrix(p0, "P0", (n, n), fn)
     outputs = jnp.asarray(outputs)
     if outputs.ndim == 1 and q == 1:
         outputs = outputs[:, None]
@@ -161,8 +153,8 @@ def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanRes
     if c.ndim != 2 or c.shape[1] != n:
         raise ValueError(f"kalman_filter: C must have shape (q, {n}), got {c.shape}")
     m, q = b.shape[1], c.shape[0]
-    qn = _square(QN, n, "QN", "kalman_filter")
-    rn = _square(RN, q, "RN", "kalman_filter")
+    qn = _matrix(QN, "QN", (n, n), "kalman_filter")
+    rn = _matrix(RN, "RN", (q, q), "kalman_filter")
     x0, p0, inputs, outputs = _io("kalman_filter", x0, P0, inputs, outputs, n, m, q)
     dtype = jnp.result_type(float, a, b, c, qn, rn, x0, p0, inputs, outputs)
     cast = lambda t: t.astype(dtype)  # noqa: E731
@@ -247,8 +239,8 @@ def extended_kalman_filter(
             f"{y_shape.shape}"
         )
     q = y_shape.shape[0]
-    qn = _square(QN, n, "QN", "extended_kalman_filter")
-    rn = _square(RN, q, "RN", "extended_kalman_filter")
+    qn = _matrix(QN, "QN", (n, n), "extended_kalman_filter")
+    rn = _matrix(RN, "RN", (q, q), "extended_kalman_filter")
     x0, p0, inputs, outputs = _io("extended_kalman_filter", x0, P0, inputs, outputs,
                                   n, m, q)  # fmt: skip
     if integrator is None:

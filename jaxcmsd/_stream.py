@@ -48,6 +48,7 @@ from ._simulate import Integrator, resolve_integrator
 from ._sweep import (
     SweepResult,
     _sweep,
+    concatenated,
     devices_list,
     gathered,
     require_single_process,
@@ -321,8 +322,8 @@ def stream_sweep(
             )
     if n_runs > np.iinfo(np.int32).max and jnp.asarray(0).dtype == jnp.int32:
         raise ValueError(
-            f"stream_sweep: n_runs = {n_runs} needs 64-bit run indices; enable "
-            "jax_enable_x64 (or split the sweep)"
+            f"stream_sweep: n_runs = {n_runs} needs 64-bit run indices; turn on "
+            "JAX's 64-bit mode in your script (or split the sweep)"
         )
     if not 0 < accuracy < 1:
         raise ValueError(f"stream_sweep: accuracy must be in (0, 1), got {accuracy!r}")
@@ -417,10 +418,4 @@ def load_runs(runs_dir) -> SweepResult:
                 "(a run with other arguments wrote over part of this folder)"
             )
         parts.append(arrays)
-    cat = lambda k: jnp.asarray(np.concatenate([p[k] for p in parts]))  # noqa: E731
-    return SweepResult(
-        cost=cat("cost"),
-        value=cat("value") if "value" in parts[0] else None,
-        status=cat("status"),
-        final_states=cat("final_states"),
-    )
+    return concatenated(parts)

@@ -198,6 +198,21 @@ def _pad(x0s, p_arr, batched: bool, pad: int):
     return grow(x0s), jax.tree.map(grow, p_arr) if batched else p_arr
 
 
+def concatenated(parts) -> SweepResult:
+    """One `SweepResult` from blocks of per-run arrays (dicts with `cost`, `status`,
+    `final_states` and, with an objective, `value`), in order."""
+
+    def cat(k):
+        return jnp.asarray(np.concatenate([p[k] for p in parts]))
+
+    return SweepResult(
+        cost=cat("cost"),
+        value=cat("value") if "value" in parts[0] else None,
+        status=cat("status"),
+        final_states=cat("final_states"),
+    )
+
+
 def gathered(tree):
     """`tree` with every array that spans several processes (a sweep sharded over
     the devices of all processes under `jax.distributed`) gathered whole into each
@@ -355,13 +370,7 @@ def sweep(
         else:
             arrays = saved[0]
         parts.append(arrays)
-    cat = lambda k: jnp.asarray(np.concatenate([p[k] for p in parts]))  # noqa: E731
-    return SweepResult(
-        cost=cat("cost"),
-        value=cat("value") if objective is not None else None,
-        status=cat("status"),
-        final_states=cat("final_states"),
-    )
+    return concatenated(parts)
 
 
 def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:

@@ -27,7 +27,13 @@ from ._progress import ProgressBar
 from ._rollout import check_steps
 from ._scenarios import Scenarios
 from ._simulate import Integrator, resolve_integrator
-from ._sweep import check_scenarios, devices_list, require_single_process, vmapped_runs
+from ._sweep import (
+    _pad,
+    check_scenarios,
+    devices_list,
+    require_single_process,
+    vmapped_runs,
+)
 from ._weights import CholeskyWeights, DiagonalWeights, check_weight
 
 
@@ -201,19 +207,15 @@ def _shard(scenarios: Scenarios, devices) -> tuple[Scenarios, int | None]:
     if len(devices) == 1:
         return scenarios, None
     pad = (-size) % len(devices)
-    x0s, plant = scenarios.x0s, scenarios.plant
-    if pad:
-        grow = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])  # noqa: E731
-        x0s = grow(x0s)
-        if scenarios.per_scenario_plant:
-            arrays, static = eqx.partition(plant, eqx.is_inexact_array)
-            plant = eqx.combine(jax.tree.map(grow, arrays), static)
+    batched = scenarios.per_scenario_plant
+    arrays, static = eqx.partition(scenarios.plant, eqx.is_inexact_array)
+    x0s, arrays = _pad(scenarios.x0s, arrays, batched, pad)
     mesh = Mesh(np.asarray(devices), ("scenarios",))
     batch = NamedSharding(mesh, P("scenarios"))
     x0s = jax.device_put(x0s, batch)
-    if scenarios.per_scenario_plant:
-        arrays, static = eqx.partition(plant, eqx.is_inexact_array)
-        plant = eqx.combine(jax.device_put(arrays, batch), static)
+    if batched:
+        arrays = jax.device_put(arrays, batch)
+    plant = eqx.combine(arrays, static)
     return Scenarios(x0s, plant, scenarios.per_scenario_plant), size if pad else None
 
 

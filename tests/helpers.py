@@ -1,5 +1,5 @@
 """Independent NumPy/SciPy references for the tests (no jaxcmsd code inside), and
-where the tests find the real data."""
+where the tests find the real data and the README's examples."""
 
 import os
 from pathlib import Path
@@ -24,6 +24,16 @@ def silverbox_path() -> Path:
             pytest.fail(f"{message} (CI=true: the real-data tests must run)")
         pytest.skip(message)
     return path
+
+
+def readme_python(start: str, end: str = "\n## ") -> str:
+    """The first ```python block of the README between the markers `start` and
+    `end` (by default the next section)."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme.split(start, 1)[1].split(end, 1)[0]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
 def cmsd_rhs_numpy(p, y, u):

@@ -5,6 +5,7 @@ switch and the fingerprint."""
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -98,14 +99,17 @@ def _run(tmp_path, what, directory, out, kill_when=None):
     return running
 
 
-def _tune_next(directory):
-    path = directory / "tune_qr.npz"
+def _progress(directory, record, key):
+    """`key` of a checkpoint record's metadata (0 before the first write; records
+    are never half written: atomic rename)."""
+    path = directory / f"{record}.npz"
     if not path.exists():
         return 0
-    try:
-        return jc.io.load_npz(path)[1]["meta"]["meta"]["next"]
-    except ValueError:  # pragma: no cover - never half written (atomic rename)
-        raise
+    return jc.io.load_npz(path)[1]["meta"]["meta"][key]
+
+
+def _tune_next(directory):
+    return _progress(directory, "tune_qr", "next")
 
 
 def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
@@ -140,10 +144,7 @@ def test_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
 
 
 def _stream_blocks(directory):
-    path = directory / "stream.npz"
-    if not path.exists():
-        return 0
-    return jc.io.load_npz(path)[1]["meta"]["meta"]["blocks"]
+    return _progress(directory, "stream", "blocks")
 
 
 def test_stream_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
@@ -191,10 +192,8 @@ def test_checkpoints_of_other_arguments_are_refused(tmp_path, small):
     with pytest.raises(ValueError, match="other arguments"):
         jc.sweep(ctrl, sc, 21, chunk_size=2, checkpoint_dir=tmp_path / "s")
     # A tune_qr checkpoint is not a sweep's.
+    shutil.copy(tmp_path / "t" / "tune_qr.npz", tmp_path / "s" / "block-000000.npz")
     with pytest.raises(ValueError, match="not a sweep checkpoint"):
-        import shutil
-
-        shutil.copy(tmp_path / "t" / "tune_qr.npz", tmp_path / "s" / "block-000000.npz")
         jc.sweep(ctrl, sc, 20, chunk_size=2, checkpoint_dir=tmp_path / "s")
     with pytest.raises(ValueError, match="checkpoint_every"):
         jc.sweep(ctrl, sc, 20, checkpoint_dir=tmp_path / "s2", checkpoint_every=0)
@@ -203,7 +202,7 @@ def test_checkpoints_of_other_arguments_are_refused(tmp_path, small):
 def test_fingerprint_sees_values_shapes_and_optimizer_hyperparameters():
     a = jnp.arange(3.0)
     assert fingerprint(a) == fingerprint(jnp.arange(3.0))
-    assert fingerprint(a) != fingerprint(a + 1e-16 * 0 + jnp.array([0, 0, 1e-12]))
+    assert fingerprint(a) != fingerprint(a.at[2].add(1e-12))
     assert fingerprint(a) != fingerprint(a.reshape(3, 1))
     assert fingerprint(a) != fingerprint(a.astype(jnp.float32))
     assert fingerprint(optax.adam(0.1)) == fingerprint(optax.adam(0.1))

@@ -13,6 +13,7 @@ from helpers import (
     chain_rhs_numpy,
     duffing_rhs_numpy,
     pendulum_rhs_numpy,
+    readme_python,
     scipy_closed_loop_rhs,
 )
 
@@ -158,12 +159,7 @@ def test_pendulum_kronecker_models_approximate_it_near_the_origin_only():
 
 
 def test_the_readme_example_of_a_new_system_runs():
-    import pathlib
-    import re
-
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    section = readme.split("## Your own system", 1)[1].split("\n## ", 1)[0]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    code = readme_python("## Your own system")
     namespace = {}
     exec(compile(code, "README.md", "exec"), namespace)
     assert 0.0 < namespace["roa"].fraction <= 1.0
@@ -171,12 +167,7 @@ def test_the_readme_example_of_a_new_system_runs():
 
 
 def test_the_readme_example_of_gray_box_fitting_runs():
-    import pathlib
-    import re
-
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    section = readme.split("## Gray-box identification", 1)[1].split("\n## ", 1)[0]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    code = readme_python("## Gray-box identification")
     namespace = {}
     exec(compile(code, "README.md", "exec"), namespace)
     fit = namespace["fit"]

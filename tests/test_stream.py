@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import readme_python
 from hypothesis import given, strategies as hs
 from hypothesis.extra import numpy as hnp
 
@@ -127,12 +128,7 @@ def test_sketch_quantiles_are_within_the_relative_accuracy(values, accuracy):
 
 
 def test_the_readme_example_of_a_streaming_sweep_runs(capsys):
-    import pathlib
-    import re
-
-    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
-    section = readme.split("**Streaming.**", 1)[1].split("**Resuming.**", 1)[0]
-    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    code = readme_python("**Streaming.**", "**Resuming.**")
     assert "n_runs = 10**7" in code
     namespace = {}
     exec(compile(code.replace("n_runs = 10**7", "n_runs = 2000"), "README.md",
