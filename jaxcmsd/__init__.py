@@ -10,6 +10,11 @@ System using Polynomial Structures" (equation numbers in the docstrings refer to
 it), is an application on top: `jaxcmsd.paper`, with the command line `jaxcmsd.cli`.
 """
 
+from ._adaptive import (
+    AdaptiveLQR as AdaptiveLQR,
+    AdaptiveState as AdaptiveState,
+    newton_dare as newton_dare,
+)
 from ._cache import (
     compilation_cache_dir as compilation_cache_dir,
     enable_compilation_cache as enable_compilation_cache,
@@ -19,6 +24,7 @@ from ._closed_loop import (
     PolynomialClosedLoop as PolynomialClosedLoop,
 )
 from ._controllers import (
+    AbstractDynamicController as AbstractDynamicController,
     LinearController as LinearController,
     PolynomialController as PolynomialController,
 )
@@ -104,6 +110,12 @@ from ._objectives import (
     mean_over_runs as mean_over_runs,
     quadratic_cost as quadratic_cost,
     settling_cost as settling_cost,
+)
+from ._observers import (
+    KalmanObserver as KalmanObserver,
+    LinearSensor as LinearSensor,
+    OutputFeedback as OutputFeedback,
+    ScheduledController as ScheduledController,
 )
 from ._rls import (
     RecursiveLeastSquares as RecursiveLeastSquares,

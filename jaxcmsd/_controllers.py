@@ -6,6 +6,8 @@ A controller is an `eqx.Module` whose gains are leaves: it can be vmapped over
 gains) and passed to the rollouts of `jaxcmsd._rollout`.
 """
 
+import abc
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -95,9 +97,48 @@ class PolynomialController(eqx.Module):
         return _saturate(u, self.u_max)
 
 
+class AbstractDynamicController(eqx.Module):
+    """A feedback law with memory: an observer's estimate, an adaptive law's model.
+
+    The sampled-data loops (`jaxcmsd.rollout_plant`, and so `closed_loop_runs`,
+    `sweep`, `region_of_attraction`) call `init(x0.dtype)` once, then at each sample
+    `step(k, x_k, state)`, and hold the input it returns over the interval. The
+    controller is given the plant's true state ``x_k`` and decides itself what it
+    sees of it (its sensor: `jaxcmsd.OutputFeedback` measures ``C x + v``; an
+    adaptive state-feedback law sees ``x``).
+
+    Subclasses define:
+
+    - `n_inputs` (the size of ``u``) and `n_states` (of the plant's state it reads);
+    - `init(dtype) -> state`, a pytree of arrays;
+    - `step(k, x, state) -> (u, new_state, record)`: `k` the sample index (an
+      `int32` scalar), `x` `(n_states,)`; `u` `(n_inputs,)`; `record` a small pytree
+      stacked over the run into `Rollout.records` (e.g. the estimate).
+
+    A failed run (escape, non-finite input) holds the controller's state from then on.
+    """
+
+    n_states: eqx.AbstractVar[int]
+    n_inputs: eqx.AbstractVar[int]
+
+    def design_status(self):
+        """The status its loops start from (`SUCCESS` unless a design failed)."""
+        return jnp.asarray(st.SUCCESS, jnp.int32)
+
+    @abc.abstractmethod
+    def init(self, dtype):
+        """The controller's state before the first sample."""
+
+    @abc.abstractmethod
+    def step(self, k, x, state):
+        """``(u_k, state_{k+1}, record_k)`` at sample `k` for true state `x`."""
+
+
 def design_status(controller):
     """The status a closed loop with `controller` starts from: the design's status
     for a `PolynomialController` made by a design, `SUCCESS` otherwise."""
     if isinstance(controller, PolynomialController) and controller.status is not None:
         return controller.status
+    if isinstance(controller, AbstractDynamicController):
+        return controller.design_status()
     return jnp.asarray(st.SUCCESS, jnp.int32)

@@ -15,7 +15,7 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._controllers import design_status
+from ._controllers import AbstractDynamicController, design_status
 from ._custom_types import check_fits
 from ._model import PolynomialModel
 from ._simulate import (
@@ -48,12 +48,20 @@ class Rollout(eqx.Module):
     - `status`: `0` converged (``max |X_N| <= tol``), `4` not converged (bounded,
       finite, not within `tol`), `1` escaped / diverged (left the escape radius),
       `2` solver failed (plant only), `3` non-finite (see `jaxcmsd.status_name`).
+    - `records`: `None`, or for a controller with memory
+      (`jaxcmsd.AbstractDynamicController`) what it records at each sample, stacked
+      `(N, ...)` (an observer's estimates, an adaptive law's gains).
+    - `controller_state`: `None`, or that controller's state after the run (held
+      from a failure on), e.g. an `AdaptiveState` with its counts of frozen updates
+      and rejected redesigns.
     """
 
     states: jax.Array
     inputs: jax.Array
     cost: jax.Array
     status: jax.Array
+    records: object = None
+    controller_state: object = None
 
     @property
     def converged(self):
@@ -90,14 +98,49 @@ def _stage_cost(x, u, q, r):
     )
 
 
-def _finish(states, inputs, code, cost, tol):
+def _finish(states, inputs, code, cost, tol, records=None, controller_state=None):
     unsettled = jnp.max(jnp.abs(states[-1])) > tol
     code = jnp.where((code == st.SUCCESS) & unsettled, st.NOT_CONVERGED, code)
-    return Rollout(states, inputs, cost, code.astype(jnp.int32))
+    return Rollout(
+        states, inputs, cost, code.astype(jnp.int32), records, controller_state
+    )
 
 
 def check_controller(controller, x0, m: int):
-    """Trace-time check that `controller` maps a state to an input of shape (m,)."""
+    """Trace-time check that `controller` maps a state to an input of shape (m,)
+    (for a controller with memory: that its `step` does, from its `init`)."""
+    if isinstance(controller, AbstractDynamicController):
+        n = x0.shape[0]
+        sizes = (controller.n_states, controller.n_inputs)
+        if sizes != (n, m):
+            raise ValueError(
+                f"the controller reads {sizes[0]} states and gives {sizes[1]} inputs; "
+                f"the plant has {n} states and {m} inputs"
+            )
+        k = jnp.zeros((), jnp.int32)
+        check_output_shape(
+            lambda x: controller.step(k, x, controller.init(x.dtype))[0],
+            (x0,),
+            (m,),
+            "the controller's step",
+            f"a state of shape {x0.shape}",
+        )
+        # The state a step returns must be the state it was given (the scan's
+        # carry): say so here, naming the controller, not as a scan's TypeError.
+        name = type(controller).__name__
+        before = jax.eval_shape(lambda x: controller.init(x.dtype), x0)
+        after = jax.eval_shape(
+            lambda x: controller.step(k, x, controller.init(x.dtype))[1], x0
+        )
+        if jax.tree.structure(before) != jax.tree.structure(after) or any(
+            (a.shape, a.dtype) != (b.shape, b.dtype)
+            for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after))
+        ):
+            raise ValueError(
+                f"{name}.step must return a state of the structure, shapes and "
+                f"dtypes that {name}.init({x0.dtype}) gives: {before} -> {after}"
+            )
+        return
     check_output_shape(
         controller, (x0,), (m,), "the controller", f"a state of shape {x0.shape}"
     )
@@ -146,6 +189,12 @@ def rollout_model(
     x0 = check_finite(x0.astype(dtype), "x0")
     check_fits(f"rollout_model: n_steps={n_steps}", (n_steps + 1, model.n), dtype)
     q, r = check_weights(Q, R, model.n, model.m, dtype)
+    if isinstance(controller, AbstractDynamicController):
+        raise ValueError(
+            f"a controller with memory ({type(controller).__name__}) runs on a true "
+            "plant (rollout_plant, or Scenarios with an AbstractSystem), not on a "
+            "PolynomialModel"
+        )
     check_controller(controller, x0, model.m)
 
     def step(x, u):
@@ -228,15 +277,30 @@ def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
     system, x0, dt = prepared(system, x0, dt, dtype)
     q, r = check_weights(Q, R, n, m, dtype)
     check_controller(controller, x0, m)
-    states, us, code = zoh_scan(
-        system,
-        x0,
-        dt,
-        integrator,
-        lambda x, _: controller(x),
-        None,
-        length=n_steps,
-        code=design_status(controller),
-    )
+    records = c_final = None
+    if isinstance(controller, AbstractDynamicController):
+        states, us, code, records, c_final = zoh_scan(
+            system,
+            x0,
+            dt,
+            integrator,
+            lambda x, _, k, c: controller.step(k, x, c),
+            None,
+            length=n_steps,
+            code=design_status(controller),
+            controller_state=controller.init(dtype),
+            stateful=True,
+        )
+    else:
+        states, us, code = zoh_scan(
+            system,
+            x0,
+            dt,
+            integrator,
+            lambda x, _: controller(x),
+            None,
+            length=n_steps,
+            code=design_status(controller),
+        )
     cost = jnp.sum(_stage_cost(states[:-1], us, q, r))
-    return _finish(states, us, code, cost, tol)
+    return _finish(states, us, code, cost, tol, records, c_final)

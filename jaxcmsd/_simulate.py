@@ -338,7 +338,16 @@ def _simulate_plant(system, x0, u, dt, ts, integrator, return_status):
 
 
 def zoh_scan(
-    system, x0, dt, integrator: Integrator, input_fn, xs, length=None, code=None
+    system,
+    x0,
+    dt,
+    integrator: Integrator,
+    input_fn,
+    xs,
+    length=None,
+    code=None,
+    controller_state=None,
+    stateful: bool = False,
 ):
     """Integrate `system` over sample intervals with the input held on each.
 
@@ -348,6 +357,15 @@ def zoh_scan(
     from (default `SUCCESS`; a failed design's run is never made). Returns the states
     `(N+1, n)`, the inputs applied `(N, m)` and the status; after a failure the
     states are held and the inputs are zero (`jaxcmsd._status.held_step`).
+
+    With `stateful=True`, a controller with memory (an observer's estimate, an
+    adaptive law's model): `controller_state` is its initial state (a pytree) and
+    `input_fn(x_k, xs_k, k, c_k)` returns ``(u_k, c_{k+1}, record_k)``; the state is
+    carried, and from a failure on held, and the records (stacked) and the final
+    state are returned fourth and fifth. (A controller whose step computes a
+    non-finite value fails its run, and that run's reverse-mode gradient is NaN: a
+    controller must keep its own arithmetic finite, as `jaxcmsd.AdaptiveLQR` does
+    for refused redesigns.)
     """
     solver, solve_kwargs = integrator.setup(dt.dtype)
     max_steps = 512 if integrator.max_steps is None else integrator.max_steps
@@ -383,19 +401,37 @@ def zoh_scan(
         y1 = sol.ys[-1]
         return y1, _classify(sol.result, y1)
 
+    c0 = controller_state
+
+    def where(alive, a, b):
+        return jax.tree.map(lambda p, q: jnp.where(alive, p, q), a, b)
+
     def interval(carry, xs_k):
-        k, x, code = carry
-        u_k = jnp.asarray(input_fn(x, xs_k), x.dtype)
+        k, x, code, c = carry
+        if stateful:
+            u_k, c_next, record = input_fn(x, xs_k, k, c)
+        else:
+            u_k, c_next, record = input_fn(x, xs_k), None, None
+        u_k = jnp.asarray(u_k, x.dtype)
         t0 = k.astype(dt.dtype) * dt
+        sys_k = system.on_interval(k, t0, dt)
         x, u_k, code = st.held_step(
-            lambda y0, u: solve(y0, (system, u, t0)), x, u_k, code
+            lambda y0, u: solve(y0, (sys_k, u, t0)), x, u_k, code
         )
-        return (k + 1, x, code), (x, u_k)
+        if stateful:
+            # A failed run keeps the controller's last good state (finite).
+            c_next = where(code == st.SUCCESS, c_next, c)
+        return (k + 1, x, code, c_next), (x, u_k, record)
 
     code = jnp.asarray(st.SUCCESS if code is None else code, jnp.int32)
-    init = (jnp.asarray(0, jnp.int32), x0, code)
-    (_, _, code), (xs_out, us) = lax.scan(interval, init, xs, length=length)
-    return jnp.concatenate([x0[None], xs_out]), us, code
+    init = (jnp.asarray(0, jnp.int32), x0, code, c0 if stateful else None)
+    (_, _, code, c_final), (xs_out, us, records) = lax.scan(
+        interval, init, xs, length=length
+    )
+    states = jnp.concatenate([x0[None], xs_out])
+    if not stateful:
+        return states, us, code
+    return states, us, code, records, c_final
 
 
 def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator):

@@ -108,6 +108,14 @@ class AbstractSystem(eqx.Module):
         a, b = jax.jacfwd(lambda x, u: sys.vector_field(t, x, u), argnums=(0, 1))(x, u)
         return a, b
 
+    def on_interval(self, k, t0, dt):
+        """The system integrated over sample interval `k` (an `int32` scalar), which
+        starts at `t0` and lasts `dt`, of a sampled-data run: itself, by default. A
+        system with something that changes on sample instants returns itself with
+        that interval's value fixed, so that no solver stage at an interval's ends
+        sees the next one's (`jaxcmsd.systems.Switched`, `SampledDisturbance`)."""
+        return self
+
     def discretise(self, dt, x=None, u=None, dtype=None):
         """``(Ad, Bd)``: the exact zero-order-hold discretisation, at sample time
         `dt`, of the linearisation at ``(x, u)`` (default: the origin)."""

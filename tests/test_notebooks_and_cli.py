@@ -52,6 +52,8 @@ def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
         "K2",
         "closed_loop",
         "region_of_attraction",
+        "output_feedback",
+        "adaptive",
         "timings",
         "versions",
         "config",
@@ -68,6 +70,23 @@ def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
     assert all(sum(r["counts"].values()) == n_grid for r in rows.values())
     # Quick mode (7 x 7 grid, 10 s): the printed K1 still settles most of it.
     assert rows["printed K1"]["fraction"] >= 0.5
+    of_rows = report["output_feedback"]["rows"]
+    assert {(r["design"], r["feedback"]) for r in of_rows} == {
+        (d, f)
+        for d in ("printed K1", "degree-3 model: K1 + K2 + K3")
+        for f in ("state", "output")
+    }
+    assert all(sum(r["counts"].values()) == 25 for r in of_rows)  # quick: 5 x 5
+    ad = report["adaptive"]
+    assert [(r["change"], r["controller"]) for r in ad["rows"]] == [
+        (c, k)
+        for c in ("m2 doubled", "k1 30 % weaker")
+        for k in ("fixed", "oracle", "adaptive")
+    ]
+    assert all(sum(r["counts"].values()) == 8 for r in ad["rows"])  # quick: 8 each
+    assert all(np.isfinite(r["mean_cost_after_change"]) for r in ad["rows"])
+    assert len(ad["tuning"]["seeds"]) == 1 and "finding" in ad
+    assert "Adaptive LQR" in (tmp_path / "report.md").read_text()
     assert set(report["table3"]) == {"printed", "table3"}
     md = (tmp_path / "report.md").read_text()
     assert "Table II" in md and "Table III" in md and "rank 13 of 19" in md
@@ -78,6 +97,8 @@ def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
         "fig4_control.png",
         "fig5_closed_loop.png",
         "fig_region_of_attraction.png",
+        "fig_output_feedback_roa.png",
+        "fig_adaptive.png",
     ):
         assert (tmp_path / fig).read_bytes().startswith(b"\x89PNG")
     for convention in ("printed", "table3"):

@@ -11,11 +11,20 @@ import numpy as np
 
 __all__ = [
     "A2_COLUMNS",
+    "ADAPTIVE_CHANGES",
+    "ADAPTIVE_DISTURBANCE_STD",
+    "ADAPTIVE_HORIZON_S",
+    "ADAPTIVE_LAW",
+    "ADAPTIVE_T_CHANGE",
+    "ADAPTIVE_X0_EXTENT",
     "CONTROL_CONVENTION",
     "K1",
     "K2",
     "MULTISINE",
     "N_SAMPLES",
+    "OBSERVER_QN",
+    "OUTPUT_FEEDBACK_TOL",
+    "OUTPUT_NOISE_STD",
     "P0",
     "PERTURBED_FIELDS",
     "Q_PAPER",
@@ -200,3 +209,31 @@ TUNING_EXTENT = 2.0
 TUNING_HORIZON_S = 10.0
 TUNING_SPREAD = 0.2
 PERTURBED_FIELDS = ("m1", "m2", "k1", "k2")
+
+#: Output feedback (LQG): the sensor measures the displacements x1, x2 with Gaussian
+#: noise of `OUTPUT_NOISE_STD` (m); the observer's design covariances are
+#: ``QN = OBSERVER_QN I4`` (the model's error per sample, mostly the cubic terms a
+#: linear prediction misses) and ``RN = OUTPUT_NOISE_STD^2 I2``. A run counts as
+#: held when ``max |x_N| <= OUTPUT_FEEDBACK_TOL`` (the measurement noise keeps the
+#: loop from the state-feedback runs' 1e-3, for both kinds of feedback alike).
+OUTPUT_NOISE_STD = 0.01
+OBSERVER_QN = 1e-4
+OUTPUT_FEEDBACK_TOL = 0.05
+
+#: Adaptive control: the Table III plant changes at ``t = ADAPTIVE_T_CHANGE`` s (second
+#: mass doubled, or first spring 30 % weaker) under white process noise held per
+#: sample (std `ADAPTIVE_DISTURBANCE_STD` N on each force), from initial states
+#: uniform in ``+-ADAPTIVE_X0_EXTENT`` on every coordinate, over
+#: `ADAPTIVE_HORIZON_S`; the adaptive law's settings are `ADAPTIVE_LAW`.
+ADAPTIVE_T_CHANGE = 10.0
+ADAPTIVE_HORIZON_S = 30.0
+ADAPTIVE_DISTURBANCE_STD = 0.05
+ADAPTIVE_X0_EXTENT = 0.5
+ADAPTIVE_CHANGES = {"m2 doubled": ("m2", 2.0), "k1 30 % weaker": ("k1", 0.7)}
+ADAPTIVE_LAW = dict(
+    forgetting=0.998,
+    p0=1.0,
+    dither=0.02,
+    forgetting_mode="directional",
+    redesign_every=50,
+)

@@ -18,10 +18,11 @@ import jaxcmsd as jc
 import jaxcmsd.plot as jplot
 from jaxcmsd.io import atomic_write
 
-from ._constants import TE
+from ._constants import ADAPTIVE_T_CHANGE, TE
 
 __all__ = [
     "FIGURES",
+    "plot_adaptive",
     "plot_closed_loop_states",
     "plot_control_signals",
     "plot_identification",
@@ -41,6 +42,8 @@ FIGURES = {
     "region_of_attraction": "fig_region_of_attraction.png",
     "tuning_history": "fig_tuning_history.png",
     "tuning_trajectories": "fig_tuning_trajectories.png",
+    "output_feedback": "fig_output_feedback_roa.png",
+    "adaptive": "fig_adaptive.png",
 }
 
 _LABELS = (r"$x_1$ (m)", r"$\Omega_1$ (m/s)", r"$x_2$ (m)", r"$\Omega_2$ (m/s)")
@@ -156,7 +159,8 @@ def plot_closed_loop_states(
     return _save(fig, path)
 
 
-def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float) -> Path:
+def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float,
+                              tol: float = 1e-3) -> Path:  # fmt: skip
     """The status of every initial displacement (x1, x2) per design (name -> status
     `(G, G)`, x1 along rows), converged in green."""
     k = len(maps)
@@ -176,8 +180,33 @@ def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float) -> Path:
     for ax in axes.flat[k:]:
         ax.set_visible(False)
     fig.suptitle(
-        f"Region of attraction on the true plant ({horizon_s:g} s, max |x| < 1e-3)"
+        f"Region of attraction on the true plant ({horizon_s:g} s, max |x| < {tol:g})"
     )
+    return _save(fig, path)
+
+
+def plot_adaptive(example: dict, path, dt: float, t_change: float) -> Path:
+    """The adaptive law's gains over time in one scenario per change (change name ->
+    ``{"adaptive": (N, m, n), "oracle_before", "oracle_after": (m, n)}``), with the
+    oracle's gains dashed."""
+    k = len(example)
+    fig = _figure((5.6 * k, 3.8))
+    axes = fig.subplots(1, k, squeeze=False)[0]
+    for ax, (name, ex) in zip(axes, example.items()):
+        gains = np.asarray(ex["adaptive"])
+        ts = np.arange(gains.shape[0]) * dt
+        for (i, j), c in zip(((0, 0), (0, 1), (1, 2), (1, 3)),
+                             ("C0", "C1", "C2", "C3")):  # fmt: skip
+            ax.plot(ts, gains[:, i, j], color=c, label=f"K[{i + 1},{j + 1}]")
+            oracle = np.where(ts < t_change, ex["oracle_before"][i, j],
+                              ex["oracle_after"][i, j])  # fmt: skip
+            ax.plot(ts, oracle, color=c, ls="--", lw=1)
+        ax.axvline(t_change, color="k", lw=0.8)
+        ax.set_title(f"{name} at t = {t_change:g} s", fontsize=9)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("gain")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle("Adaptive LQR: gains in use (solid) and the oracle's (dashed)")
     return _save(fig, path)
 
 
@@ -200,7 +229,8 @@ def plot_tuning_history(histories: dict, path) -> Path:
 
 
 def write_figures(
-    out, *, identifications, beyond, closed_loop, region, tuning, control_steps
+    out, *, identifications, beyond, closed_loop, region, tuning, control_steps,
+    output_feedback, adaptive,
 ) -> dict:
     """Every figure of a reproduction (`FIGURES`) into the folder `out`, from the
     studies' results; returns `FIGURES`."""
@@ -252,4 +282,12 @@ def write_figures(
         out / FIGURES["tuning_trajectories"],
         "Settling objective: paper vs tuned Q, R (a test-set initial state)",
     )
+    plot_region_of_attraction(
+        output_feedback.grid,
+        output_feedback.maps,
+        out / FIGURES["output_feedback"],
+        horizon_s=output_feedback.horizon_s,
+        tol=output_feedback.tol,
+    )
+    plot_adaptive(adaptive.example, out / FIGURES["adaptive"], TE, ADAPTIVE_T_CHANGE)
     return FIGURES

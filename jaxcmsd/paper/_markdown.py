@@ -352,6 +352,76 @@ def _tuning_section(report: dict) -> str:
     return "".join(out)
 
 
+def _output_feedback_section(of: dict) -> str:
+    out = [
+        f"The sensor measures {', '.join(of['measured'])} with {of['noise_std_m']} m "
+        f"noise; the observer: {of['observer']}. Grid {of['grid']}, "
+        f"{of['horizon_s']} s; a run is held when max |x_N| < "
+        f"{of['held_if_max_abs_final_state_below']}.\n\n",
+        _table(
+            ["design", "feedback", "fraction held", "statuses"],
+            [
+                [r["design"], r["feedback"], f"{100 * r['fraction']:.1f} %",
+                 ", ".join(f"{k} {v}" for k, v in r["counts"].items())]
+                for r in of["rows"]
+            ],
+        ),  # fmt: skip
+        "\nFrom the paper's initial state:\n\n",
+        _table(
+            ["run", "status", "cost", "max abs(u)", "estimate RMS after 1 s"],
+            [
+                [name, r["status"], _g(r["cost"], 5), _g(r["max_abs_u"]),
+                 ", ".join(f"{k} {_g(v, 3)}"
+                           for k, v in r.get("estimate_rms_after_1s", {}).items())]
+                for name, r in of["paper_x0_run"].items()
+            ],
+        ),  # fmt: skip
+        f"\n{of['finding']}\n",
+    ]
+    return "".join(out)
+
+
+def _adaptive_section(ad: dict) -> str:
+    out = [
+        f"{ad['scenario']}. Cost: {ad['cost']}. Controllers: "
+        + "; ".join(f"{k}: {v}" for k, v in ad["controllers"].items())
+        + ".\n\n",
+        _table(
+            ["change", "controller", "mean cost", "mean cost after the change",
+             "max abs(u)", "mean of max abs(u)", "statuses", "final gain error",
+             "rejected redesigns"],
+            [
+                [r["change"], r["controller"], _g(r["mean_cost"], 5),
+                 _g(r["mean_cost_after_change"], 4), _g(r["max_abs_u"]),
+                 _g(r["mean_max_abs_u"]),
+                 ", ".join(f"{k} {v}" for k, v in r["counts"].items()),
+                 "" if r["final_gain_error"] is None else _g(r["final_gain_error"], 3),
+                 "" if r.get("rejected_redesigns") is None
+                 else _g(r["rejected_redesigns"], 3)]
+                for r in ad["rows"]
+            ],
+        ),  # fmt: skip
+        f"\n{ad['finding']}\n",
+    ]
+    tu = ad.get("tuning")
+    if tu:
+        out.append(
+            f"\nTuning the tuner: {tu['parameters']}; objective {tu['objective']}; "
+            f"{tu['optimizer']}, {tu['iterations']} iterations, {tu['n_train']} "
+            f"training and {tu['n_test']} held-out scenarios per seed.\n\n"
+        )
+        out.append(_table(
+            ["seed", "held-out baseline", "held-out tuned", "change", "forgetting",
+             "dither"],
+            [
+                [s["seed"], _g(s["held_out_baseline"], 4), _g(s["held_out_tuned"], 4),
+                 f"{c:+.1f} %", _g(s["forgetting"], 5), _g(s["dither"], 3)]
+                for s, c in zip(tu["seeds"], tu["held_out_change_percent"])
+            ],
+        ))  # fmt: skip
+    return "".join(out)
+
+
 def report_markdown(report: dict) -> str:
     """Render `report` (as written to `report.json`) as Markdown."""
     t = report["timings"]
@@ -397,6 +467,12 @@ def report_markdown(report: dict) -> str:
     if "tuning" in report:
         parts.append("\n## Tuning Q, R by gradient descent (test set)\n")
         parts.append(_tuning_section(report))
+    if "output_feedback" in report:
+        parts.append("\n## Output feedback: an observer on the displacements\n")
+        parts.append(_output_feedback_section(report["output_feedback"]))
+    if "adaptive" in report:
+        parts.append("\n## Adaptive LQR: identify and control in one scan\n")
+        parts.append(_adaptive_section(report["adaptive"]))
     parts.append("\n## Figures\n")
     for name, f in report["figures"].items():
         parts.append(f"![{name}]({f})\n")

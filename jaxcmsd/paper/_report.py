@@ -17,7 +17,12 @@ import jaxcmsd as jc
 from jaxcmsd.io import atomic_write, save_json, save_npz
 from jaxcmsd.systems import CMSDParams
 
-from . import _control_studies as cs, _studies, _tuning_study as tst
+from . import (
+    _adaptive_study as ads,
+    _control_studies as cs,
+    _studies,
+    _tuning_study as tst,
+)
 from ._constants import CONTROL_CONVENTION
 from ._greybox_study import GreyboxStudy, greybox_study
 
@@ -56,6 +61,12 @@ class ReproduceConfig:
     tuning_seeds: int = 5
     tuning_learning_rate: float = 0.1
     greybox_replicates: int = 200
+    output_feedback_grid: int = 21
+    adaptive_scenarios: int = 500
+    adaptive_tuning_iterations: int = 8
+    adaptive_tuning_train: int = 8
+    adaptive_tuning_test: int = 32
+    adaptive_tuning_seeds: int = 2
 
     def __post_init__(self):
         if self.precision != "float64":
@@ -74,6 +85,12 @@ class ReproduceConfig:
             "tuning_iterations",
             "tuning_seeds",
             "greybox_replicates",
+            "output_feedback_grid",
+            "adaptive_scenarios",
+            "adaptive_tuning_iterations",
+            "adaptive_tuning_train",
+            "adaptive_tuning_test",
+            "adaptive_tuning_seeds",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -101,18 +118,33 @@ class ReproduceConfig:
             object.__setattr__(
                 self, "greybox_replicates", min(self.greybox_replicates, 16)
             )
+            object.__setattr__(
+                self, "output_feedback_grid", min(self.output_feedback_grid, 5)
+            )
+            object.__setattr__(
+                self, "adaptive_scenarios", min(self.adaptive_scenarios, 8)
+            )
+            for name, most in (("adaptive_tuning_iterations", 1),
+                               ("adaptive_tuning_train", 2),
+                               ("adaptive_tuning_test", 2),
+                               ("adaptive_tuning_seeds", 1)):  # fmt: skip
+                object.__setattr__(self, name, min(getattr(self, name), most))
         for name in (
             "tuning_train",
             "tuning_test",
             "tuning_seeds",
             "greybox_replicates",
+            "output_feedback_grid",
+            "adaptive_scenarios",
+            "adaptive_tuning_train",
+            "adaptive_tuning_test",
+            "adaptive_tuning_seeds",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.tuning_iterations < 0:
-            raise ValueError(
-                f"tuning_iterations must be >= 0, got {self.tuning_iterations}"
-            )
+        for name in ("tuning_iterations", "adaptive_tuning_iterations"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 def _is_result(x) -> bool:
@@ -197,7 +229,8 @@ class Reproduction:
     **Fields:** `config`; `identifications` (mass convention -> the paper's
     experiment and its identification); `beyond_paper`; `noise_study`;
     `multisine_models` (of the control study); `gains`; `closed_loop`;
-    `region_of_attraction`; `tuning`; `figures` (report name -> file name);
+    `region_of_attraction`; `tuning`; `output_feedback` and `adaptive` (control
+    from measurements); `figures` (report name -> file name);
     `timings` (stage -> seconds); `versions`. `to_json()` is ``report.json``.
     """
 
@@ -211,6 +244,8 @@ class Reproduction:
     closed_loop: cs.PaperLoop
     region_of_attraction: cs.RegionOfAttractionStudy
     tuning: tst.TuningComparison
+    output_feedback: ads.OutputFeedbackStudy
+    adaptive: ads.AdaptiveStudy
     figures: dict[str, str]
     timings: dict[str, float]
     versions: dict[str, str]
@@ -237,6 +272,8 @@ class Reproduction:
                 **self.tuning.setup.to_json(),
                 "finding": self.tuning.finding,
             },
+            "output_feedback": self.output_feedback.to_json(),
+            "adaptive": self.adaptive.to_json(),
             "figures": dict(self.figures),
             "timings": dict(self.timings),
             "versions": dict(self.versions),
@@ -252,6 +289,9 @@ _LOOP_DESIGNS = (
     "printed K1 + our K2",
     "printed K1 + K2 of the paper-experiment model",
 )
+#: Output feedback beside state feedback: the printed K1 and the degree-3 model's
+#: K1 + K2 + K3 (its observer predicts with the same model).
+_OUTPUT_FEEDBACK_DESIGNS = ("printed K1", "degree-3 model: K1 + K2 + K3")
 _ROA_DESIGNS = (
     "printed K1",
     "printed K1 + printed K2",
@@ -270,7 +310,8 @@ def reproduce(
     Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
     ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
     ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``,
-    ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``, ``report.json`` and
+    ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``,
+    ``fig_output_feedback_roa.png``, ``fig_adaptive.png``, ``report.json`` and
     ``report.md``.
     """
     stream = sys.stdout if stream is None else stream
@@ -387,7 +428,36 @@ def reproduce(
         seed=config.seed,
     )
 
-    # 5. Figures.
+    # 5. Control from measurements: output feedback; the adaptive LQR and its tuning.
+    output_feedback = stages.run(
+        f"output feedback: observer on x1, x2 vs the state "
+        f"({config.output_feedback_grid}x{config.output_feedback_grid} grid x "
+        f"{len(_OUTPUT_FEEDBACK_DESIGNS)} designs x 2, vmapped)",
+        ads.output_feedback,
+        {k: designs[k] for k in _OUTPUT_FEEDBACK_DESIGNS},
+        ms_models.degree3,
+        config.output_feedback_grid,
+        config.roa_extent,
+        config.control_steps,
+        dtype,
+        config.seed,
+    )
+    adaptive = stages.run(
+        f"adaptive LQR vs fixed K1 and oracle ({config.adaptive_scenarios} scenarios "
+        f"x 2 changes, vmapped); its forgetting, dither and weights tuned by Adam "
+        f"({config.adaptive_tuning_seeds} seeds x {config.adaptive_tuning_iterations} "
+        "steps)",
+        ads.adaptive_study,
+        config.adaptive_scenarios,
+        dtype,
+        config.seed,
+        tune_iterations=config.adaptive_tuning_iterations,
+        tune_train=config.adaptive_tuning_train,
+        tune_test=config.adaptive_tuning_test,
+        tune_seeds=config.adaptive_tuning_seeds,
+    )
+
+    # 6. Figures.
     from ._figures import write_figures
 
     figures = stages.run(
@@ -400,6 +470,8 @@ def reproduce(
         region=region,
         tuning=tuning,
         control_steps=config.control_steps,
+        output_feedback=output_feedback,
+        adaptive=adaptive,
     )
     stages.timings["total"] = round(time.perf_counter() - start, 3)
     result = Reproduction(
@@ -413,6 +485,8 @@ def reproduce(
         closed_loop=closed_loop,
         region_of_attraction=region,
         tuning=tuning,
+        output_feedback=output_feedback,
+        adaptive=adaptive,
         figures=dict(figures),
         timings=dict(stages.timings),
         versions=_versions(),
