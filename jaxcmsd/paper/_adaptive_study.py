@@ -32,7 +32,7 @@ from ._constants import (
     TE,
     table3_matrices,
 )
-from ._control_studies import _gains_of, _padded
+from ._control_studies import _gains_of, _padded, status_counts
 from ._experiment import PAPER_X0
 
 __all__ = [
@@ -47,11 +47,6 @@ __all__ = [
 #: The sensor of the output-feedback study: the two displacements.
 MEASURED = ("x1", "x2")
 _C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-
-
-def _statuses(s) -> dict:
-    s = np.asarray(s)
-    return {str(jc.status_name(int(c))): int((s == c).sum()) for c in np.unique(s)}
 
 
 # --- Output feedback -----------------------------------------------------------------
@@ -141,7 +136,7 @@ def output_feedback(designs: dict, observer_model, n_grid: int, extent: float,
                 "design": name,
                 "feedback": feedback,
                 "fraction": float((s == jc.SUCCESS).mean()),
-                "counts": _statuses(s),
+                "counts": status_counts(s),
             })  # fmt: skip
             if name == next(iter(designs)):
                 r = jc.rollout_plant(
@@ -384,7 +379,7 @@ def adaptive_study(n_scenarios: int, dtype, seed: int, *, tune_iterations: int =
                                                                         dtype))),
                 max_abs_u=float(jnp.max(u_max)),
                 mean_max_abs_u=float(jnp.mean(u_max)),
-                counts=_statuses(r.status),
+                counts=status_counts(r.status),
                 final_gain_error=gain_error,
                 rejected_redesigns=rejected,
                 frozen_updates=frozen,

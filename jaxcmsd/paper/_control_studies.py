@@ -41,6 +41,7 @@ __all__ = [
     "paper_loop",
     "region_of_attraction",
     "roa_finding",
+    "status_counts",
 ]
 
 
@@ -476,6 +477,12 @@ class RegionOfAttractionStudy:
         }
 
 
+def status_counts(status) -> dict:
+    """Status name -> number of runs, for the statuses that occur."""
+    s = np.asarray(status)
+    return {str(jc.status_name(int(c))): int((s == c).sum()) for c in np.unique(s)}
+
+
 def region_of_attraction(
     designs: dict, n_grid: int, extent: float, n_steps: int, dtype
 ) -> RegionOfAttractionStudy:
@@ -510,10 +517,7 @@ def region_of_attraction(
                 design=name,
                 fraction=float(ok.mean()),
                 fraction_within_4=float(ok[inner].mean()),
-                counts={
-                    str(jc.status_name(int(c))): int((s == c).sum())
-                    for c in np.unique(s)
-                },
+                counts=status_counts(s),
             )
         )
     return RegionOfAttractionStudy(

@@ -12,7 +12,31 @@ import jax.numpy as jnp
 from .._system import AbstractSystem
 
 
-class Switched(AbstractSystem):
+class _Composed(AbstractSystem):
+    """A system made from others: its sizes and names are those of `_base`."""
+
+    @property
+    def _base(self) -> AbstractSystem:
+        raise NotImplementedError
+
+    @property
+    def n_states(self) -> int:
+        return self._base.n_states
+
+    @property
+    def n_inputs(self) -> int:
+        return self._base.n_inputs
+
+    @property
+    def state_names(self):
+        return self._base.state_names
+
+    @property
+    def input_names(self):
+        return self._base.input_names
+
+
+class Switched(_Composed):
     """``before`` until ``t_switch``, ``after`` from then on: e.g. a mass that
     doubles or a spring that loses stiffness at t = 10 s.
 
@@ -49,20 +73,8 @@ class Switched(AbstractSystem):
             )
 
     @property
-    def n_states(self) -> int:
-        return self.before.n_states
-
-    @property
-    def n_inputs(self) -> int:
-        return self.before.n_inputs
-
-    @property
-    def state_names(self):
-        return self.before.state_names
-
-    @property
-    def input_names(self):
-        return self.before.input_names
+    def _base(self) -> AbstractSystem:
+        return self.before
 
     def on_interval(self, k, t0, dt):
         before = self.before.on_interval(k, t0, dt)
@@ -176,7 +188,7 @@ class _Held(eqx.Module):
         return self.value
 
 
-class Disturbed(AbstractSystem):
+class Disturbed(_Composed):
     """`system` with an unmeasured disturbance added to its input:
     ``dx/dt = f(t, x, u + d(t))``.
 
@@ -206,20 +218,8 @@ class Disturbed(AbstractSystem):
             )
 
     @property
-    def n_states(self) -> int:
-        return self.system.n_states
-
-    @property
-    def n_inputs(self) -> int:
-        return self.system.n_inputs
-
-    @property
-    def state_names(self):
-        return self.system.state_names
-
-    @property
-    def input_names(self):
-        return self.system.input_names
+    def _base(self) -> AbstractSystem:
+        return self.system
 
     def on_interval(self, k, t0, dt):
         # A disturbance that changes on sample instants fixes its interval's value
