@@ -1621,6 +1621,7 @@ def test_cli_options_are_checked_before_the_work(files, command, data):
             "--tuning-iterations",
             "--tuning-seeds",
             "--tuning-learning-rate",
+            "--processes",
         ]
     ),
     st.sampled_from(TEXTS),
@@ -1636,6 +1637,8 @@ def test_cli_reproduce_checks_its_sizes_first(flag, text):
             value = NAN
         if flag == "--tuning-learning-rate":
             bad = not (np.isfinite(value) and value > 0)
+        elif flag == "--processes":
+            bad = value not in (1.0, 2.0)
         else:
             # Zero iterations is valid: the tuning then evaluates its start only.
             low = 0 if flag == "--tuning-iterations" else 1

@@ -76,6 +76,13 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--quick", action="store_true", help="small sizes, for smoke tests"
     )
+    rep.add_argument(
+        "--processes",
+        type=integer,
+        default=None,
+        help="1 or 2 (default 2): with 2 the gray-box and adaptive studies run in a "
+        "second process beside the others (about 1.4x faster on two cores)",
+    )
     tune = rep.add_argument_group(
         "tuning comparison", "sizes of the Q/R tuning stage (defaults keep it short)"
     )
@@ -546,6 +553,7 @@ def _reproduce(args) -> int:
             "tuning_iterations",
             "tuning_seeds",
             "tuning_learning_rate",
+            "processes",
         )
         if getattr(args, name) is not None
     }

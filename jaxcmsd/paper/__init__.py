@@ -72,6 +72,7 @@ from ._figures import (
     plot_open_loop as plot_open_loop,
     plot_region_of_attraction as plot_region_of_attraction,
     plot_tuning_history as plot_tuning_history,
+    write_adaptive_figure as write_adaptive_figure,
     write_figures as write_figures,
 )
 from ._markdown import (

@@ -29,6 +29,7 @@ __all__ = [
     "plot_open_loop",
     "plot_region_of_attraction",
     "plot_tuning_history",
+    "write_adaptive_figure",
     "write_figures",
 ]
 
@@ -230,10 +231,12 @@ def plot_tuning_history(histories: dict, path) -> Path:
 
 def write_figures(
     out, *, identifications, beyond, closed_loop, region, tuning, control_steps,
-    output_feedback, adaptive,
+    output_feedback, adaptive=None,
 ) -> dict:
     """Every figure of a reproduction (`FIGURES`) into the folder `out`, from the
-    studies' results; returns `FIGURES`."""
+    studies' results; returns the part of `FIGURES` written: all of it, or all but
+    the adaptive study's when `adaptive` is None (`reproduce` draws that one in the
+    process that ran the study, `write_adaptive_figure`)."""
     out = Path(out)
     plot_open_loop(
         {f"{c} convention": i.dataset for c, i in identifications.items()},
@@ -289,5 +292,16 @@ def write_figures(
         horizon_s=output_feedback.horizon_s,
         tol=output_feedback.tol,
     )
-    plot_adaptive(adaptive.example, out / FIGURES["adaptive"], TE, ADAPTIVE_T_CHANGE)
-    return FIGURES
+    if adaptive is None:
+        return {k: v for k, v in FIGURES.items() if k != "adaptive"}
+    write_adaptive_figure(out, adaptive)
+    return dict(FIGURES)
+
+
+def write_adaptive_figure(out, adaptive) -> dict:
+    """The adaptive study's figure (`FIGURES["adaptive"]`) into the folder `out`;
+    returns ``{"adaptive": file name}``."""
+    plot_adaptive(
+        adaptive.example, Path(out) / FIGURES["adaptive"], TE, ADAPTIVE_T_CHANGE
+    )
+    return {"adaptive": FIGURES["adaptive"]}

@@ -5,10 +5,10 @@ stage, turn their typed results into ``report.json``, and write the data, the fi
 import dataclasses
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,11 +19,13 @@ from jaxcmsd.systems import CMSDParams
 
 from . import (
     _adaptive_study as ads,
+    _chains,
     _control_studies as cs,
     _studies,
     _tuning_study as tst,
 )
 from ._constants import CONTROL_CONVENTION
+from ._figures import FIGURES
 from ._greybox_study import GreyboxStudy, greybox_study
 
 __all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
@@ -45,6 +47,13 @@ class ReproduceConfig:
     reports it not positive definite (measured). The library itself runs in float32
     wherever the problem allows it (simulation, identification on persistently
     exciting data, control; see the tests).
+
+    `processes` (1 or 2, default 2): the pipeline is two independent chains of
+    stages (the identification and control studies; the gray-box and adaptive
+    studies). With 2 the second runs in a second Python process at the same time
+    as the first (`jaxcmsd.paper._chains`), so that on a machine with two cores the
+    run takes about the longer chain's time instead of the sum; with 1 one after
+    the other, in this process. The results do not depend on it.
     """
 
     quick: bool = False
@@ -67,6 +76,7 @@ class ReproduceConfig:
     adaptive_tuning_train: int = 8
     adaptive_tuning_test: int = 32
     adaptive_tuning_seeds: int = 2
+    processes: int = 2
 
     def __post_init__(self):
         if self.precision != "float64":
@@ -91,6 +101,7 @@ class ReproduceConfig:
             "adaptive_tuning_train",
             "adaptive_tuning_test",
             "adaptive_tuning_seeds",
+            "processes",
         ):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
@@ -145,44 +156,20 @@ class ReproduceConfig:
         for name in ("tuning_iterations", "adaptive_tuning_iterations"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.processes not in (1, 2):
+            raise ValueError(f"processes must be 1 or 2, got {self.processes}")
 
 
-def _is_result(x) -> bool:
-    """A study's result: a plain dataclass instance (not a pytree like eqx.Module)."""
-    return dataclasses.is_dataclass(x) and not isinstance(x, (type, eqx.Module))
+def _printer(stream):
+    """`say` for `Stages`: one whole line at a time on `stream` (two chains'
+    messages, from two threads, never interleave within a line)."""
+    lock = threading.Lock()
 
+    def say(text):
+        with lock:
+            print(f"[jaxcmsd] {text}", flush=True, file=stream)
 
-def _block_until_ready(out):
-    """Wait for every array in `out`, also inside the studies' dataclasses (which
-    `jax.block_until_ready` sees as leaves), so that a stage's time is its own."""
-
-    def arrays(x):
-        if not _is_result(x):
-            return x
-        return [
-            jax.tree.map(arrays, getattr(x, f.name), is_leaf=_is_result)
-            for f in dataclasses.fields(x)
-        ]
-
-    jax.block_until_ready(jax.tree.map(arrays, out, is_leaf=_is_result))
-
-
-class _Stages:
-    """Prints each stage as it starts and ends, with its time; keeps the timings."""
-
-    def __init__(self, stream):
-        self.timings = {}
-        self.stream = stream
-
-    def run(self, name, fn, *args, **kwargs):
-        print(f"[jaxcmsd] {name} ...", end="", flush=True, file=self.stream)
-        start = time.perf_counter()
-        out = fn(*args, **kwargs)
-        _block_until_ready(out)
-        elapsed = time.perf_counter() - start
-        self.timings[name] = round(elapsed, 3)
-        print(f" done in {elapsed:.2f} s", flush=True, file=self.stream)
-        return out
+    return say
 
 
 def _versions() -> dict:
@@ -301,32 +288,9 @@ _ROA_DESIGNS = (
 )
 
 
-def reproduce(
-    out_dir, config: ReproduceConfig = ReproduceConfig(), stream=None
-) -> Reproduction:
-    """Run the pipeline and write its files into `out_dir`; return its results
-    (`Reproduction.to_json()` is what ``report.json`` holds).
-
-    Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
-    ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
-    ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``,
-    ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``,
-    ``fig_output_feedback_roa.png``, ``fig_adaptive.png``, ``report.json`` and
-    ``report.md``.
-    """
-    stream = sys.stdout if stream is None else stream
-    dtype = jnp.dtype(config.precision)
-    if jnp.asarray(0.0, dtype).dtype != dtype:
-        raise ValueError(
-            "precision float64 needs 64-bit JAX: enable it in your script (or set "
-            "JAX_ENABLE_X64=1), as the `jaxcmsd` command does"
-        )
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    stages = _Stages(stream)
-    start = time.perf_counter()
-    n = config.n_samples
-
+def _identification_and_control(stages, config, n, dtype, out):
+    """The first chain: the paper's identification, beyond it, and the control
+    studies (they need its models and gains)."""
     # 1. The paper's experiment and identification, in both mass conventions.
     idents = {}
     for convention in ("printed", "table3"):
@@ -348,7 +312,8 @@ def reproduce(
             },
         )
 
-    # 2. Beyond the paper: persistently exciting input, degree-3 structure, noise.
+    # 2. Beyond the paper: persistently exciting input, degree-3 structure,
+    # noise.
     beyond = stages.run(
         "multisine identification, degree 3 vs paper structure",
         _studies.beyond_paper,
@@ -365,17 +330,6 @@ def reproduce(
         dtype,
         jax.random.key(config.seed + 1),
         n_realisations=config.n_realisations,
-    )
-
-    greybox = stages.run(
-        f"gray-box: Table I from the paper's experiment by simulation error, "
-        f"coverage over {config.greybox_replicates} noisy replicates (vmapped), the "
-        "plant Table III implies",
-        greybox_study,
-        n,
-        config.greybox_replicates,
-        dtype,
-        config.seed,
     )
 
     # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
@@ -411,24 +365,7 @@ def reproduce(
         dtype,
     )
 
-    # 4. Tuning Q, R by gradient descent against the paper's weights.
-    tuning = stages.run(
-        f"tuning Q, R by Adam on the true plant (3 objectives x "
-        f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
-        f"{config.tuning_test} validation + test states, {config.tuning_iterations} "
-        "steps)",
-        tst.tuning_comparison,
-        ms_models.paper_structure,
-        n_train=config.tuning_train,
-        n_test=config.tuning_test,
-        iterations=config.tuning_iterations,
-        seeds=config.tuning_seeds,
-        learning_rate=config.tuning_learning_rate,
-        dtype=dtype,
-        seed=config.seed,
-    )
-
-    # 5. Control from measurements: output feedback; the adaptive LQR and its tuning.
+    # 5a. Control from measurements: output feedback.
     output_feedback = stages.run(
         f"output feedback: observer on x1, x2 vs the state "
         f"({config.output_feedback_grid}x{config.output_feedback_grid} grid x "
@@ -442,22 +379,23 @@ def reproduce(
         dtype,
         config.seed,
     )
-    adaptive = stages.run(
-        f"adaptive LQR vs fixed K1 and oracle ({config.adaptive_scenarios} scenarios "
-        f"x 2 changes, vmapped); its forgetting, dither and weights tuned by Adam "
-        f"({config.adaptive_tuning_seeds} seeds x {config.adaptive_tuning_iterations} "
-        "steps)",
-        ads.adaptive_study,
-        config.adaptive_scenarios,
-        dtype,
-        config.seed,
-        tune_iterations=config.adaptive_tuning_iterations,
-        tune_train=config.adaptive_tuning_train,
-        tune_test=config.adaptive_tuning_test,
-        tune_seeds=config.adaptive_tuning_seeds,
-    )
 
-    # 6. Figures.
+    # 4. Tuning Q, R by gradient descent against the paper's weights.
+    tuning = stages.run(
+        f"tuning Q, R by Adam on the true plant (3 objectives x "
+        f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
+        f"{config.tuning_test} validation + test states, "
+        f"{config.tuning_iterations} steps)",
+        tst.tuning_comparison,
+        ms_models.paper_structure,
+        n_train=config.tuning_train,
+        n_test=config.tuning_test,
+        iterations=config.tuning_iterations,
+        seeds=config.tuning_seeds,
+        learning_rate=config.tuning_learning_rate,
+        dtype=dtype,
+        seed=config.seed,
+    )
     from ._figures import write_figures
 
     figures = stages.run(
@@ -471,24 +409,119 @@ def reproduce(
         tuning=tuning,
         control_steps=config.control_steps,
         output_feedback=output_feedback,
-        adaptive=adaptive,
     )
-    stages.timings["total"] = round(time.perf_counter() - start, 3)
-    result = Reproduction(
-        config=config,
+    return dict(
+        figures=figures,
         identifications=idents,
         beyond_paper=beyond,
         noise_study=noise,
-        greybox=greybox,
         multisine_models=ms_models,
         gains=gains,
         closed_loop=closed_loop,
         region_of_attraction=region,
-        tuning=tuning,
         output_feedback=output_feedback,
-        adaptive=adaptive,
-        figures=dict(figures),
-        timings=dict(stages.timings),
+        tuning=tuning,
+    )
+
+
+def _greybox_and_adaptive(stages, config, n, dtype, out):
+    """The second chain: the gray-box and adaptive studies (they use no other
+    stage's results; `reproduce` may run them in a second process)."""
+    greybox = stages.run(
+        f"gray-box: Table I from the paper's experiment by simulation error, "
+        f"coverage over {config.greybox_replicates} noisy replicates (vmapped), "
+        "the plant Table III implies",
+        greybox_study,
+        n,
+        config.greybox_replicates,
+        dtype,
+        config.seed,
+    )
+    # 5b. Control from measurements: the adaptive LQR and its tuning.
+    adaptive = stages.run(
+        f"adaptive LQR vs fixed K1 and oracle ({config.adaptive_scenarios} "
+        f"scenarios x 2 changes, vmapped); its forgetting, dither and weights "
+        f"tuned by Adam ({config.adaptive_tuning_seeds} seeds x "
+        f"{config.adaptive_tuning_iterations} steps)",
+        ads.adaptive_study,
+        config.adaptive_scenarios,
+        dtype,
+        config.seed,
+        tune_iterations=config.adaptive_tuning_iterations,
+        tune_train=config.adaptive_tuning_train,
+        tune_test=config.adaptive_tuning_test,
+        tune_seeds=config.adaptive_tuning_seeds,
+    )
+    from ._figures import write_adaptive_figure
+
+    figure = stages.run(
+        "figure of the adaptive study", write_adaptive_figure, out, adaptive
+    )
+    return dict(greybox=greybox, adaptive=adaptive, figures=figure)
+
+
+def reproduce(
+    out_dir, config: ReproduceConfig = ReproduceConfig(), stream=None
+) -> Reproduction:
+    """Run the pipeline and write its files into `out_dir`; return its results
+    (`Reproduction.to_json()` is what ``report.json`` holds).
+
+    Files: ``paper_experiment_<convention>.npz`` (states, inputs, dt, parameters),
+    ``fig_open_loop.png``, ``fig2_x1.png``, ``fig3_x2.png``, ``fig4_control.png``,
+    ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``,
+    ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``,
+    ``fig_output_feedback_roa.png``, ``fig_adaptive.png``, ``report.json`` and
+    ``report.md``.
+    """
+    stream = sys.stdout if stream is None else stream
+    dtype = jnp.dtype(config.precision)
+    if jnp.asarray(0.0, dtype).dtype != dtype:
+        raise ValueError(
+            "precision float64 needs 64-bit JAX: enable it in your script (or set "
+            "JAX_ENABLE_X64=1), as the `jaxcmsd` command does"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    n = config.n_samples
+
+    # Two independent chains of stages (see `_chains`): the second runs in a
+    # second process at the same time as the first (`config.processes` = 2), or
+    # after it (1).
+    stages = _chains.Stages(_printer(stream))
+    second = (stages, config, n, dtype, out)
+    remote = None
+    if config.processes == 2:
+        remote = _chains.RemoteChain(
+            f"{__name__}:_greybox_and_adaptive",
+            second[1:],
+            stages,
+            "gray-box and adaptive studies",
+        )
+    try:
+        studies = _identification_and_control(stages, config, n, dtype, out)
+        if remote is None:
+            more = _greybox_and_adaptive(*second)
+        else:
+            more, timings = remote.result()
+            stages.timings.update(timings)
+        figures = {**studies.pop("figures"), **more.pop("figures")}
+        studies.update(more)
+    except _chains.Cancelled:
+        remote.result()  # raises the second chain's error, which stopped this one
+        raise
+    finally:
+        if remote is not None:  # this chain failed or was interrupted: stop it
+            remote.stop()
+
+    timings = dict(stages.timings)
+    timings["total"] = round(time.perf_counter() - start, 3)
+    result = Reproduction(
+        config=config,
+        **studies,
+        # In FIGURES' order, whichever process drew each.
+        figures={k: v for k, v in FIGURES.items() if k in figures},
+        timings=timings,
         versions=_versions(),
     )
     report = result.to_json()

@@ -1,0 +1,216 @@
+"""Stages of the reproduction, and a chain of them run in a second Python process.
+
+`jaxcmsd reproduce` is two independent chains of stages: the identification and
+control studies, and the gray-box and adaptive studies (neither uses the other's
+results). On a 2-core machine most of a stage's time is one core's work: tracing
+(Python, under the interpreter's lock), XLA's compile, and scans whose steps are
+too small to split over threads. So the second chain runs in a second process
+(`RemoteChain`), at the same time as the first: a thread in the same process would
+not do, tracing holds the lock (measured: threads saved ~15 %, a process ~40 %).
+
+The second process runs exactly the computation the first would (the same
+programs, arguments and keys; XLA on CPU is deterministic), so ``report.json`` is
+the same either way apart from the timings (tested). It is a fresh interpreter
+(``python -m jaxcmsd.paper._worker``), not a fork of this one and not a
+``multiprocessing`` spawn: nothing of the caller's script is imported or run
+again in it. It gets the caller's 64-bit mode and compilation-cache settings, and
+its stage messages are printed by this process as they come. Its results come back
+pickled through a pipe. If it fails, the error is raised here with its traceback
+attached; if it dies (killed, out of memory), a `RuntimeError` says so with its exit
+code; if this process's chain fails or is interrupted, it is stopped.
+"""
+
+import dataclasses
+import importlib
+import os
+import pickle
+import struct
+import subprocess
+import sys
+import threading
+import time
+import traceback
+
+import equinox as eqx
+import jax
+
+__all__ = ["Cancelled", "RemoteChain", "Stages"]
+
+#: JAX settings a second process must share with this one (besides the
+#: environment, which it inherits): the persistent compilation cache's.
+_SHARED_SETTINGS = (
+    "jax_compilation_cache_dir",
+    "jax_compilation_cache_max_size",
+    "jax_persistent_cache_min_compile_time_secs",
+)
+_HEADER = struct.Struct("<Q")
+
+
+def _is_result(x) -> bool:
+    """A study's result: a plain dataclass instance (not a pytree like eqx.Module)."""
+    return dataclasses.is_dataclass(x) and not isinstance(x, (type, eqx.Module))
+
+
+def _block_until_ready(out):
+    """Wait for every array in `out`, also inside the studies' dataclasses (which
+    `jax.block_until_ready` sees as leaves), so that a stage's time is its own."""
+
+    def arrays(x):
+        if not _is_result(x):
+            return x
+        return [
+            jax.tree.map(arrays, getattr(x, f.name), is_leaf=_is_result)
+            for f in dataclasses.fields(x)
+        ]
+
+    jax.block_until_ready(jax.tree.map(arrays, out, is_leaf=_is_result))
+
+
+class Cancelled(Exception):
+    """A stage not started because the other chain failed."""
+
+
+class Stages:
+    """Runs a chain's stages: prints each as it starts and ends, with its time
+    (each message one whole line, through `say`), and keeps the timings. Once
+    `failed` is set (by this chain or by the other) no further stage starts: `run`
+    raises `Cancelled`."""
+
+    def __init__(self, say):
+        self.timings = {}
+        self.failed = threading.Event()
+        self._say = say
+
+    def run(self, name, fn, *args, **kwargs):
+        if self.failed.is_set():
+            raise Cancelled(name)
+        self._say(f"{name} ...")
+        start = time.perf_counter()
+        try:
+            out = fn(*args, **kwargs)
+            _block_until_ready(out)
+        except BaseException:
+            self.failed.set()
+            raise
+        elapsed = time.perf_counter() - start
+        self.timings[name] = round(elapsed, 3)
+        self._say(f"{name}: done in {elapsed:.2f} s")
+        return out
+
+
+def _target(path: str):
+    module, name = path.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+class RemoteChain:
+    """`target(stages, *args)` (a ``"module:function"`` path) run in a second
+    Python process; `result()` waits for it and returns ``(value, timings)``.
+
+    `stages` is this process's: the other process's stage messages are said
+    through it, and its `failed` flag is set when the other process fails, so that
+    this process's chain stops at its next stage.
+    """
+
+    def __init__(self, target: str, args: tuple, stages: Stages, label: str):
+        self.label = label
+        self._stages = stages
+        self._outcome = None
+        read, write = os.pipe()
+        settings = {name: getattr(jax.config, name) for name in _SHARED_SETTINGS}
+        job = pickle.dumps((target, args, bool(jax.config.x64_enabled), settings))
+        env = dict(os.environ)
+        # The same modules as here: the caller's import path, not a fresh one's.
+        env["PYTHONPATH"] = os.pathsep.join(
+            os.path.abspath(p) if p else os.getcwd() for p in sys.path
+        )
+        try:
+            self._process = subprocess.Popen(
+                [sys.executable, "-m", "jaxcmsd.paper._worker", str(write)],
+                stdin=subprocess.PIPE,
+                stdout=sys.__stderr__.fileno() if sys.__stderr__ else None,
+                pass_fds=(write,),
+                env=env,
+            )
+        finally:
+            os.close(write)
+        self._pipe = os.fdopen(read, "rb")
+        self._process.stdin.write(job)
+        self._process.stdin.close()
+        self._listener = threading.Thread(target=self._listen, daemon=True)
+        self._listener.start()
+
+    def _listen(self):
+        try:
+            while True:
+                header = self._pipe.read(_HEADER.size)
+                if len(header) < _HEADER.size:
+                    break
+                (size,) = _HEADER.unpack(header)
+                message = pickle.loads(self._pipe.read(size))
+                if message[0] == "say":
+                    self._stages._say(message[1])
+                else:
+                    self._outcome = message
+                    break
+        except Exception as e:  # an unreadable message is a failure, not a hang
+            self._outcome = ("failed", e, traceback.format_exc())
+        finally:
+            self._pipe.close()
+            if self._outcome is None or self._outcome[0] != "done":
+                self._stages.failed.set()
+
+    def result(self):
+        """Wait for the other process; return ``(value, timings)`` or raise its
+        error (with its traceback as a note)."""
+        self._listener.join()
+        code = self._process.wait()
+        if self._outcome is None:
+            raise RuntimeError(
+                f"the process running the {self.label} ended with exit code {code} "
+                "before finishing (killed, or out of memory?)"
+            )
+        if self._outcome[0] == "failed":
+            _, error, trace = self._outcome
+            error.add_note(f"(in the process running the {self.label})\n{trace}")
+            raise error
+        _, value, timings = self._outcome
+        return value, timings
+
+    def stop(self):
+        """Stop the other process (this process's chain failed or was
+        interrupted) and wait for it."""
+        if self._process.poll() is None:
+            self._process.kill()
+        self._process.wait()
+        self._listener.join()
+
+
+def worker_main(fd: int) -> None:
+    """The second process: read the job from stdin, run it, send its messages and
+    its outcome through the pipe `fd` (length-prefixed pickles)."""
+    pipe = os.fdopen(fd, "wb")
+    lock = threading.Lock()
+
+    def send(message):
+        data = pickle.dumps(message)
+        with lock:
+            pipe.write(_HEADER.pack(len(data)) + data)
+            pipe.flush()
+
+    target, args, x64, settings = pickle.load(sys.stdin.buffer)
+    for name, value in settings.items():
+        jax.config.update(name, value)
+    stages = Stages(lambda text: send(("say", text)))
+    try:
+        with jax.enable_x64(x64):
+            value = _target(target)(stages, *args)
+        send(("done", value, stages.timings))
+    except BaseException as e:
+        trace = traceback.format_exc()
+        try:
+            send(("failed", e, trace))
+        except Exception:  # an error that does not pickle: its text does
+            send(("failed", RuntimeError(f"{type(e).__name__}: {e}"), trace))
+    finally:
+        pipe.close()

@@ -1,0 +1,107 @@
+"""`jaxcmsd reproduce`'s second process (`jaxcmsd.paper._chains`): the same results
+as in this process, its messages forwarded, its errors raised here, its death a
+clear error, and a chain stopped when the other fails.
+
+The chains below are module-level functions: the second process imports them by
+name (this folder is on the import path it inherits)."""
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcmsd.paper._chains import Cancelled, RemoteChain, Stages
+
+
+@jax.jit
+def _work(x):
+    # Enough arithmetic that a different program or precision would show.
+    return jnp.cumsum(jnp.sin(x) ** 3 + jnp.exp(-x) * jnp.cos(3 * x)) / 7
+
+
+def chain_ok(stages, x):
+    y = stages.run("work", _work, jnp.asarray(x))
+    return {"y": np.asarray(y), "dtype": str(y.dtype)}
+
+
+def chain_raises(stages):
+    def bad():
+        raise ValueError("bad stage value 3")
+
+    stages.run("fine", lambda: 1)
+    return stages.run("bad", bad)
+
+
+def chain_dies(stages):
+    stages.run("fine", lambda: 1)
+    os._exit(7)
+
+
+def chain_sleeps(stages):
+    return stages.run("sleep", time.sleep, 600)
+
+
+def _remote(target, *args):
+    said = []
+    stages = Stages(said.append)
+    remote = RemoteChain(f"test_chains:{target}", args, stages, "test chain")
+    return remote, stages, said
+
+
+def test_second_process_gives_the_same_bits_in_the_callers_precision():
+    x = np.linspace(0, 5, 1001)
+    for x64 in (True, False):
+        with jax.enable_x64(x64):
+            remote, stages, said = _remote("chain_ok", x)
+            value, timings = remote.result()
+            here = np.asarray(_work(jnp.asarray(x)))
+        assert value["dtype"] == ("float64" if x64 else "float32")
+        np.testing.assert_array_equal(value["y"], here)  # bitwise
+        assert list(timings) == ["work"] and timings["work"] >= 0
+        assert said[0] == "work ..." and said[1].startswith("work: done in ")
+        assert not stages.failed.is_set()
+
+
+def test_an_error_in_the_second_process_is_raised_here_and_stops_this_chain():
+    remote, stages, said = _remote("chain_raises")
+    with pytest.raises(ValueError, match="bad stage value 3") as info:
+        remote.result()
+    notes = "".join(getattr(info.value, "__notes__", []))
+    assert "in the process running the test chain" in notes
+    assert "chain_raises" in notes  # its traceback
+    assert said[:3] == ["fine ...", said[1], "bad ..."]
+    # This process's chain stops at its next stage.
+    assert stages.failed.is_set()
+    with pytest.raises(Cancelled):
+        stages.run("next", lambda: 1)
+
+
+def test_a_second_process_that_dies_is_a_clear_error():
+    remote, stages, _ = _remote("chain_dies")
+    with pytest.raises(RuntimeError, match="ended with exit code 7 before finishing"):
+        remote.result()
+    assert stages.failed.is_set()
+
+
+def test_stop_kills_a_running_second_process():
+    remote, _, said = _remote("chain_sleeps")
+    deadline = time.monotonic() + 60
+    while "sleep ..." not in said and time.monotonic() < deadline:
+        time.sleep(0.05)
+    start = time.monotonic()
+    remote.stop()
+    assert time.monotonic() - start < 30
+    assert remote._process.returncode != 0
+
+
+def test_a_failing_stage_sets_the_flag_and_later_stages_do_not_start():
+    stages = Stages(lambda text: None)
+    with pytest.raises(ZeroDivisionError):
+        stages.run("divide", lambda: 1 / 0)
+    ran = []
+    with pytest.raises(Cancelled):
+        stages.run("after", ran.append, 1)
+    assert ran == [] and "after" not in stages.timings
