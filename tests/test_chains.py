@@ -105,3 +105,42 @@ def test_a_failing_stage_sets_the_flag_and_later_stages_do_not_start():
     with pytest.raises(Cancelled):
         stages.run("after", ran.append, 1)
     assert ran == [] and "after" not in stages.timings
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(
+                line.split()[1:2] == ["Z"] for line in f if line.startswith("State:")
+            )
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="needs /proc to watch a pid")
+def test_the_second_process_stops_itself_when_its_caller_is_killed(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, time\n"
+        f"sys.path.insert(0, {os.path.dirname(__file__)!r})\n"
+        "from test_chains import _remote\n"
+        "remote, _, said = _remote('chain_sleeps')\n"
+        "while 'sleep ...' not in said: time.sleep(0.05)\n"
+        "print(remote._process.pid, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    caller = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE)
+    try:
+        child = int(caller.stdout.readline())
+        assert not _gone(child)
+        caller.send_signal(signal.SIGKILL)
+        caller.wait()
+        deadline = time.monotonic() + 20
+        while not _gone(child) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _gone(child), "the second process outlived its killed caller"
+    finally:
+        caller.kill()

@@ -6,18 +6,21 @@ results). On a 2-core machine most of a stage's time is one core's work: tracing
 (Python, under the interpreter's lock), XLA's compile, and scans whose steps are
 too small to split over threads. So the second chain runs in a second process
 (`RemoteChain`), at the same time as the first: a thread in the same process would
-not do, tracing holds the lock (measured: threads saved ~15 %, a process ~40 %).
+not do, tracing holds the lock (measured on `--quick`: two threads saved 10-20 %
+of the one-process time, a second process 25 %; 29 % on the default run).
 
 The second process runs exactly the computation the first would (the same
 programs, arguments and keys; XLA on CPU is deterministic), so ``report.json`` is
-the same either way apart from the timings (tested). It is a fresh interpreter
-(``python -m jaxcmsd.paper._worker``), not a fork of this one and not a
-``multiprocessing`` spawn: nothing of the caller's script is imported or run
-again in it. It gets the caller's 64-bit mode and compilation-cache settings, and
+the same either way apart from the timings (checked on the `--quick` and default
+runs; `tests/test_chains.py` checks a second process's results bitwise). It is a
+fresh interpreter (``python -m jaxcmsd.paper._worker``), not a fork of this one
+and not a ``multiprocessing`` spawn: nothing of the caller's script is imported or
+run again in it. It gets the caller's 64-bit mode and compilation-cache settings, and
 its stage messages are printed by this process as they come. Its results come back
 pickled through a pipe. If it fails, the error is raised here with its traceback
 attached; if it dies (killed, out of memory), a `RuntimeError` says so with its exit
-code; if this process's chain fails or is interrupted, it is stopped.
+code; if this process's chain fails or is interrupted, it is stopped; if this
+process is killed, it stops itself within a second.
 """
 
 import dataclasses
@@ -132,11 +135,17 @@ class RemoteChain:
                 pass_fds=(write,),
                 env=env,
             )
+        except BaseException:
+            os.close(read)
+            raise
         finally:
             os.close(write)
         self._pipe = os.fdopen(read, "rb")
-        self._process.stdin.write(job)
-        self._process.stdin.close()
+        try:
+            self._process.stdin.write(job)
+            self._process.stdin.close()
+        except BrokenPipeError:  # it died at once: `result()` reports its exit code
+            pass
         self._listener = threading.Thread(target=self._listen, daemon=True)
         self._listener.start()
 
@@ -198,6 +207,14 @@ def worker_main(fd: int) -> None:
             pipe.write(_HEADER.pack(len(data)) + data)
             pipe.flush()
 
+    parent = os.getppid()
+
+    def orphaned():  # the caller was killed (SIGKILL: no chance to stop us): stop
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=orphaned, daemon=True).start()
     target, args, x64, settings = pickle.load(sys.stdin.buffer)
     for name, value in settings.items():
         jax.config.update(name, value)
