@@ -61,7 +61,6 @@ run). Run: `.venv/bin/python benchmarks/adaptive.py [--baseline-scenarios K]
 import argparse
 import json
 import os
-import platform
 import time
 from types import SimpleNamespace
 
@@ -77,8 +76,8 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import scipy  # noqa: E402
 import scipy.linalg as sla  # noqa: E402
+from _machine import machine  # noqa: E402
 from _scipy_cmsd import cmsd_rhs  # noqa: E402
 
 import jaxcmsd as jc  # noqa: E402
@@ -547,21 +546,11 @@ def main():
             "costs_numpy_newton": [r.cost for r in runs_newton],
         },
         "wall_s": wall,
-        "machine": {
-            "python": platform.python_version(),
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "load_average_start": list(load_start),
-            "load_average_end": list(load_end),
-            "jax": jax.__version__,
-            "jaxlib": getattr(jax.lib, "__version__", None)
-            or __import__("jaxlib").__version__,
-            "scipy": scipy.__version__,
-            "numpy": np.__version__,
-            "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-            "device": str(jax.devices()[0]),
-        },
+        "machine": machine(
+            load_start,
+            load_end,
+            openblas_num_threads=os.environ.get("OPENBLAS_NUM_THREADS"),
+        ),
     }
     if args.json:
         with open(args.json, "w") as f:

@@ -34,7 +34,6 @@ script prints whether each ratio meets it. Run:
 import argparse
 import json
 import os
-import platform
 import time
 from types import SimpleNamespace
 
@@ -44,7 +43,7 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import scipy  # noqa: E402
+from _machine import machine  # noqa: E402
 from _scipy_cmsd import cmsd_rhs  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
@@ -420,19 +419,7 @@ def main():
         "single": single,
         "batch": batch,
         "wall_s": wall,
-        "machine": {
-            "python": platform.python_version(),
-            "platform": platform.platform(),
-            "processor": platform.processor(),
-            "cpu_count": os.cpu_count(),
-            "load_average_start": list(load_start),
-            "jax": jax.__version__,
-            "jaxlib": getattr(jax.lib, "__version__", None)
-            or __import__("jaxlib").__version__,
-            "scipy": scipy.__version__,
-            "numpy": np.__version__,
-            "device": str(jax.devices()[0]),
-        },
+        "machine": machine(load_start),
     }
     if args.json:
         with open(args.json, "w") as f:

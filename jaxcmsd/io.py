@@ -95,13 +95,11 @@ def max_file_bytes(max_bytes: int | None = None) -> int:
 def _umask() -> int:
     # Linux says it without changing it; elsewhere os.umask can only be read by
     # setting it, briefly, for the whole process (hence the lock among our writes).
-    try:
+    with contextlib.suppress(OSError, ValueError, IndexError):
         with open("/proc/self/status") as f:
             for line in f:
                 if line.startswith("Umask:"):
                     return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
     with _UMASK_LOCK:
         mask = os.umask(0o077)
         os.umask(mask)

@@ -182,11 +182,10 @@ def out_path(path, flag: str = "--out") -> Path:
 def _same_file(a: Path, b: Path) -> bool:
     if os.path.abspath(a) == os.path.abspath(b):
         return True
-    try:
+    # A symlink loop raises (RuntimeError on Python 3.11): then try samefile.
+    with contextlib.suppress(OSError, RuntimeError):
         if a.resolve() == b.resolve():
             return True
-    except (OSError, RuntimeError):  # a symlink loop (RuntimeError on Python 3.11)
-        pass
     try:
         return os.path.samefile(a, b)  # hard links, bind mounts
     except OSError:

@@ -6,8 +6,9 @@ results). On a 2-core machine most of a stage's time is one core's work: tracing
 (Python, under the interpreter's lock), XLA's compile, and scans whose steps are
 too small to split over threads. So the second chain runs in a second process
 (`RemoteChain`), at the same time as the first: a thread in the same process would
-not do, tracing holds the lock (measured on `--quick`: two threads saved 10-20 %
-of the one-process time, a second process 25 %; 29 % on the default run).
+not do, tracing holds the lock (measured on `--quick`: a two-thread variant, not
+kept, saved 10-20 % of the one-process time, a second process 25 %; 29 % on the
+default run).
 
 The second process runs exactly the computation the first would (the same
 programs, arguments and keys; XLA on CPU is deterministic), so ``report.json`` is
@@ -20,9 +21,12 @@ its stage messages are printed by this process as they come. Its results come ba
 pickled through a pipe. If it fails, the error is raised here with its traceback
 attached; if it dies (killed, out of memory), a `RuntimeError` says so with its exit
 code; if this process's chain fails or is interrupted, it is stopped; if this
-process is killed, it stops itself within a second.
+process is killed, it stops itself within a second. Pickle is used only on that
+private pipe between the two processes of one run, never for a file: saved results
+stay pickle-free (`jaxcmsd.io`).
 """
 
+import contextlib
 import dataclasses
 import importlib
 import os
@@ -141,11 +145,10 @@ class RemoteChain:
         finally:
             os.close(write)
         self._pipe = os.fdopen(read, "rb")
-        try:
+        # A process that died at once is reported by `result()`, with its exit code.
+        with contextlib.suppress(BrokenPipeError):
             self._process.stdin.write(job)
             self._process.stdin.close()
-        except BrokenPipeError:  # it died at once: `result()` reports its exit code
-            pass
         self._listener = threading.Thread(target=self._listen, daemon=True)
         self._listener.start()
 

@@ -25,7 +25,7 @@ from . import (
     _tuning_study as tst,
 )
 from ._constants import CONTROL_CONVENTION
-from ._figures import FIGURES
+from ._figures import FIGURES, write_adaptive_figure, write_figures
 from ._greybox_study import GreyboxStudy, greybox_study
 
 __all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
@@ -396,8 +396,6 @@ def _identification_and_control(stages, config, n, dtype, out):
         dtype=dtype,
         seed=config.seed,
     )
-    from ._figures import write_figures
-
     figures = stages.run(
         "figures",
         write_figures,
@@ -452,8 +450,6 @@ def _greybox_and_adaptive(stages, config, n, dtype, out):
         tune_test=config.adaptive_tuning_test,
         tune_seeds=config.adaptive_tuning_seeds,
     )
-    from ._figures import write_adaptive_figure
-
     figure = stages.run(
         "figure of the adaptive study", write_adaptive_figure, out, adaptive
     )
