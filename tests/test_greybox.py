@@ -4,6 +4,7 @@ SciPy and by Monte-Carlo, multiple shooting, identifiability, statuses, errors.
 The CMSD tests share one compiled fit (the paper's experiment, 1000 samples, the
 fixed-step integrator, the same options); the Duffing tests share another."""
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -201,13 +202,18 @@ def test_coverage_of_the_nominal_intervals_by_monte_carlo():
     95 % intervals contain the true parameters in 95 % +- 3 % of them. (One fixed
     seed; `jaxcmsd reproduce` reports the same study.)"""
     true = jc.CMSDParams.paper()
-    clean = paper_experiment(n_samples=1000, integrator=FIXED)
+    # One Bosh3 step per sample for data and fits alike, as the report's study: the
+    # covariance is under test, not the integrator (and it compiles and runs in
+    # about half the time of Tsit5's step).
+    step = jc.Integrator.fixed_step(diffrax.Bosh3())
+    clean = paper_experiment(n_samples=1000, integrator=step)
     keys = jax.random.split(jax.random.key(0), 200)
 
     def one(k, clean, start):
         noisy = clean.states + 0.01 * jax.random.normal(k, clean.states.shape)
         data = jc.Dataset(noisy, clean.inputs, clean.dt)
-        return _fit_cmsd(start, data, fit_x0=True, rtol=1e-7, atol=1e-9)
+        return jc.fit_parameters(start, data, free=CMSD_FREE, positive=CMSD_FREE,
+                                 fit_x0=True, rtol=1e-7, atol=1e-9, integrator=step)
 
     # The experiment and the start are arguments, not constants closed over: XLA
     # would constant-fold through them, which makes the compile many times slower.

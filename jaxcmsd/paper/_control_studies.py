@@ -6,6 +6,7 @@ K1 + K2 + K3. Each study returns a typed result; `to_json()` gives its section o
 import dataclasses
 from typing import ClassVar
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -444,7 +445,7 @@ class RegionOfAttractionStudy:
     maps: dict[str, np.ndarray] = dataclasses.field(repr=False)
 
     converged: ClassVar[str] = "max |x_i| <= 1e-3 at the end of the horizon"
-    integrator: ClassVar[str] = "diffrax Tsit5, one fixed step per sample (Te = 0.01 s)"
+    integrator: ClassVar[str] = "diffrax Bosh3, one fixed step per sample (Te = 0.01 s)"
     independent_check: ClassVar[str] = (
         "printed K1 alone, 41x41 grid, 30 s: about 96 % of [-4, 4]^2 and 56 % of "
         "[-8, 8]^2 converge"
@@ -483,6 +484,14 @@ def status_counts(status) -> dict:
     return {str(jc.status_name(int(c))): int((s == c).sum()) for c in np.unique(s)}
 
 
+#: The integrator of the region of attraction: one fixed Bosh3 (third-order) step per
+#: sample. On the report's 41 x 41 grid it gives every design the same status at
+#: every point as one Tsit5 step (the sweeps' usual choice, ~1e-13 from the adaptive
+#: costs; checked 2026-12-23), in about 15 % less time; `tests/test_control.py` pins
+#: the printed K1's fraction.
+ROA_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
+
+
 def region_of_attraction(
     designs: dict, n_grid: int, extent: float, n_steps: int, dtype
 ) -> RegionOfAttractionStudy:
@@ -491,9 +500,7 @@ def region_of_attraction(
     `n_steps` samples on the true plant (by [`jaxcmsd.region_of_attraction`][],
     vmapped over the grid)."""
     params = CMSDParams.paper(CONTROL_CONVENTION).astype(dtype)
-    # The integrator of sweeps and tuning (fixed-step Tsit5, one step per sample;
-    # equal to the adaptive Dopri8 to ~1e-13 at Te = 0.01, tested), ~5x faster.
-    integrator = jc.Integrator.fixed_step()
+    integrator = ROA_INTEGRATOR
     # One pytree structure for every design (gains padded with zeros to the highest
     # degree), so that one compiled program serves them all.
     degree = max(len(_gains_of(c)) for c in designs.values())

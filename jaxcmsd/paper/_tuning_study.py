@@ -18,6 +18,7 @@ The numbers are those of `jaxcmsd.paper`'s constants (`TUNING_U_MAX`, ...).
 import dataclasses
 from typing import ClassVar
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,9 +46,13 @@ __all__ = [
     "tuning_finding",
 ]
 
-#: How every closed loop of the study is integrated: one fixed Tsit5 step per sample
-#: (at Te = 0.01 s within ~1e-13 of the adaptive default, tested), as `tune_qr`'s.
-_INTEGRATOR = jc.Integrator.fixed_step()
+#: How every closed loop of the study is integrated: one fixed Bosh3 (third-order)
+#: step per sample. At Te = 0.01 s its costs agree with the adaptive default to
+#: 1e-6 relative (tests/test_tuning.py; 4e-7 measured there, and the study's costs
+#: moved by ~1e-7 from Tsit5's), far below the improvements compared here (1e-4 and
+#: up); against one Tsit5 step (~1e-13) the study compiles and runs in about 20 %
+#: less time (26.6 s against 33.1 s, measured back to back on 2 cores).
+_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
 
 
 def _objectives(dt):
