@@ -2,7 +2,8 @@
 SciPy and by Monte-Carlo, multiple shooting, identifiability, statuses, errors.
 
 The CMSD tests share one compiled fit (the paper's experiment, 1000 samples, the
-fixed-step integrator, the same options); the Duffing tests share another."""
+fixed-step integrator, the same options), except the Monte-Carlo coverage test (one
+Bosh3 step per sample, as the report's study); the Duffing tests share another."""
 
 import diffrax
 import equinox as eqx

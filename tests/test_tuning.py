@@ -175,13 +175,14 @@ def test_fixed_step_runs_match_the_adaptive_default_and_scipy(design):
     one = jc.rollout_plant(PLANT, ctrl, X0S[0], 50, paper.TE, max_steps=1, **kw)
     loop = jc.rollout_plant(PLANT, ctrl, X0S[0], 50, paper.TE, max_steps=4, **kw)
     np.testing.assert_allclose(one.states, loop.states, rtol=1e-14, atol=1e-15)
-    # One Bosh3 step per sample, the report's tuning study's integrator: its costs
-    # within the 1e-6 that study documents (measured 4e-7 on these saturated runs),
-    # and not equal to Tsit5's (the solver is really switched).
+    # One Bosh3 step per sample (the step of the report's tuning study and region of
+    # attraction): on these quadratic-cost, saturated runs its costs are within 1e-6
+    # of the adaptive default (measured 4e-7), and they differ from one Tsit5 step's
+    # by more than 1e-9 (the solver is really switched).
     third = closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE,
                              integrator=jc.Integrator.fixed_step(diffrax.Bosh3()))
     np.testing.assert_allclose(third.cost, accurate.cost, rtol=1e-6)
-    assert np.max(np.abs(np.asarray(third.cost / accurate.cost) - 1)) > 1e-11
+    assert np.max(np.abs(np.asarray(third.cost / fast.cost) - 1)) > 1e-9
     # And an independent SciPy DOP853 sampled-data loop of the same controller.
     xs, us = scipy_closed_loop(PLANT, lambda x: np.asarray(ctrl(jnp.asarray(x))),
                                np.asarray(X0S[0]), N_STEPS, paper.TE)  # fmt: skip

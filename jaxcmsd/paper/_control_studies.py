@@ -487,8 +487,8 @@ def status_counts(status) -> dict:
 #: The integrator of the region of attraction: one fixed Bosh3 (third-order) step per
 #: sample. On the report's 41 x 41 grid it gives every design the same status at
 #: every point as one Tsit5 step (the sweeps' usual choice, ~1e-13 from the adaptive
-#: costs; checked 2026-12-23), in about 15 % less time; `tests/test_control.py` pins
-#: the printed K1's fraction.
+#: costs; checked 2026-12-23), in less time (alone, 7 designs: 13.5 s against 15.8
+#: s); `tests/test_control.py` pins the printed K1's fraction.
 ROA_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
 
 

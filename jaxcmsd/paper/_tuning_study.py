@@ -47,11 +47,12 @@ __all__ = [
 ]
 
 #: How every closed loop of the study is integrated: one fixed Bosh3 (third-order)
-#: step per sample. At Te = 0.01 s its costs agree with the adaptive default to
-#: 1e-6 relative (tests/test_tuning.py; 4e-7 measured there, and the study's costs
-#: moved by ~1e-7 from Tsit5's), far below the improvements compared here (1e-4 and
-#: up); against one Tsit5 step (~1e-13) the study compiles and runs in about 20 %
-#: less time (26.6 s against 33.1 s, measured back to back on 2 cores).
+#: step per sample. At Te = 0.01 s its quadratic costs agree with the adaptive
+#: default to 1e-6 relative on the short saturated runs of tests/test_tuning.py
+#: (4e-7 measured), and this study's own costs (all three objectives) moved by ~1e-7
+#: from one Tsit5 step's (~1e-13 from the default), far below the improvements
+#: compared here (1e-4 and up). Alone, the study took 26.6 s against 33.1 s with
+#: Tsit5 (back to back, 2 cores).
 _INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
 
 
