@@ -5,7 +5,6 @@ The CMSD tests share one compiled fit (the paper's experiment, 1000 samples, the
 fixed-step integrator, the same options), except the Monte-Carlo coverage test (one
 Bosh3 step per sample, as the report's study); the Duffing tests share another."""
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -18,7 +17,7 @@ from hypothesis import given, settings, strategies as hst
 
 import jaxcmsd as jc
 from jaxcmsd import _greybox
-from jaxcmsd.paper import paper_experiment
+from jaxcmsd.paper import THIRD_ORDER_STEP, paper_experiment
 from jaxcmsd.systems import Duffing
 
 FIXED = jc.Integrator.fixed_step()
@@ -203,10 +202,9 @@ def test_coverage_of_the_nominal_intervals_by_monte_carlo():
     95 % intervals contain the true parameters in 95 % +- 3 % of them. (One fixed
     seed; `jaxcmsd reproduce` reports the same study.)"""
     true = jc.CMSDParams.paper()
-    # One Bosh3 step per sample for data and fits alike, as the report's study: the
-    # covariance is under test, not the integrator (and it compiles and runs in
-    # about half the time of Tsit5's step).
-    step = jc.Integrator.fixed_step(diffrax.Bosh3())
+    # The report's study's step (one Bosh3 step per sample) for data and fits alike:
+    # the covariance is under test, not the integrator.
+    step = THIRD_ORDER_STEP
     clean = paper_experiment(n_samples=1000, integrator=step)
     keys = jax.random.split(jax.random.key(0), 200)
 

@@ -180,7 +180,7 @@ def test_fixed_step_runs_match_the_adaptive_default_and_scipy(design):
     # of the adaptive default (measured 4e-7), and they differ from one Tsit5 step's
     # by more than 1e-9 (the solver is really switched).
     third = closed_loop_runs(ctrl, scenarios, N_STEPS, dt=paper.TE,
-                             integrator=jc.Integrator.fixed_step(diffrax.Bosh3()))
+                             integrator=paper.THIRD_ORDER_STEP)
     np.testing.assert_allclose(third.cost, accurate.cost, rtol=1e-6)
     assert np.max(np.abs(np.asarray(third.cost / fast.cost) - 1)) > 1e-9
     # And an independent SciPy DOP853 sampled-data loop of the same controller.

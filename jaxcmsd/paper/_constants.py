@@ -7,7 +7,10 @@ what is wrong with them. The settings below them are the reproduction's own choi
 each stated once here and used by every study.
 """
 
+import diffrax
 import numpy as np
+
+import jaxcmsd as jc
 
 __all__ = [
     "A2_COLUMNS",
@@ -36,6 +39,7 @@ __all__ = [
     "TABLE3_B1_AS_PRINTED",
     "TABLE3_ITERATIONS",
     "TE",
+    "THIRD_ORDER_STEP",
     "TUNING_EXTENT",
     "TUNING_HORIZON_S",
     "TUNING_SPREAD",
@@ -237,3 +241,17 @@ ADAPTIVE_LAW = dict(
     forgetting_mode="directional",
     redesign_every=50,
 )
+
+#: One fixed Bosh3 (third-order, 4 vector-field evaluations) step per sample: the
+#: integrator of the gray-box coverage replicates, the tuning study and the region of
+#: attraction, in place of one Tsit5 step (fifth-order, 7 evaluations; ~1e-13 from
+#: the adaptive default at Te). Its effects on those studies, between back-to-back
+#: ``JAXCMSD_CACHE_DIR=off jaxcmsd reproduce`` runs with each step: the coverage
+#: replicates take the same steps for data and fits, so the estimates stay consistent
+#: (the coverage is unchanged, the spreads moved by 3e-8); the region of attraction's
+#: fractions are unchanged (tests/test_control.py pins two at the report's sizes);
+#: the tuning study's costs moved by ~1e-7 relative, far below the improvements it
+#: compares (a Bosh3 step is within 1e-6 of the adaptive default on the runs of
+#: tests/test_tuning.py). Less time: ``greybox.coverage.seconds`` 37.4 s -> 26.5 s, the
+#: tuning stage 33.5 s -> 28.4 s, the region of attraction 14.1 s -> 10.2 s.
+THIRD_ORDER_STEP = jc.Integrator.fixed_step(diffrax.Bosh3())

@@ -6,7 +6,6 @@ K1 + K2 + K3. Each study returns a typed result; `to_json()` gives its section o
 import dataclasses
 from typing import ClassVar
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +20,7 @@ from ._constants import (
     Q_PAPER,
     R_PAPER,
     TE,
+    THIRD_ORDER_STEP,
     table3_matrices,
 )
 from ._experiment import PAPER_X0
@@ -484,14 +484,6 @@ def status_counts(status) -> dict:
     return {str(jc.status_name(int(c))): int((s == c).sum()) for c in np.unique(s)}
 
 
-#: The integrator of the region of attraction: one fixed Bosh3 (third-order) step per
-#: sample. On the report's 41 x 41 grid it gives every design the same status at
-#: every point as one Tsit5 step (the sweeps' usual choice, ~1e-13 from the adaptive
-#: costs; checked 2026-12-23), in less time (alone, 7 designs: 13.5 s against 15.8
-#: s); `tests/test_control.py` pins the printed K1's fraction.
-ROA_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
-
-
 def region_of_attraction(
     designs: dict, n_grid: int, extent: float, n_steps: int, dtype
 ) -> RegionOfAttractionStudy:
@@ -500,7 +492,7 @@ def region_of_attraction(
     `n_steps` samples on the true plant (by [`jaxcmsd.region_of_attraction`][],
     vmapped over the grid)."""
     params = CMSDParams.paper(CONTROL_CONVENTION).astype(dtype)
-    integrator = ROA_INTEGRATOR
+    integrator = THIRD_ORDER_STEP  # one fixed Bosh3 step per sample
     # One pytree structure for every design (gains padded with zeros to the highest
     # degree), so that one compiled program serves them all.
     degree = max(len(_gains_of(c)) for c in designs.values())

@@ -14,7 +14,7 @@ import numpy as np
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
 
-from ._constants import TE, X0, table3_matrices
+from ._constants import TE, THIRD_ORDER_STEP, X0, table3_matrices
 from ._experiment import paper_experiment
 
 __all__ = ["GreyboxStudy", "greybox_study"]
@@ -32,16 +32,6 @@ _Z95 = 1.959964
 #: eighth-order step reproduces them to rounding (the recovery errors, ~1e-14, show
 #: it) and compiles about 3x faster than the adaptive loop (13 s against 4 s here).
 _STEP = jc.Integrator.fixed_step(diffrax.Dopri8())
-
-
-#: The integrator of the coverage replicates: one fixed Bosh3 step per sample, for
-#: the clean experiment and for every fit alike. The covariance is what is under
-#: test, not the integrator: data and model take the same steps, so the estimates
-#: are consistent whatever the step's order. Measured against one Tsit5 step (2
-#: cores, the 200 replicates compiled and run once): the same coverage and spread to
-#: three decimals, 14.2 s against 25.6 s (Bosh3 takes 4 evaluations of the vector
-#: field per step, Tsit5 7, and compiles to a program about half the size).
-COVERAGE_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
 
 
 def _values(params: CMSDParams) -> np.ndarray:
@@ -174,7 +164,9 @@ def _recovery(convention: str, n_samples: int, dtype) -> Recovery:
 
 def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, NoisyFit]:
     true = CMSDParams.paper()
-    integrator = COVERAGE_INTEGRATOR
+    # The same fixed steps for data and fits: the covariance is under test, not the
+    # integrator (see THIRD_ORDER_STEP).
+    integrator = THIRD_ORDER_STEP
     clean = paper_experiment(n_samples=n_samples, dtype=dtype, integrator=integrator)
 
     def one(k, clean, start):

@@ -18,7 +18,6 @@ The numbers are those of `jaxcmsd.paper`'s constants (`TUNING_U_MAX`, ...).
 import dataclasses
 from typing import ClassVar
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,6 +30,7 @@ from ._constants import (
     CONTROL_CONVENTION,
     PERTURBED_FIELDS,
     TE,
+    THIRD_ORDER_STEP,
     TUNING_EXTENT,
     TUNING_HORIZON_S,
     TUNING_SPREAD,
@@ -46,14 +46,8 @@ __all__ = [
     "tuning_finding",
 ]
 
-#: How every closed loop of the study is integrated: one fixed Bosh3 (third-order)
-#: step per sample. At Te = 0.01 s its quadratic costs agree with the adaptive
-#: default to 1e-6 relative on the short saturated runs of tests/test_tuning.py
-#: (4e-7 measured), and this study's own costs (all three objectives) moved by ~1e-7
-#: from one Tsit5 step's (~1e-13 from the default), far below the improvements
-#: compared here (1e-4 and up). Alone, the study took 26.6 s against 33.1 s with
-#: Tsit5 (back to back, 2 cores).
-_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Bosh3())
+#: How every closed loop of the study is integrated (see `THIRD_ORDER_STEP`).
+_INTEGRATOR = THIRD_ORDER_STEP
 
 
 def _objectives(dt):
