@@ -19,6 +19,9 @@ jaxcmsd (the recipe; float64):
    started from measured outputs, then on one free run over the whole record; the
    candidate kept is the best stable one on the validation record.
 Timed: steps 2-4 (selection, least squares, refinement, compiles included).
+Then `residuals`: where the refined model's free-run error lies (its mean on the
+test part, its RMS on the model's own training and validation records, and the
+share of the error's power near the resonance with its coherence with the input).
 
 SysIdentPy 0.9.0 (if installed): the settings of its Silverbox tutorial, FROLS with
 xlag = ylag = 14, degree 3, `err_tol=0.9999`, `n_terms=80` (the tolerance stops it
@@ -138,8 +141,48 @@ def jaxcmsd_narx(u, y, args):
         "kept_stage": refined.best,
         "selected": list(ranked.names),
         "scaling": {"u_mean": mu_u, "u_std": sd_u, "y_mean": mu_y, "y_std": sd_y},
+        "residuals": residuals(refined.model, data, u, y, mu_y, sd_y),
     }
     return out, refined.model
+
+
+def residuals(model, data, u, y, mu_y, sd_y):
+    """Where the refined model's free-run error lies: its mean on the test part
+    without extrapolation (a constant offset no free run started from 50 samples can
+    learn), its RMS on the training and validation records (the model's own data),
+    and, on those records, the share of the error's power in 50-80 Hz (around the
+    69 Hz resonance) with its mean coherence with the input there (Welch, 2048
+    samples per segment): an error with almost no coherence with the input is not
+    linearly related to it (a disturbance exciting the resonance, or drift, rather
+    than a missing term)."""
+    from scipy import signal
+
+    def error_mv(part):
+        d = data[part.start : part.stop]
+        ys = np.asarray(model.simulate(d.inputs, d.outputs[:SKIP])).ravel()
+        return 1e3 * (y[part] - (mu_y + sd_y * ys))[SKIP:]
+
+    test = error_mv(ARROW_NO_EXTRAPOLATION)
+    fitted = slice(TRAIN.start, VALIDATION.stop)
+    e = error_mv(fitted)
+    f, power = signal.welch(e, fs=FS, nperseg=2048)
+    _, coherence = signal.coherence(e, u[fitted][SKIP:], fs=FS, nperseg=2048)
+    band = (f >= 50) & (f < 80)
+    mean = float(test.mean())
+    goal = TARGETS["no_extrapolation_mV"]
+    return {
+        "no_extrapolation_mean_error_mV": mean,
+        "no_extrapolation_rms_about_the_mean_mV": float(test.std()),
+        "rms_about_the_mean_needed_for_the_target_mV": float(
+            np.sqrt(max(goal**2 - mean**2, 0.0))
+        ),
+        "training_free_run_mV": float(np.sqrt(np.mean(error_mv(TRAIN) ** 2))),
+        "validation_free_run_mV": float(np.sqrt(np.mean(error_mv(VALIDATION) ** 2))),
+        "estimation_records_power_share_50_80_Hz": float(
+            power[band].sum() / power.sum()
+        ),
+        "estimation_records_coherence_with_u_50_80_Hz": float(coherence[band].mean()),
+    }
 
 
 def sysidentpy_frols(u, y):
@@ -359,6 +402,18 @@ def main():
             f"extrapolation); fit time SysIdentPy / ours "
             f"{peer['fit_s'] / ours['fit_s']:.1f}"
         )
+    res = ours["residuals"]
+    print(
+        "residuals of the refined model: on the test part without extrapolation a "
+        f"mean error of {res['no_extrapolation_mean_error_mV']:+.3f} mV and "
+        f"{res['no_extrapolation_rms_about_the_mean_mV']:.3f} mV about it (the target "
+        f"needs <= {res['rms_about_the_mean_needed_for_the_target_mV']:.3f}); free "
+        f"run on its own training record {res['training_free_run_mV']:.3f} mV, "
+        f"validation {res['validation_free_run_mV']:.3f} mV; "
+        f"{100 * res['estimation_records_power_share_50_80_Hz']:.0f} % of the error "
+        "power on those records lies in 50-80 Hz, where its coherence with the input "
+        f"is {res['estimation_records_coherence_with_u_50_80_Hz']:.3f}"
+    )
     print("selected terms:", ", ".join(ours["selected"]))
     if args.json:
         args.json.write_text(json.dumps(results, indent=2) + "\n")
