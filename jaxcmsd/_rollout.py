@@ -27,6 +27,7 @@ from ._simulate import (
     check_system,
     check_vector_field,
     float_dtype,
+    forward_mode_hint,
     prepared,
     resolve_integrator,
     zoh_scan,
@@ -262,7 +263,8 @@ def rollout_plant(
         max_steps=max_steps,
         adjoint=adjoint,
     )
-    return plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator)
+    with forward_mode_hint(integrator, "rollout_plant"):
+        return plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator)
 
 
 def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):

@@ -21,6 +21,7 @@ default (`Integrator()`: adaptive `Dopri8`, tolerances by dtype, escape radius 1
 and one explicit switch to a fixed step (`Integrator.fixed_step()`).
 """
 
+import contextlib
 from collections.abc import Callable
 
 import diffrax
@@ -61,8 +62,9 @@ class Integrator(eqx.Module):
 
     **Fields:** `solver` (default `Dopri8()`); `stepsize_controller` (default
     `PIDController(rtol, atol)`); `rtol`, `atol` (default by dtype); `max_steps`;
-    `adjoint` (default `RecursiveCheckpointAdjoint()`, reverse-mode
-    differentiable); `escape_radius`.
+    `adjoint` (default `RecursiveCheckpointAdjoint()`, reverse mode only: `jax.grad`;
+    for forward mode, `jax.jacfwd` or optimistix's Jacobians, pass
+    `diffrax.ForwardMode()`, which `jax.grad` cannot use); `escape_radius`.
     """
 
     solver: diffrax.AbstractSolver | None = None
@@ -90,6 +92,12 @@ class Integrator(eqx.Module):
         fields.update({k: v for k, v in changes.items() if v is not None})
         return Integrator(**fields)
 
+    def setup_adjoint(self) -> diffrax.AbstractAdjoint:
+        """The adjoint `setup` passes to diffrax (`adjoint`, or the default)."""
+        if self.adjoint is None:
+            return diffrax.RecursiveCheckpointAdjoint()
+        return self.adjoint
+
     def setup(self, dtype):
         """``(solver, diffeqsolve keywords)`` for states of `dtype`."""
         default_rtol, default_atol = _DEFAULT_TOLERANCES[jnp.dtype(dtype).itemsize]
@@ -100,16 +108,44 @@ class Integrator(eqx.Module):
                 atol=default_atol if self.atol is None else self.atol,
             )
         solver = diffrax.Dopri8() if self.solver is None else self.solver
-        adjoint = (
-            diffrax.RecursiveCheckpointAdjoint()
-            if self.adjoint is None
-            else self.adjoint
-        )
+        adjoint = self.setup_adjoint()
         radius = self.escape_radius
         event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > radius)
         return solver, dict(
             stepsize_controller=controller, adjoint=adjoint, event=event, throw=False
         )
+
+
+# JAX's message when forward mode meets diffrax's reverse-mode-only adjoint.
+_JVP_OF_CUSTOM_VJP = "can't apply forward-mode autodiff (jvp) to a custom_vjp function"
+
+
+@contextlib.contextmanager
+def forward_mode_hint(integrator: Integrator, what: str):
+    """Re-raise JAX's bare error for `jax.jacfwd` / `jax.jvp` through a plant
+    integrated with a reverse-mode-only adjoint (the default) as one that names the
+    `integrator` argument and its fix, `adjoint=diffrax.ForwardMode()`. Only that
+    error, and only when the adjoint in use is not forward-mode capable (a user's own
+    `custom_vjp`, e.g. in a controller, keeps JAX's message). It is caught where the
+    transformation reaches the library's compiled call: under ``jacfwd(jit(f))`` the
+    error arises outside the library and keeps JAX's message."""
+    try:
+        yield
+    except TypeError as err:
+        forward_capable = isinstance(
+            integrator.adjoint, (diffrax.ForwardMode, diffrax.DirectAdjoint)
+        )
+        if _JVP_OF_CUSTOM_VJP not in str(err) or forward_capable:
+            raise
+        raise TypeError(
+            f"{what}: forward-mode differentiation (jax.jacfwd, jax.jvp, or a "
+            "solver's forward Jacobian such as optimistix's Levenberg-Marquardt) "
+            "through the plant's integration needs a forward-mode adjoint: pass "
+            "integrator=Integrator(...).replace(adjoint=diffrax.ForwardMode()) (or "
+            "adjoint=diffrax.ForwardMode() where the function takes it). The "
+            f"integrator's adjoint, {type(integrator.setup_adjoint()).__name__}, "
+            "differentiates in reverse mode only (jax.grad, jax.vjp)"
+        ) from err
 
 
 def resolve_integrator(integrator, **overrides) -> Integrator:
@@ -299,7 +335,8 @@ def simulate_plant(
         escape_radius=escape_radius,
         adjoint=adjoint,
     )
-    return _simulate_plant(system, x0, u, dt, ts, integrator, bool(return_status))
+    with forward_mode_hint(integrator, "simulate_plant"):
+        return _simulate_plant(system, x0, u, dt, ts, integrator, bool(return_status))
 
 
 @eqx.filter_jit

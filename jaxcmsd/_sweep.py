@@ -33,7 +33,7 @@ from ._custom_types import positive_finite
 from ._model import PolynomialModel
 from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
 from ._scenarios import Scenarios, initial_state_grid, plant_dims
-from ._simulate import Integrator, resolve_integrator
+from ._simulate import Integrator, forward_mode_hint, resolve_integrator
 from ._system import batch_axes
 
 
@@ -110,7 +110,8 @@ def closed_loop_runs(
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
     )
-    return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator)
+    with forward_mode_hint(integrator, "closed_loop_runs"):
+        return _jit_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator)
 
 
 _jit_runs = eqx.filter_jit(vmapped_runs)

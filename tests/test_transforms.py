@@ -1,11 +1,13 @@
 """jit, vmap and grad of the plant simulation."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxcmsd as jc
+from jaxcmsd.paper import K1
 
 N = 100
 DT = 0.01
@@ -89,3 +91,55 @@ def test_grad_keeps_dtype(dtype):
     )
     assert g.dtype == dtype
     assert np.all(np.isfinite(g))
+
+
+_FORWARD = jc.Integrator.fixed_step().replace(adjoint=diffrax.ForwardMode())
+
+
+def _closed_loop_cost(k1, integrator):
+    """The paper's closed loop for 30 samples on the Table III plant, from two
+    initial states: the mean cost, as a function of the gain."""
+    plant = jc.CMSDParams.paper("table3")
+    sc = jc.Scenarios(jnp.stack([X0, -0.5 * X0]), plant)
+    runs = jc.closed_loop_runs(jc.LinearController(k1), sc, 30, dt=DT,
+                               integrator=integrator)  # fmt: skip
+    return jnp.mean(runs.cost)
+
+
+def test_forward_mode_with_the_forward_adjoint_equals_reverse_mode_and_differences():
+    """`jax.jacfwd` through a plant needs `adjoint=diffrax.ForwardMode()`; with it
+    the gain's derivative equals reverse mode's (the default adjoint) and central
+    differences."""
+    k1 = jnp.asarray(K1)
+    forward = jax.jacfwd(_closed_loop_cost)(k1, _FORWARD)
+    reverse = jax.grad(_closed_loop_cost)(k1, jc.Integrator.fixed_step())
+    np.testing.assert_allclose(forward, reverse, rtol=1e-10, atol=1e-12)
+    e = np.zeros(k1.shape)
+    e[0, 2] = 1.0
+    diff = _central_difference(
+        lambda h: _closed_loop_cost(k1 + h * e, _FORWARD), 0.0, 1e-6
+    )
+    np.testing.assert_allclose(forward[0, 2], diff, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "entry", ["simulate_plant", "rollout_plant", "closed_loop_runs"]
+)
+def test_forward_mode_through_the_reverse_only_default_names_the_fix(entry):
+    plant = jc.CMSDParams.paper("table3")
+    k1 = jnp.asarray(K1)
+    calls = {
+        "simulate_plant": lambda s: jc.simulate_plant(
+            plant, s * X0, U[:5], DT, integrator=jc.Integrator.fixed_step())[-1, 0],
+        "rollout_plant": lambda s: jc.rollout_plant(
+            plant, jc.LinearController(s * k1), X0, 5, DT,
+            integrator=jc.Integrator.fixed_step()).cost,
+        "closed_loop_runs": lambda s: _closed_loop_cost(s * k1, None),
+    }  # fmt: skip
+    with pytest.raises(TypeError, match=entry) as info:
+        jax.jacfwd(calls[entry])(1.0)
+    message = str(info.value)
+    assert "integrator" in message and "diffrax.ForwardMode()" in message
+    assert "RecursiveCheckpointAdjoint" in message
+    # JAX's own error is kept as the cause.
+    assert "forward-mode autodiff" in str(info.value.__cause__)
