@@ -149,7 +149,9 @@ def jaxcmsd_narx(u, y, args):
 def residuals(model, data, u, y, mu_y, sd_y):
     """Where the refined model's free-run error lies: its mean on the test part
     without extrapolation (a constant offset no free run started from 50 samples can
-    learn), its RMS on the training and validation records (the model's own data),
+    learn), its RMS and mean on the training and validation records (the model's own
+    data; a mean that differs between records is an offset of the record, not of
+    the model),
     and, on those records, the share of the error's power in 50-80 Hz (around the
     69 Hz resonance) with its mean coherence with the input there (Welch, 2048
     samples per segment): an error with almost no coherence with the input is not
@@ -163,6 +165,7 @@ def residuals(model, data, u, y, mu_y, sd_y):
         return 1e3 * (y[part] - (mu_y + sd_y * ys))[SKIP:]
 
     test = error_mv(ARROW_NO_EXTRAPOLATION)
+    train, validation = error_mv(TRAIN), error_mv(VALIDATION)
     fitted = slice(TRAIN.start, VALIDATION.stop)
     e = error_mv(fitted)
     f, power = signal.welch(e, fs=FS, nperseg=2048)
@@ -176,8 +179,11 @@ def residuals(model, data, u, y, mu_y, sd_y):
         "rms_about_the_mean_needed_for_the_target_mV": float(
             np.sqrt(max(goal**2 - mean**2, 0.0))
         ),
-        "training_free_run_mV": float(np.sqrt(np.mean(error_mv(TRAIN) ** 2))),
-        "validation_free_run_mV": float(np.sqrt(np.mean(error_mv(VALIDATION) ** 2))),
+        "training_free_run_mV": float(np.sqrt(np.mean(train**2))),
+        "training_mean_error_mV": float(train.mean()),
+        "training_rms_about_the_mean_mV": float(train.std()),
+        "validation_free_run_mV": float(np.sqrt(np.mean(validation**2))),
+        "validation_mean_error_mV": float(validation.mean()),
         "estimation_records_power_share_50_80_Hz": float(
             power[band].sum() / power.sum()
         ),
@@ -408,8 +414,11 @@ def main():
         f"mean error of {res['no_extrapolation_mean_error_mV']:+.3f} mV and "
         f"{res['no_extrapolation_rms_about_the_mean_mV']:.3f} mV about it (the target "
         f"needs <= {res['rms_about_the_mean_needed_for_the_target_mV']:.3f}); free "
-        f"run on its own training record {res['training_free_run_mV']:.3f} mV, "
-        f"validation {res['validation_free_run_mV']:.3f} mV; "
+        f"run on its own training record {res['training_free_run_mV']:.3f} mV (mean "
+        f"{res['training_mean_error_mV']:+.3f}, "
+        f"{res['training_rms_about_the_mean_mV']:.3f} about it), validation "
+        f"{res['validation_free_run_mV']:.3f} mV (mean "
+        f"{res['validation_mean_error_mV']:+.3f}); "
         f"{100 * res['estimation_records_power_share_50_80_Hz']:.0f} % of the error "
         "power on those records lies in 50-80 Hz, where its coherence with the input "
         f"is {res['estimation_records_coherence_with_u_50_80_Hz']:.3f}"

@@ -123,19 +123,26 @@ _JVP_OF_CUSTOM_VJP = "can't apply forward-mode autodiff (jvp) to a custom_vjp fu
 @contextlib.contextmanager
 def forward_mode_hint(integrator: Integrator, what: str):
     """Re-raise JAX's bare error for `jax.jacfwd` / `jax.jvp` through a plant
-    integrated with a reverse-mode-only adjoint (the default) as one that names the
-    `integrator` argument and its fix, `adjoint=diffrax.ForwardMode()`. Only that
-    error, and only when the adjoint in use is not forward-mode capable (a user's own
-    `custom_vjp`, e.g. in a controller, keeps JAX's message). It is caught where the
-    transformation reaches the library's compiled call: under ``jacfwd(jit(f))`` the
-    error arises outside the library and keeps JAX's message."""
+    integrated with a reverse-mode-only adjoint (diffrax's `RecursiveCheckpointAdjoint`,
+    the default, or `BacksolveAdjoint`) as one that names the `integrator` argument and
+    its fix, `adjoint=diffrax.ForwardMode()`.
+
+    Only that error, and only with a reverse-only adjoint: with a forward-capable one
+    (`ForwardMode`, `DirectAdjoint`, `ImplicitAdjoint`) the custom_vjp at fault is
+    another (a user's, or jaxcmsd's DARE gradient), and JAX's message stays. The error
+    is caught where JAX raises it during the library call, i.e. when the forward
+    transformation is applied to a function that calls the library (``jax.jacfwd(f)``,
+    ``jax.jvp(f, ...)``). Under ``jax.jit`` around the transformation, or
+    ``jax.jacfwd(jax.jit(f))``, JAX raises it later, outside the library, and its own
+    message stays (README, "Gradients")."""
     try:
         yield
     except TypeError as err:
-        forward_capable = isinstance(
-            integrator.adjoint, (diffrax.ForwardMode, diffrax.DirectAdjoint)
+        reverse_only = isinstance(
+            integrator.setup_adjoint(),
+            (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint),
         )
-        if _JVP_OF_CUSTOM_VJP not in str(err) or forward_capable:
+        if _JVP_OF_CUSTOM_VJP not in str(err) or not reverse_only:
             raise
         raise TypeError(
             f"{what}: forward-mode differentiation (jax.jacfwd, jax.jvp, or a "
@@ -143,8 +150,10 @@ def forward_mode_hint(integrator: Integrator, what: str):
             "through the plant's integration needs a forward-mode adjoint: pass "
             "integrator=Integrator(...).replace(adjoint=diffrax.ForwardMode()) (or "
             "adjoint=diffrax.ForwardMode() where the function takes it). The "
-            f"integrator's adjoint, {type(integrator.setup_adjoint()).__name__}, "
-            "differentiates in reverse mode only (jax.grad, jax.vjp)"
+            f"integrator's adjoint, {type(integrator.setup_adjoint()).__name__}, and "
+            "the solver loops it selects differentiate in reverse mode only (jax.grad, "
+            "jax.vjp). If the error stays with ForwardMode, another reverse-only "
+            "function is on the path (e.g. jaxcmsd.dare's implicit gradient)"
         ) from err
 
 

@@ -143,3 +143,26 @@ def test_forward_mode_through_the_reverse_only_default_names_the_fix(entry):
     assert "RecursiveCheckpointAdjoint" in message
     # JAX's own error is kept as the cause.
     assert "forward-mode autodiff" in str(info.value.__cause__)
+
+
+@jax.custom_vjp
+def _reverse_only(x):
+    return x
+
+
+_reverse_only.defvjp(lambda x: (x, None), lambda _, g: (g,))
+
+
+def test_forward_mode_error_of_another_custom_vjp_is_not_blamed_on_the_integrator():
+    """With a forward-capable adjoint, a reverse-only function in the controller
+    keeps JAX's own message (the integrator is not at fault)."""
+    plant = jc.CMSDParams.paper("table3")
+    k1 = jnp.asarray(K1)
+
+    def cost(s):
+        ctrl = lambda x: -(s * k1) @ _reverse_only(x)  # noqa: E731
+        return jc.rollout_plant(plant, ctrl, X0, 5, DT, integrator=_FORWARD).cost
+
+    with pytest.raises(TypeError, match="custom_vjp") as info:
+        jax.jacfwd(cost)(1.0)
+    assert "rollout_plant" not in str(info.value)
