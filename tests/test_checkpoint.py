@@ -1,7 +1,9 @@
 """Resumable runs: `tune_qr(..., checkpoint_dir=)` and `sweep(..., checkpoint_dir=)`
 killed by SIGKILL mid-run and started again end with the uninterrupted result,
-bitwise; checkpoints of other arguments are refused. Also the compilation cache
-switch and the fingerprint."""
+bitwise (the three runs of each test share a compilation cache, as the CLI's runs
+do; a resumed sweep compiles nothing new); checkpoints of
+other arguments are refused. Also the compilation cache switch and the
+fingerprint."""
 
 import json
 import os
@@ -35,6 +37,9 @@ _SCRIPT = (
     import jaxcmsd as jc
     from jaxcmsd import paper
     what, directory, out = sys.argv[1:4]
+    # The compilation cache, as the CLI has it: the killed and the resumed runs load
+    # the programs the uninterrupted one compiled (those with run-time checks too).
+    jc.enable_compilation_cache(min_compile_seconds=0)
     a1, a2, b0 = paper.table3_matrices(3000)
     model = jc.PolynomialModel([a1, a2], [b0])
     objective = jc.settling_cost(paper.TE)
@@ -75,10 +80,18 @@ _SCRIPT = (
 )
 
 
-def _run(tmp_path, what, directory, out, kill_when=None):
+def _cache_entries(tmp_path) -> set:
+    cache = tmp_path / "jax"
+    return {p.name for p in cache.iterdir()} if cache.exists() else set()
+
+
+def _run(tmp_path, what, directory, out, kill_when=None, cached=False):
     """Run the script; with `kill_when(directory)`, SIGKILL it as soon as that is
-    true and return whether it was still running then."""
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    true and return whether it was still running then. `cached`: the run must find
+    every program in the compilation cache (it adds no entry)."""
+    before = _cache_entries(tmp_path)
+    # One compilation cache per test, shared by its three runs.
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXCMSD_CACHE_DIR=str(tmp_path / "jax"))
     proc = subprocess.Popen(
         [sys.executable, "-c", _SCRIPT, what, str(directory), str(out)],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -87,6 +100,8 @@ def _run(tmp_path, what, directory, out, kill_when=None):
         stdout, stderr = proc.communicate(timeout=600)
         assert proc.returncode == 0, stderr[-4000:]
         assert "DONE" in stdout
+        if cached:
+            assert before and _cache_entries(tmp_path) == before
         return None
     deadline = time.monotonic() + 600
     while not kill_when(directory):
@@ -122,6 +137,10 @@ def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
     assert running
     stopped_at = _tune_next(cut)
     assert 5 <= stopped_at < 121, stopped_at
+    # Not `cached=True`: the resumed tune_qr compiles its step (`_value_and_grad`)
+    # and a few small programs again, whose cache keys differ from the first run's
+    # although shapes, dtypes and weak types of the restored state are the same (not
+    # found yet; the result is still bitwise the uninterrupted one).
     _run(tmp_path, "tune", cut, tmp_path / "cut.npz")
     a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
     assert len(a["loss"]) == 121
@@ -137,7 +156,7 @@ def test_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
                    kill_when=lambda d: blocks(d) >= 3)  # fmt: skip
     assert running
     assert 3 <= blocks(cut) < blocks(ref), (blocks(cut), blocks(ref))
-    _run(tmp_path, "sweep", cut, tmp_path / "cut.npz")
+    _run(tmp_path, "sweep", cut, tmp_path / "cut.npz", cached=True)
     a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
     assert a["cost"].shape == (4003,)
     for k in a.files:
@@ -155,7 +174,7 @@ def test_stream_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
                    kill_when=lambda d: _stream_blocks(d) >= 5)  # fmt: skip
     assert running
     assert 5 <= _stream_blocks(cut) < 313
-    _run(tmp_path, "stream", cut, tmp_path / "cut.json")
+    _run(tmp_path, "stream", cut, tmp_path / "cut.json", cached=True)
     a = json.loads((tmp_path / "ref.json").read_text())
     b = json.loads((tmp_path / "cut.json").read_text())
     assert a["n"] == 40000 and a["blocks"] == 313
