@@ -1,7 +1,7 @@
 """Resumable runs: `tune_qr(..., checkpoint_dir=)` and `sweep(..., checkpoint_dir=)`
 killed by SIGKILL mid-run and started again end with the uninterrupted result,
 bitwise (the three runs of each test share a compilation cache, as the CLI's runs
-do; a resumed sweep compiles nothing new); checkpoints of
+do; a resumed run compiles nothing new); checkpoints of
 other arguments are refused. Also the compilation cache switch and the
 fingerprint."""
 
@@ -137,11 +137,9 @@ def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
     assert running
     stopped_at = _tune_next(cut)
     assert 5 <= stopped_at < 121, stopped_at
-    # Not `cached=True`: the resumed tune_qr compiles its step (`_value_and_grad`)
-    # and a few small programs again, whose cache keys differ from the first run's
-    # although shapes, dtypes and weak types of the restored state are the same (not
-    # found yet; the result is still bitwise the uninterrupted one).
-    _run(tmp_path, "tune", cut, tmp_path / "cut.npz")
+    # Every program found in the cache: the restored state is uncommitted as the
+    # first run's was (a committed array lowers to a different program).
+    _run(tmp_path, "tune", cut, tmp_path / "cut.npz", cached=True)
     a, b = np.load(tmp_path / "ref.npz"), np.load(tmp_path / "cut.npz")
     assert len(a["loss"]) == 121
     for k in a.files:
