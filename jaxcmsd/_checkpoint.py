@@ -211,14 +211,13 @@ def tree_from(arrays: dict, prefix: str, like, what: str):
             )
         if _is_key(leaf):
             a = jax.random.wrap_key_data(a, impl=jax.random.key_impl(leaf))
-        elif isinstance(leaf, jax.Array) and getattr(leaf, "committed", True):
-            a = jax.device_put(a, leaf.sharding)
         elif isinstance(leaf, jax.Array):
-            # Uncommitted as `leaf` is: a committed array lowers with sharding
+            # Committed only if `leaf` is: a committed array lowers with sharding
             # annotations, a different program (and compilation-cache key) for every
-            # jitted function it enters.
-            # (`device_put` without a target: no compile, unlike `jnp.asarray`.)
-            a = jax.device_put(a)
+            # jitted function it enters. (`device_put` without a target makes an
+            # uncommitted array without a compile, unlike `jnp.asarray`.)
+            committed = getattr(leaf, "committed", True)
+            a = jax.device_put(a, leaf.sharding if committed else None)
         out.append(a)
     return jax.tree.unflatten(treedef, out)
 

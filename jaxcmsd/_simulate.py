@@ -138,9 +138,9 @@ def forward_mode_hint(integrator: Integrator, what: str):
     try:
         yield
     except TypeError as err:
+        adjoint = integrator.setup_adjoint()
         reverse_only = isinstance(
-            integrator.setup_adjoint(),
-            (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint),
+            adjoint, (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint)
         )
         if _JVP_OF_CUSTOM_VJP not in str(err) or not reverse_only:
             raise
@@ -150,7 +150,7 @@ def forward_mode_hint(integrator: Integrator, what: str):
             "through the plant's integration needs a forward-mode adjoint: pass "
             "integrator=Integrator(...).replace(adjoint=diffrax.ForwardMode()) (or "
             "adjoint=diffrax.ForwardMode() where the function takes it). The "
-            f"integrator's adjoint, {type(integrator.setup_adjoint()).__name__}, and "
+            f"integrator's adjoint, {type(adjoint).__name__}, and "
             "the solver loops it selects differentiate in reverse mode only (jax.grad, "
             "jax.vjp). If the error stays with ForwardMode, another reverse-only "
             "function is on the path (e.g. jaxcmsd.dare's implicit gradient)"

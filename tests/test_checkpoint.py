@@ -1,9 +1,8 @@
 """Resumable runs: `tune_qr(..., checkpoint_dir=)` and `sweep(..., checkpoint_dir=)`
 killed by SIGKILL mid-run and started again end with the uninterrupted result,
 bitwise (the three runs of each test share a compilation cache, as the CLI's runs
-do; a resumed run compiles nothing new); checkpoints of
-other arguments are refused. Also the compilation cache switch and the
-fingerprint."""
+do; a resumed run compiles nothing new); checkpoints of other arguments are
+refused. Also the compilation cache switch and the fingerprint."""
 
 import json
 import os
