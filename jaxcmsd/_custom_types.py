@@ -95,12 +95,8 @@ def positive_finite(value, name: str, dtype=None) -> Scalar:
         raise ValueError(f"{name} must be a scalar, got shape {np.shape(value)}")
     if isinstance(value, bool) or getattr(value, "dtype", None) == np.bool_:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return checked(
-        value,
-        lambda x: ~(jnp.isfinite(x) & (x > 0)),
-        f"{name} must be positive and finite",
-        dtype,
-    )
+    return checked(value, _not_positive_finite, f"{name} must be positive and finite",
+                   dtype)  # fmt: skip
 
 
 def all_finite(value, name: str, dtype=None) -> Array:
@@ -109,9 +105,19 @@ def all_finite(value, name: str, dtype=None) -> Array:
     **Raises:** `ValueError` "`name` must be finite, got ..."; under `jit` an
     `eqx.error_if` on the returned array.
     """
-    return checked(
-        value, lambda x: ~jnp.all(jnp.isfinite(x)), f"{name} must be finite", dtype
-    )
+    return checked(value, _not_all_finite, f"{name} must be finite", dtype)
+
+
+# The checks' predicates, compiled once per shape and dtype (evaluated eagerly on a
+# concrete value, each operation would be a small program of its own to compile).
+@jax.jit
+def _not_positive_finite(x):
+    return ~(jnp.isfinite(x) & (x > 0))
+
+
+@jax.jit
+def _not_all_finite(x):
+    return ~jnp.all(jnp.isfinite(x))
 
 
 def floating_dtype(dtype, name: str = "dtype"):

@@ -337,6 +337,7 @@ class RLSResult(eqx.Module):
         return self.theta_at[self.checkpoints.index(k)]
 
 
+@jax.jit  # one program per shape (eagerly: three)
 def _bad_rows(x):
     return ~jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim)))
 

@@ -135,10 +135,10 @@ class Scenarios(eqx.Module):
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
         if concrete:
             # Said here, naming the rows: inside the vmapped runs the same check
-            # could only abort the whole batch without saying which member.
-            with jax.ensure_compile_time_eval():
-                rows = ~jnp.all(jnp.isfinite(jnp.asarray(raw)), axis=1)
-            bad = np.nonzero(np.asarray(rows))[0]
+            # could only abort the whole batch without saying which member. In
+            # NumPy: with JAX each new batch size compiled three small programs.
+            rows = ~np.all(np.isfinite(np.asarray(raw)), axis=1)
+            bad = np.nonzero(rows)[0]
             if bad.size:
                 raise ValueError(
                     f"x0s is not finite in {bad.size} of {x0s.shape[0]} rows (the "

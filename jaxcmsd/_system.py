@@ -104,9 +104,7 @@ class AbstractSystem(eqx.Module):
         )
         x = jnp.zeros(self.n_states, dtype) if x is None else jnp.asarray(x, dtype)
         u = jnp.zeros(self.n_inputs, dtype) if u is None else jnp.asarray(u, dtype)
-        sys = self.astype(dtype)
-        a, b = jax.jacfwd(lambda x, u: sys.vector_field(t, x, u), argnums=(0, 1))(x, u)
-        return a, b
+        return _jacobians(self.astype(dtype), t, x, u)
 
     def on_interval(self, k, t0, dt):
         """The system integrated over sample interval `k` (an `int32` scalar), which
@@ -120,6 +118,14 @@ class AbstractSystem(eqx.Module):
         """``(Ad, Bd)``: the exact zero-order-hold discretisation, at sample time
         `dt`, of the linearisation at ``(x, u)`` (default: the origin)."""
         return zoh_discretise(*self.linearise(x, u, dtype=dtype), dt)
+
+
+@eqx.filter_jit
+def _jacobians(system, t, x, u):
+    # One compiled program per system structure and shapes: eagerly, `jacfwd` of the
+    # vector field was traced anew and ran op by op (a dozen small programs compiled
+    # on the first call of each system).
+    return jax.jacfwd(lambda x, u: system.vector_field(t, x, u), argnums=(0, 1))(x, u)
 
 
 class ODESystem(AbstractSystem):

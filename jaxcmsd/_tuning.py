@@ -181,7 +181,9 @@ def evaluate_controller(
     check_steps(n_steps)
     dt = check_scenarios(scenarios, dt)
     statics = _run_statics(n_steps, dt, tol, resolve_integrator(integrator))
-    return _held_out(controller, objective, scenarios, *statics)
+    # `size` passed as `tune_qr` passes it (None: every run is real): an omitted
+    # default would be another static signature, hence another compile.
+    return _held_out(controller, objective, scenarios, *statics, None)
 
 
 @eqx.filter_jit

@@ -241,3 +241,32 @@ def test_newton_dare_from_a_nearby_design_equals_scipy(seed, scale):
     assert bool(ok) and bool(converged)
     np.testing.assert_allclose(k, k_ref, rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(x, x_ref, rtol=1e-7, atol=1e-9)
+
+
+def test_the_adaptive_studys_scenario_sets_are_their_own_draws():
+    # `_scenarios` takes the first rows of one fixed-size draw, so that every set
+    # size shares one compiled program; under JAX's default (partitionable) random
+    # numbers that is, bit for bit, a draw of the set's own size, and each row's
+    # plant changes as its change's name says.
+    from jaxcmsd.paper import _adaptive_study as ads, _constants as c
+
+    if not jax.config.jax_threefry_partitionable:  # pragma: no cover
+        pytest.skip("the bit-for-bit claim holds under partitionable threefry only")
+    names = ["m2 doubled", "k1 30 % weaker", "m2 doubled"]
+    key = jax.random.key(5)
+    sc = ads._scenarios(names, key, 40, jnp.float64)
+    k_x0, k_w = jax.random.split(key)
+    extent = c.ADAPTIVE_X0_EXTENT
+    np.testing.assert_array_equal(
+        sc.x0s, jax.random.uniform(k_x0, (3, 4), jnp.float64, -extent, extent)
+    )
+    w = c.ADAPTIVE_DISTURBANCE_STD * jax.random.normal(k_w, (3, 40, 2), jnp.float64)
+    np.testing.assert_array_equal(sc.plant.disturbance.values, w)
+    before = CMSDParams.paper(c.CONTROL_CONVENTION)
+    after = sc.plant.system.after
+    for i, name in enumerate(names):
+        field, factor = c.ADAPTIVE_CHANGES[name]
+        for f in ("m1", "m2", "k1", "k2"):
+            expected = getattr(before, f) * (factor if f == field else 1.0)
+            assert float(getattr(after, f)[i]) == pytest.approx(expected, rel=1e-15)
+    assert sc.size == 3 and sc.per_scenario_plant

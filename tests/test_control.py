@@ -324,6 +324,47 @@ def test_controller_shape_and_u_max_are_checked():
         jc.LinearController(np.zeros((2, 4)), u_max=-1.0)
 
 
+class _Integrating(jc.AbstractDynamicController):
+    """A controller with memory, made wrong on request: its input of the wrong
+    size, its state changing shape, or a step that cannot run on the state."""
+
+    n_states: int = 4
+    n_inputs: int = 2
+    fault: str = ""
+
+    def init(self, dtype):
+        return jnp.zeros(2, dtype)
+
+    def step(self, k, x, state):
+        state = state + x[:2]
+        u = -0.1 * state
+        if self.fault == "input":
+            u = jnp.concatenate([u, u])
+        elif self.fault == "state":
+            state = jnp.concatenate([state, state])
+        elif self.fault == "step":
+            u = u @ jnp.ones((3, 2))
+        return u, state, None
+
+
+@pytest.mark.parametrize(
+    "fault, message",
+    [
+        ("input", r"the controller's step must return shape \(2,\) for a state of "
+                  r"shape \(4,\); it returns \(4,\)"),
+        ("state", r"_Integrating.step must return a state of the structure, shapes "
+                  r"and dtypes that _Integrating.init\(float"),
+        ("step", r"the controller's step cannot be evaluated on a state of shape "
+                 r"\(4,\)"),
+    ],
+)  # fmt: skip
+def test_a_dynamic_controllers_step_is_checked_before_the_run(fault, message):
+    params = jc.CMSDParams.paper("table3")
+    jc.rollout_plant(params, _Integrating(), np.zeros(4), 3, 0.01)  # the sound one
+    with pytest.raises(ValueError, match=message):
+        jc.rollout_plant(params, _Integrating(fault=fault), np.zeros(4), 3, 0.01)
+
+
 def test_pseudo_inverse_keeps_accuracy_on_an_ill_conditioned_b0():
     from jaxcmsd._gains import _input_pinv
 

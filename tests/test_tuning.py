@@ -260,7 +260,9 @@ def small_sets():
     return train, test
 
 
-def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, small_sets):
+def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(
+    design, small_sets, caplog
+):
     train, test = small_sets
     res = tune_qr(
         design, jc.settling_cost(paper.TE), jc.DiagonalWeights.paper(),
@@ -286,6 +288,18 @@ def test_tune_qr_improves_the_settling_objective_and_keeps_the_best(design, smal
     np.testing.assert_allclose(
         jc.settling_cost(paper.TE)(runs), res.best_loss, rtol=1e-10
     )
+    # `evaluate_controller` with the same settings is `tune_qr`'s held-out program:
+    # it compiles nothing and gives the recorded value to the last digit.
+    caplog.clear()
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        value, status, first = jc.evaluate_controller(
+            res.controller, jc.settling_cost(paper.TE), test, n_steps=N_STEPS,
+            dt=paper.TE, integrator=FIXED,
+        )  # fmt: skip
+    compiled = [r.getMessage() for r in caplog.records if "_held_out" in r.getMessage()]
+    assert compiled == []
+    assert float(value) == res.best_loss
+    assert status.shape == (test.size,) and first.states.shape[0] == 1
     # Progress bar: in a log stream (not a tty), one line per tenth of the run.
     from jaxcmsd._progress import ProgressBar
 

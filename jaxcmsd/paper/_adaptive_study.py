@@ -4,6 +4,7 @@ oracle, with its forgetting factor and weights tuned by gradient descent. Each
 study returns a typed result; `to_json()` gives its section of ``report.json``."""
 
 import dataclasses
+import functools
 
 import diffrax
 import equinox as eqx
@@ -164,10 +165,11 @@ def output_feedback(designs: dict, observer_model, n_grid: int, extent: float,
 
 
 def _batched(plant, size: int):
-    """One plant as a per-scenario batch of `size` equal ones."""
+    """One plant as a per-scenario batch of `size` equal ones (copied by NumPy: with
+    JAX every batch size compiled a broadcast per parameter shape)."""
     return jax.tree.map(
-        lambda p: jnp.broadcast_to(p, (size, *p.shape)) if eqx.is_inexact_array(p)
-        else p, plant,
+        lambda p: jnp.asarray(np.broadcast_to(np.asarray(p), (size, *p.shape)))
+        if eqx.is_inexact_array(p) else p, plant,
     )  # fmt: skip
 
 
@@ -176,17 +178,40 @@ def _changed(before, change: str):
     return jc.replace_params(before, {field: factor * jc.get_param(before, field)})
 
 
+#: The rows of every scenario draw (`_draws`); a set of fewer scenarios takes the
+#: first rows. Under JAX's default random-number mode (``jax_threefry_partitionable``)
+#: a row's values do not depend on how many rows are drawn, so one compiled
+#: program gives every set what a draw of its own size would (bit for bit); in the
+#: other mode the sets are still independent draws, only different ones.
+_DRAW_ROWS = 512
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2, 3))
+def _draws(key, rows: int, n_steps: int, dtype):
+    """Initial states uniform in ``+-ADAPTIVE_X0_EXTENT`` `(rows, 4)` and unit white
+    noise `(rows, n_steps, 2)`, from `key`."""
+    k_x0, k_w = jax.random.split(key)
+    x0s = jax.random.uniform(k_x0, (rows, 4), dtype, -ADAPTIVE_X0_EXTENT,
+                             ADAPTIVE_X0_EXTENT)  # fmt: skip
+    return x0s, jax.random.normal(k_w, (rows, n_steps, 2), dtype)
+
+
 def _scenarios(changes, key, n_steps: int, dtype) -> jc.Scenarios:
     """One scenario per entry of `changes` (a change's name each): random initial
     state, white process noise, the plant changing at ``ADAPTIVE_T_CHANGE``."""
     size = len(changes)
     before = CMSDParams.paper(CONTROL_CONVENTION).astype(dtype)
-    afters = [_changed(before, c) for c in changes]
-    after = jax.tree.map(lambda *p: jnp.stack(p), *afters)
-    k_x0, k_w = jax.random.split(key)
-    x0s = jax.random.uniform(k_x0, (size, 4), dtype, -ADAPTIVE_X0_EXTENT,
-                             ADAPTIVE_X0_EXTENT)  # fmt: skip
-    w = ADAPTIVE_DISTURBANCE_STD * jax.random.normal(k_w, (size, n_steps, 2), dtype)
+    # Each change's plant once, then one row per scenario (by NumPy: a `jnp.stack`
+    # of one plant per scenario was a program of `size` operands to compile).
+    names = list(dict.fromkeys(changes))
+    rows = np.array([names.index(c) for c in changes])
+    afters = [_changed(before, c) for c in names]
+    after = jax.tree.map(
+        lambda *p: jnp.asarray(np.stack([np.asarray(q) for q in p])[rows]), *afters
+    )
+    x0s, w = _draws(key, max(size, _DRAW_ROWS), n_steps, jnp.dtype(dtype))
+    x0s = jnp.asarray(np.asarray(x0s)[:size])
+    w = jnp.asarray(ADAPTIVE_DISTURBANCE_STD * np.asarray(w)[:size])
     one = Disturbed(
         Switched(before, afters[0], jnp.asarray(ADAPTIVE_T_CHANGE, dtype)),
         SampledDisturbance(w[0], jnp.asarray(TE, dtype)),
@@ -443,6 +468,14 @@ def _value_and_jacfwd(p, sc):
 _value_and_grad = eqx.filter_jit(_value_and_jacfwd)
 
 
+@eqx.filter_jit
+def _adam_step(optimizer, grad, state, p):
+    # One compiled program for the update (eagerly, Adam's few operations on the
+    # four parameters compiled one small program each, 23 in all).
+    updates, state = optimizer.update(grad, state, p)
+    return optax.apply_updates(p, updates), state
+
+
 def initial_tuning_parameters(dtype) -> dict:
     """The adaptive law of `ADAPTIVE_LAW` with the paper's weights, as the tuned
     parameters: ``log(1 - lam)``, ``log dither``, ``log diag Q``, ``log diag R``."""
@@ -489,8 +522,7 @@ def tune_adaptive(
         for _ in range(iterations):
             value, grad = _value_and_grad(p, train)
             history.append(float(value))
-            updates, state = optimizer.update(grad, state, p)
-            p = optax.apply_updates(p, updates)
+            p, state = _adam_step(optimizer, grad, state, p)
         results.append({
             "seed": s,
             "train_history": history,

@@ -186,7 +186,8 @@ def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, No
     values = np.asarray(fits.values)
     seconds = time.perf_counter() - start
     ok = ~np.asarray(jc.run_failed(fits.status))
-    se = np.sqrt(np.diagonal(np.asarray(fits.covariance), axis1=1, axis2=2))[ok]
+    se_all = np.sqrt(np.diagonal(np.asarray(fits.covariance), axis1=1, axis2=2))
+    se = se_all[ok]
     inside = np.abs(values[ok] - _values(true)) <= _Z95 * se
     spread = values[ok].std(axis=0) / se.mean(axis=0)
     coverage = Coverage(
@@ -198,16 +199,17 @@ def _coverage(replicates: int, n_samples: int, dtype, key) -> tuple[Coverage, No
         failed=int((~ok).sum()),
         seconds=round(seconds, 3),
     )
-    # The first replicate, shown with its intervals.
-    first = jax.tree.map(lambda a: a[0], fits)
-    se0, est, truth = first.stderr, _named(first.values), _named(_values(true))
+    # The first replicate, shown with its intervals (read by NumPy: indexing each of
+    # the fits' arrays with JAX compiled a program per shape).
+    se0 = dict(zip(fits.names, se_all[0].tolist()))
+    est, truth = _named(values[0]), _named(_values(true))
     noisy = NoisyFit(
         noise_std=NOISE_STD,
         true=truth,
         estimate=est,
         stderr=_stderr_json(se0),
         inside_95={f: bool(abs(est[f] - truth[f]) <= _Z95 * se0[f]) for f in FIELDS},
-        status=str(jc.status_name(first.status)),
+        status=str(jc.status_name(int(np.asarray(fits.status)[0]))),
     )
     return coverage, noisy
 
