@@ -137,7 +137,10 @@ class Scenarios(eqx.Module):
             # Said here, naming the rows: inside the vmapped runs the same check
             # could only abort the whole batch without saying which member. In
             # NumPy: with JAX each new batch size compiled three small programs.
-            rows = ~np.all(np.isfinite(np.asarray(raw)), axis=1)
+            # (Cast as `x0s` is: a value finite in float64 may be inf in float32.)
+            with np.errstate(over="ignore", invalid="ignore"):
+                cast = np.asarray(raw).astype(x0s.dtype)
+            rows = ~np.all(np.isfinite(cast), axis=1)
             bad = np.nonzero(rows)[0]
             if bad.size:
                 raise ValueError(

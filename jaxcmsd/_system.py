@@ -104,7 +104,19 @@ class AbstractSystem(eqx.Module):
         )
         x = jnp.zeros(self.n_states, dtype) if x is None else jnp.asarray(x, dtype)
         u = jnp.zeros(self.n_inputs, dtype) if u is None else jnp.asarray(u, dtype)
-        return _jacobians(self.astype(dtype), t, x, u)
+        sys = self.astype(dtype)
+        try:
+            # A Python time as an array: one compiled program for every `t`.
+            return _jacobians(sys, jnp.asarray(t) if isinstance(t, (int, float)) else t,
+                              x, u)  # fmt: skip
+        except (jax.errors.ConcretizationTypeError, ValueError):
+            # A vector field that needs concrete values (Python control flow on a
+            # parameter or on `t`), or a system with unhashable non-array fields:
+            # differentiated eagerly, as before `_jacobians` (the same error, if any,
+            # is then raised from there).
+            return jax.jacfwd(lambda x, u: sys.vector_field(t, x, u), argnums=(0, 1))(
+                x, u
+            )
 
     def on_interval(self, k, t0, dt):
         """The system integrated over sample interval `k` (an `int32` scalar), which

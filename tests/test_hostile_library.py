@@ -491,6 +491,16 @@ def test_closed_over_non_finite_initial_states_are_named_under_jit():
         jax.jit(lambda: jc.Scenarios(bad, _model()).x0s.sum())()
 
 
+def test_initial_states_that_overflow_the_working_dtype_are_named():
+    # Checked as stored: 1e300 is finite in float64 but inf in float32.
+    x0s = np.zeros((3, 4))
+    x0s[2, 1] = 1e300
+    message = r"x0s is not finite in 1 of 3 rows.*\[2\]"
+    with jax.enable_x64(False), pytest.raises(ValueError, match=message):
+        jc.Scenarios(x0s, jc.systems.CMSDParams())
+    assert jc.Scenarios(x0s, jc.systems.CMSDParams()).x0s.dtype == np.float64
+
+
 def test_a_concrete_bad_dt_of_a_sweep_is_refused_before_compiling():
     scenarios = jc.Scenarios(X0[None], jc.systems.CMSDParams())
     controller = jc.LinearController(jnp.zeros((2, 4)))

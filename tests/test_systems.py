@@ -127,6 +127,39 @@ def test_linearise_and_discretise_against_finite_differences_and_scipy(name):
         np.testing.assert_allclose(b, ref_b, rtol=1e-15)
 
 
+class _Switching(jc.AbstractSystem):
+    """A spring whose vector field branches on a parameter in Python, and a gain
+    held in a plain object: neither traceable by `jax.jit`, both fine eagerly."""
+
+    k: jax.Array
+    cfg: object
+    n_states: int = 2
+    n_inputs: int = 1
+
+    def vector_field(self, t, x, u):
+        if self.k > 0:
+            return jnp.stack([x[1], -self.k * x[0] - self.cfg.damping * x[1] + u[0]])
+        return jnp.stack([x[1], u[0]])
+
+
+def test_linearise_compiles_once_and_still_takes_an_eager_only_vector_field(caplog):
+    # `linearise` is one compiled program (a Python `t` passed as an array: no
+    # compile per time), and falls back to eager differentiation for a vector field
+    # that needs concrete values.
+    import types
+
+    a, b = _Switching(jnp.asarray(2.0), types.SimpleNamespace(damping=0.5)).linearise()
+    np.testing.assert_array_equal(a, [[0.0, 1.0], [-2.0, -0.5]])
+    np.testing.assert_array_equal(b, [[0.0], [1.0]])
+    cmsd = SYSTEMS["cmsd"]
+    first = cmsd.linearise(t=0.25)
+    caplog.clear()
+    with jax.log_compiles(True), caplog.at_level("WARNING"):
+        for t in (0.5, 1.0, 2.0):
+            np.testing.assert_array_equal(cmsd.linearise(t=t)[0], first[0])
+    assert [r for r in caplog.records if "_jacobians" in r.getMessage()] == []
+
+
 def test_simulate_any_system_matches_scipy_and_keeps_float32():
     system = SYSTEMS["chain3"]
     u = np.random.default_rng(3).uniform(-0.5, 0.5, (60, 3))
