@@ -119,21 +119,16 @@ def check_controller(controller, x0, m: int):
                 f"the plant has {n} states and {m} inputs"
             )
         k = jnp.zeros((), jnp.int32)
-        given = f"a state of shape {x0.shape}"
-        # One trace of the step for both checks (a step can be a large program: an
-        # adaptive law's RLS update and DARE).
-        try:
-            u, after = jax.eval_shape(
-                lambda x: controller.step(k, x, controller.init(x.dtype))[:2], x0
-            )
-        except Exception as e:  # a shape error inside the step
-            raise ValueError(f"the controller's step cannot be evaluated on {given}: "
-                             f"{e}") from e  # fmt: skip
-        if getattr(u, "shape", None) != (m,):
-            raise ValueError(
-                f"the controller's step must return shape {(m,)} for {given}; it "
-                f"returns {getattr(u, 'shape', type(u))}"
-            )
+        # One trace of the step serves both checks (a step can be a large program:
+        # an adaptive law's RLS update and DARE).
+        after = check_output_shape(
+            lambda x: controller.step(k, x, controller.init(x.dtype))[:2],
+            (x0,),
+            (m,),
+            "the controller's step",
+            f"a state of shape {x0.shape}",
+            part=0,
+        )[1]
         # The state a step returns must be the state it was given (the scan's
         # carry): say so here, naming the controller, not as a scan's TypeError.
         name = type(controller).__name__

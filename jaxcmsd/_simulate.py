@@ -233,18 +233,22 @@ def prepared(system, x0, dt, dtype):
     return system, x0, dt
 
 
-def check_output_shape(fn, args, shape, what: str, given: str, hint: str = ""):
-    """Trace-time check (`jax.eval_shape`) that `fn(*args)` returns `shape`; the
-    `ValueError` names `what` is evaluated and on what (`given`)."""
+def check_output_shape(fn, args, shape, what: str, given: str, hint: str = "",
+                       part: int | None = None):  # fmt: skip
+    """Trace-time check (`jax.eval_shape`) that `fn(*args)` (or its element `part`,
+    for a function returning a tuple) has `shape`; the `ValueError` names `what` is
+    evaluated and on what (`given`). Returns the shapes of `fn(*args)`."""
     try:
         out = jax.eval_shape(fn, *args)
     except Exception as e:  # a shape error inside fn
         raise ValueError(f"{what} cannot be evaluated on {given}: {e}") from e
-    if getattr(out, "shape", None) != shape:
+    checked = out if part is None else out[part]
+    if getattr(checked, "shape", None) != shape:
         raise ValueError(
             f"{what} must return shape {shape} for {given}; it returns "
-            f"{getattr(out, 'shape', type(out))}{hint}"
+            f"{getattr(checked, 'shape', type(checked))}{hint}"
         )
+    return out
 
 
 def check_vector_field(system, x0, n_inputs: int):

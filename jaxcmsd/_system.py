@@ -107,16 +107,14 @@ class AbstractSystem(eqx.Module):
         sys = self.astype(dtype)
         try:
             # A Python time as an array: one compiled program for every `t`.
-            return _jacobians(sys, jnp.asarray(t) if isinstance(t, (int, float)) else t,
-                              x, u)  # fmt: skip
+            return _compiled_jacobians(
+                sys, jnp.asarray(t) if isinstance(t, (int, float)) else t, x, u
+            )
         except (jax.errors.ConcretizationTypeError, ValueError):
             # A vector field that needs concrete values (Python control flow on a
             # parameter or on `t`), or a system with unhashable non-array fields:
-            # differentiated eagerly, as before `_jacobians` (the same error, if any,
-            # is then raised from there).
-            return jax.jacfwd(lambda x, u: sys.vector_field(t, x, u), argnums=(0, 1))(
-                x, u
-            )
+            # differentiated eagerly (the same error, if any, is then raised there).
+            return _jacobians(sys, t, x, u)
 
     def on_interval(self, k, t0, dt):
         """The system integrated over sample interval `k` (an `int32` scalar), which
@@ -132,12 +130,14 @@ class AbstractSystem(eqx.Module):
         return zoh_discretise(*self.linearise(x, u, dtype=dtype), dt)
 
 
-@eqx.filter_jit
 def _jacobians(system, t, x, u):
-    # One compiled program per system structure and shapes: eagerly, `jacfwd` of the
-    # vector field was traced anew and ran op by op (a dozen small programs compiled
-    # on the first call of each system).
     return jax.jacfwd(lambda x, u: system.vector_field(t, x, u), argnums=(0, 1))(x, u)
+
+
+# One compiled program per system structure and shapes: eagerly, `jacfwd` of the
+# vector field was traced anew and ran op by op (a dozen small programs compiled on
+# the first call of each system).
+_compiled_jacobians = eqx.filter_jit(_jacobians)
 
 
 class ODESystem(AbstractSystem):
