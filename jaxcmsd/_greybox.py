@@ -863,15 +863,32 @@ def _fit(
     def single_residual(z, integ=integrator):
         return single(z, integ)[0].reshape(-1)
 
+    def single_assessed(z):
+        # The run at `z` and its Jacobian from one forward pass: the primal of the
+        # Jacobian's pass is the run itself (a separate run would be another copy of
+        # the simulation in the compiled program: longer to compile, longer to run).
+        # Only where the fit's integrator is the forward-mode one (Levenberg-
+        # Marquardt); an optax fit runs its own integrator, as it was fitted with.
+        if optimizer is not None:
+            assessed = _assess(lambda z: (single_residual(z, forward), None), z)
+            return single(z), assessed[:4]
+
+        def with_run(z):
+            err, code, _, _ = single(z, forward)
+            return err.reshape(-1), (err, code)
+
+        cov, bad, jac, m_res, (err, code) = _assess(with_run, z)
+        start = x0 + x_scale * z[q:] if fit_x0 else x0
+        return (err, code, system_of(z[:q]), start), (cov, bad, jac, m_res)
+
     z_init = jnp.zeros((q + (n if fit_x0 else 0),), dtype)
     single_only = shooting is None or shooting >= T - 1
     if single_only:
         z, history, steps, converged = run(single_residual, z_init)
         method = "single shooting"
         polished = jnp.asarray(True)
-        err, code, fitted, start = single(z)
-        cov_z, undetermined, jac, m_res = _assess(
-            lambda z: single_residual(z, forward), z
+        (err, code, fitted, start), (cov_z, undetermined, jac, m_res) = (
+            single_assessed(z)
         )
         ident = _identifiability(names, jac[:, :q], z[:q], transform)
         n_fitted = q + (n if fit_x0 else 0)
@@ -937,7 +954,7 @@ def _fit(
             .at[windows.reshape(-1)]
             .add(err_s.reshape(-1, err_s.shape[-1]))
         )
-        cov_s, und_s, jac_s, _ = _assess(shooting_residual, zs)
+        cov_s, und_s, jac_s, _, _ = _assess(lambda z: (shooting_residual(z), None), zs)
         ident = _identifiability(names, jac_s[:, :q], zs[:q], transform)
         start_s = s_fit[0]
         seg0 = slice(q, q + n)
@@ -960,13 +977,12 @@ def _fit(
                 [zs[:q], (start_s - x0) / x_scale if fit_x0 else jnp.zeros((0,), dtype)]
             )
             z_p, hist_p, steps_p, conv_p = run(single_residual, z_ms)
-            err_p, code_p, fitted_p, start_p = single(z_p)
-            _, code_ms, _, _ = single(z_ms)
-            base = jnp.where(
-                code_ms == st.SUCCESS, jnp.sum(single_residual(z_ms) ** 2), jnp.inf
+            (err_p, code_p, fitted_p, start_p), (cov_p, und_p, jac_p, _) = (
+                single_assessed(z_p)
             )
+            err_ms, code_ms, _, _ = single(z_ms)
+            base = jnp.where(code_ms == st.SUCCESS, jnp.sum(err_ms**2), jnp.inf)
             keep = (code_p == st.SUCCESS) & (jnp.sum(err_p**2) <= base)
-            cov_p, und_p, jac_p, _ = _assess(lambda z: single_residual(z, forward), z_p)
             ident_p = _identifiability(names, jac_p[:, :q], z_p[:q], transform)
 
             def pick(a, b):
@@ -1085,11 +1101,17 @@ def _shoot_jvp(primals, tangents, *, static):
 
 
 def _assess(residual, z):
-    """Jacobian, Gauss-Newton covariance and undetermined entries at `z`."""
-    r = residual(z)
-    jac = jax.jacfwd(residual)(z)
+    """Gauss-Newton covariance, undetermined entries, Jacobian and residual size at
+    `z`, and the `aux` of ``residual(z) -> (r, aux)``. The residual itself (and
+    `aux`) come from the Jacobian's own forward pass: one run, not two."""
+
+    def both(z):
+        r, aux = residual(z)
+        return r, (r, aux)
+
+    jac, (r, aux) = jax.jacfwd(both, has_aux=True)(z)
     cov, bad = _gauss_newton_covariance(jac, jnp.sum(r**2), r.size)
-    return cov, bad, jac, r.size
+    return cov, bad, jac, r.size, aux
 
 
 def _identifiability(names, jac, z_p, transform) -> Identifiability:

@@ -51,3 +51,41 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 @pytest.fixture
 def key():
     return jax.random.key(1234)
+
+
+# --- slow tests --------------------------------------------------------------------
+# `pytest` here runs the default suite: the tests marked `slow` (end-to-end runs of
+# the command line, the notebooks, multi-process and multi-device runs, long
+# Monte-Carlo checks; ``pytest -m slow --collect-only -q`` lists them) are
+# deselected, so that it stays well under 15 minutes on a 2-core machine. They run
+# when CI is set (``CI=true``, as the project's CI sets it: CI runs the whole
+# suite), with ``JAXCMSD_SLOW_TESTS=1``, or when a marker expression is given
+# (``-m slow`` runs only them).
+_TRUE = {"1", "true", "yes", "on"}
+
+
+def _run_slow(config) -> bool:
+    if config.option.markexpr:
+        return True  # the caller's -m decides
+    return any(
+        os.environ.get(name, "").strip().lower() in _TRUE
+        for name in ("CI", "JAXCMSD_SLOW_TESTS")
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    if _run_slow(config):
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    if slow:
+        config.hook.pytest_deselected(items=slow)
+        items[:] = [item for item in items if not item.get_closest_marker("slow")]
+
+
+def pytest_report_header(config):
+    if _run_slow(config):
+        return "jaxcmsd: slow tests included"
+    return (
+        "jaxcmsd: slow tests deselected (the default suite); CI=true or "
+        "JAXCMSD_SLOW_TESTS=1 runs them too, -m slow only them"
+    )

@@ -127,6 +127,7 @@ def _tune_next(directory):
     return _progress(directory, "tune_qr", "next")
 
 
+@pytest.mark.slow
 def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     _run(tmp_path, "tune", ref, tmp_path / "ref.npz")
@@ -145,6 +146,7 @@ def test_tune_qr_killed_and_resumed_equals_uninterrupted(tmp_path):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
 
 
+@pytest.mark.slow
 def test_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     _run(tmp_path, "sweep", ref, tmp_path / "ref.npz")
@@ -164,6 +166,7 @@ def _stream_blocks(directory):
     return _progress(directory, "stream", "blocks")
 
 
+@pytest.mark.slow
 def test_stream_sweep_killed_and_resumed_equals_uninterrupted(tmp_path):
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     _run(tmp_path, "stream", ref, tmp_path / "ref.json")
@@ -251,6 +254,7 @@ _CACHE_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_compilation_cache_is_shared_by_concurrent_processes(tmp_path):
     """Two processes at once on one cache directory, then a third that finds the
     entry; `off` writes nothing."""

@@ -10,6 +10,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 # The user's script, unchanged between one process and several: only the
 # `jax.distributed.initialize` line at the top differs.
@@ -54,6 +55,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     # One CPU device per process: no device count from the caller (the suite's

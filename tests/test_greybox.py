@@ -194,8 +194,15 @@ def test_matches_scipy_least_squares_and_its_covariance(key):
     cov = s2 * np.linalg.inv(ref.jac.T @ ref.jac)
     np.testing.assert_allclose(ours.covariance, cov, rtol=1e-3)
     assert float(ours.noise_std) == pytest.approx(np.sqrt(s2), rel=1e-6)
+    # The residual on the record (the fit takes it from its Jacobian's forward
+    # pass, not from a run of its own) is SciPy's at SciPy's estimate.
+    np.testing.assert_allclose(np.ravel(ours.residual), ref.fun, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(
+        ours.rmse, np.sqrt(np.mean(ref.fun.reshape(-1, 2) ** 2, 0)), rtol=1e-5
+    )
 
 
+@pytest.mark.slow
 def test_coverage_of_the_nominal_intervals_by_monte_carlo():
     """Over 200 noisy replicates of a CMSD experiment (the paper's input, 1000
     samples, noise 0.01 on every state, the initial state fitted too), the nominal
@@ -253,6 +260,7 @@ def test_transforms_change_the_path_not_the_estimate(duffing_data, key):
 # --- multiple shooting -------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_multiple_shooting_fits_where_single_shooting_escapes(cmsd_data):
     """With mu1 = 2 the softening spring of mass 1 loses its restoring force at
     sqrt(k1 / mu1) = 0.45 m, inside the experiment's 0.7 m: the single-shooting

@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_runs(path, monkeypatch):
     if path.stem == "05_silverbox":
@@ -40,6 +41,7 @@ def test_notebook_runs(path, monkeypatch):
     assert not errors
 
 
+@pytest.mark.slow
 def test_reproduce_quick_writes_data_figure_and_report(tmp_path):
     assert cli.main(["reproduce", "--out", str(tmp_path), "--quick"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())

@@ -55,7 +55,15 @@ CASES = {
 }  # fmt: skip
 
 
-@pytest.mark.parametrize("name", list(CASES))
+# The two slowest systems are in the whole suite only (CI); the default suite keeps
+# a library system and one defined in the test.
+_SLOW_CASES = {"chain3", "softening duffing"}
+
+
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=pytest.mark.slow) if n in _SLOW_CASES else n for n in CASES],
+)
 def test_identify_design_sweep_and_tune_any_system(name):
     system, rhs, amplitude, extent, coords, u_max = CASES[name]
     n, m = system.n_states, system.n_inputs

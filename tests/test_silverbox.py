@@ -51,6 +51,7 @@ def test_cubic_narx_beats_linear_arx_on_the_measured_data(silverbox):
     assert float(jnp.std(test.outputs)) * 1e3 > 10 * rms_cubic
 
 
+@pytest.mark.slow
 def test_shipped_duffing_fitted_by_simulation_error(silverbox):
     """The gray-box route on the measured data: the shipped Duffing with a force
     offset (five physical parameters), fitted by `fit_parameters` with multiple

@@ -137,6 +137,7 @@ _SHARDED = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_sharded_sweep_and_tuning_equal_unsharded_on_four_cpu_devices():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (

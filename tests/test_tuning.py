@@ -340,6 +340,7 @@ def test_tune_qr_stops_early_and_reports_progress(design, small_sets, capsys):
     assert res.best_loss == pytest.approx(res.history.loss.min())
 
 
+@pytest.mark.slow
 def test_tune_qr_stops_at_a_rejected_iterate_and_keeps_the_best(design, small_sets):
     train, _ = small_sets
     obj = jc.settling_cost(paper.TE)
