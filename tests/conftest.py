@@ -58,18 +58,21 @@ def key():
 # the command line, the notebooks, multi-process and multi-device runs, long
 # Monte-Carlo checks; ``pytest -m slow --collect-only -q`` lists them) are
 # deselected, so that it stays well under 15 minutes on a 2-core machine. They run
-# when CI is set (``CI=true``, as the project's CI sets it: CI runs the whole
-# suite), with ``JAXCMSD_SLOW_TESTS=1``, or when a marker expression is given
-# (``-m slow`` runs only them).
+# under CI (``CI=true``, as the project's CI sets it and as tests/helpers.py reads
+# it: CI runs the whole suite), with ``JAXCMSD_SLOW_TESTS=1``, when a marker
+# expression (``-m slow`` runs only them) or a keyword (``-k``) is given, or when a
+# test is named by its node id (``tests/test_x.py::test_y``).
 _TRUE = {"1", "true", "yes", "on"}
 
 
 def _run_slow(config) -> bool:
-    if config.option.markexpr:
-        return True  # the caller's -m decides
-    return any(
-        os.environ.get(name, "").strip().lower() in _TRUE
-        for name in ("CI", "JAXCMSD_SLOW_TESTS")
+    if config.option.markexpr or config.option.keyword:
+        return True  # the caller's -m or -k decides
+    if any("::" in str(arg) for arg in config.args):
+        return True  # a test asked for by name runs
+    return (
+        os.environ.get("CI") == "true"
+        or os.environ.get("JAXCMSD_SLOW_TESTS", "").strip().lower() in _TRUE
     )
 
 
