@@ -874,11 +874,10 @@ def _fit(
             return single(z), assessed[:4]
 
         def with_run(z):
-            err, code, _, _ = single(z, forward)
-            return err.reshape(-1), (err, code)
+            err, code, _, start = single(z, forward)
+            return err.reshape(-1), (err, code, start)
 
-        cov, bad, jac, m_res, (err, code) = _assess(with_run, z)
-        start = x0 + x_scale * z[q:] if fit_x0 else x0
+        cov, bad, jac, m_res, (err, code, start) = _assess(with_run, z)
         return (err, code, system_of(z[:q]), start), (cov, bad, jac, m_res)
 
     z_init = jnp.zeros((q + (n if fit_x0 else 0),), dtype)

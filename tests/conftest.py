@@ -89,6 +89,6 @@ def pytest_report_header(config):
     if _run_slow(config):
         return "jaxcmsd: slow tests included"
     return (
-        "jaxcmsd: slow tests deselected (the default suite); CI=true or "
-        "JAXCMSD_SLOW_TESTS=1 runs them too, -m slow only them"
+        "jaxcmsd: slow tests deselected (the default suite); CI=true, "
+        "JAXCMSD_SLOW_TESTS=1, -k or a node id runs them too, -m slow only them"
     )
