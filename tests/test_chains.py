@@ -1,6 +1,7 @@
 """`jaxcmsd reproduce`'s second process (`jaxcmsd.paper._chains`): the same results
 as in this process, its messages forwarded, its errors raised here, its death a
-clear error, and a chain stopped when the other fails.
+clear error, a chain stopped when the other fails, and the two processes held on
+disjoint halves of the CPUs while both run (the caller's affinities given back).
 
 The chains below are module-level functions: the second process imports them by
 name (this folder is on the import path it inherits)."""
@@ -13,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcmsd.paper._chains import Cancelled, RemoteChain, Stages
+from jaxcmsd.paper._chains import Cancelled, CpuSplit, RemoteChain, Stages
 
 
 @jax.jit
@@ -144,3 +145,92 @@ def test_the_second_process_stops_itself_when_its_caller_is_killed(tmp_path):
         assert _gone(child), "the second process outlived its killed caller"
     finally:
         caller.kill()
+
+
+# --- CPU affinity (`CpuSplit`) ------------------------------------------------------
+
+_SPLITS = CpuSplit.start() is not None
+_needs_split = pytest.mark.skipif(
+    not _SPLITS, reason="needs two CPUs and per-thread affinity (Linux /proc)"
+)
+
+
+def _thread_cpus(pid: int) -> list[frozenset]:
+    return [
+        frozenset(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{pid}/task")
+    ]
+
+
+def _started(said, line="sleep ..."):
+    deadline = time.monotonic() + 60
+    while line not in said and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert line in said
+
+
+@_needs_split
+def test_the_processes_are_held_on_disjoint_halves_until_one_chain_ends():
+    before = frozenset(os.sched_getaffinity(0))
+    remote, _, said = _remote("chain_sleeps")
+    try:
+        # Held from its start: the threads it has started since (JAX's pools among
+        # them, up by the time its stage runs) are held with it.
+        _started(said)
+        split = remote._cpus
+        assert set(_thread_cpus(os.getpid())) == {split.mine}
+        assert set(_thread_cpus(remote._process.pid)) == {split.other}
+        assert split.mine and split.other and not split.mine & split.other
+        assert split.mine | split.other == before
+        remote._cpus.release_other()  # what `result()` does first
+        assert set(_thread_cpus(remote._process.pid)) == {before}
+    finally:
+        remote.stop()
+    assert set(_thread_cpus(os.getpid())) == {before}
+
+
+@_needs_split
+def test_this_process_gets_its_cpus_back_when_the_other_chain_is_done():
+    before = frozenset(os.sched_getaffinity(0))
+    remote, _, _ = _remote("chain_ok", np.linspace(0, 1, 11))
+    assert frozenset(os.sched_getaffinity(0)) == remote._cpus.mine
+    remote.result()
+    assert set(_thread_cpus(os.getpid())) == {before}
+
+
+@_needs_split
+def test_a_callers_thread_keeps_its_own_affinity_and_a_dead_worker_releases_cpus():
+    import threading
+
+    before = frozenset(os.sched_getaffinity(0))
+    own = frozenset({max(before)})
+    ready, done, tid = threading.Event(), threading.Event(), []
+
+    def pinned():
+        tid.append(threading.get_native_id())
+        os.sched_setaffinity(0, own)
+        ready.set()
+        done.wait(120)
+
+    thread = threading.Thread(target=pinned)
+    thread.start()
+    try:
+        ready.wait(60)
+        remote, _, _ = _remote("chain_dies")
+        with pytest.raises(RuntimeError, match="exit code 7"):
+            remote.result()
+        assert frozenset(os.sched_getaffinity(tid[0])) == own
+        assert frozenset(os.sched_getaffinity(0)) == before
+    finally:
+        done.set()
+        thread.join()
+
+
+def test_no_split_when_turned_off(monkeypatch):
+    monkeypatch.setenv("JAXCMSD_SPLIT_CPUS", "off")
+    assert CpuSplit.start() is None
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    remote, _, _ = _remote("chain_ok", np.zeros(3))
+    assert remote._cpus is None
+    if before is not None:
+        assert os.sched_getaffinity(0) == before
+    remote.result()

@@ -12,8 +12,9 @@ default run).
 
 The second process runs exactly the computation the first would (the same
 programs, arguments and keys; XLA on CPU is deterministic), so ``report.json`` is
-the same either way apart from the timings (checked on the `--quick` and default
-runs; `tests/test_chains.py` checks a second process's results bitwise). It is a
+the same run to run, bit for bit, and the same as with one process apart from the
+timings and the last bits of a few gray-box standard errors (see "CPUs" below;
+`tests/test_chains.py` checks a second process's results bitwise). It is a
 fresh interpreter (``python -m jaxcmsd.paper._worker``), not a fork of this one
 and not a ``multiprocessing`` spawn: nothing of the caller's script is imported or
 run again in it. It gets the caller's 64-bit mode and compilation-cache settings, and
@@ -24,6 +25,24 @@ code; if this process's chain fails or is interrupted, it is stopped; if this
 process is killed, it stops itself within a second. Pickle is used only on that
 private pipe between the two processes of one run, never for a file: saved results
 stay pickle-free (`jaxcmsd.io`).
+
+**CPUs.** While both chains run, each process is held on its own half of this
+process's CPUs (Linux: every thread's affinity; `CpuSplit`). Unheld, each process
+had thread pools for every core (XLA's, OpenBLAS's), the two took turns on the
+cores and spent the difference waiting and spinning: measured on the 2-core
+machine, cold default runs, 64-70 s held against 67-84 s unheld, and 118-127 s
+of CPU against 126-156 s (README, "Time"). The second process is held
+from its start, while it is one thread, so its pools are made for its half (one
+thread here). A product split over one thread rounds differently from one split
+over two, so the gray-box coverage's standard errors (the noisy fit's and the
+spread over them) differ from a one-process run's in their last bits (2e-15
+relative, measured); every other value is the same, and a default run gives the
+same bits each time. When one chain ends, the other gets every CPU back (the
+second process by this one, which changes its threads' affinities; this one when
+the second's outcome arrives), and the caller's threads get their own affinities
+back when the run ends, failed or not. ``JAXCMSD_SPLIT_CPUS=off`` leaves
+affinities alone (the report is then a one-process run's, bit for bit); so does a
+process with one CPU or a system without per-thread affinity.
 """
 
 import contextlib
@@ -43,7 +62,7 @@ import jax
 
 import jaxcmsd as jc
 
-__all__ = ["Cancelled", "RemoteChain", "Stages"]
+__all__ = ["Cancelled", "CpuSplit", "RemoteChain", "Stages"]
 
 #: JAX settings a second process must share with this one (besides the
 #: environment, which it inherits): the persistent compilation cache's.
@@ -107,6 +126,87 @@ class Stages:
         return out
 
 
+def _threads(pid: int) -> list[int]:
+    """The thread ids of process `pid` (empty where /proc does not list them)."""
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return []
+
+
+def _set_affinity(pid: int, cpus) -> None:
+    """Every thread of process `pid` onto `cpus`; threads created later inherit
+    their creator's. Best effort: a thread that ended meanwhile is skipped."""
+    for tid in _threads(pid):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(tid, cpus)
+
+
+class CpuSplit:
+    """This process and a second one, each held on half of this process's CPUs
+    while both work (see the module docstring, "CPUs").
+
+    `CpuSplit.start()` returns one, or `None` where nothing is split
+    (``JAXCMSD_SPLIT_CPUS=off``, fewer than two CPUs, no per-thread affinity).
+    `hold_self()` puts this process on the first half, `hold_other(pid)` the
+    second process on the second (unless it was released already);
+    `release_other()` gives the second process every CPU (this process has
+    finished its chain); `restore()` gives this process's threads their own
+    affinities back (new threads: every CPU). Each may be called more than once,
+    from any thread.
+    """
+
+    def __init__(self, cpus: frozenset):
+        self.cpus = cpus
+        ordered = sorted(cpus)
+        half = len(ordered) // 2
+        self.mine, self.other = frozenset(ordered[:half]), frozenset(ordered[half:])
+        self._saved = {}
+        self._held = None
+        self._released = False
+        self._lock = threading.Lock()
+
+    @classmethod
+    def start(cls) -> "CpuSplit | None":
+        setting = os.environ.get("JAXCMSD_SPLIT_CPUS", "").strip().lower()
+        if setting in ("0", "off", "false", "no"):
+            return None
+        if not (hasattr(os, "sched_getaffinity") and hasattr(os, "sched_setaffinity")):
+            return None
+        if not _threads(os.getpid()):
+            return None
+        cpus = frozenset(os.sched_getaffinity(0))
+        return cls(cpus) if len(cpus) >= 2 else None
+
+    def hold_self(self) -> None:
+        with self._lock:
+            me = os.getpid()
+            for tid in _threads(me):
+                with contextlib.suppress(OSError):
+                    self._saved.setdefault(tid, os.sched_getaffinity(tid))
+            _set_affinity(me, self.mine)
+
+    def hold_other(self, pid: int) -> None:
+        with self._lock:
+            if not self._released:
+                self._held = pid
+                _set_affinity(pid, self.other)
+
+    def release_other(self) -> None:
+        with self._lock:
+            self._released = True
+            if self._held is not None:
+                _set_affinity(self._held, self.cpus)
+                self._held = None
+
+    def restore(self) -> None:
+        with self._lock:
+            self._released, self._held = True, None
+            for tid in _threads(os.getpid()):
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(tid, self._saved.get(tid, self.cpus))
+
+
 def _target(path: str):
     module, name = path.split(":")
     return getattr(importlib.import_module(module), name)
@@ -148,12 +248,27 @@ class RemoteChain:
         finally:
             os.close(write)
         self._pipe = os.fdopen(read, "rb")
-        # A process that died at once is reported by `result()`, with its exit code.
-        with contextlib.suppress(BrokenPipeError):
-            self._process.stdin.write(job)
-            self._process.stdin.close()
-        self._listener = threading.Thread(target=self._listen, daemon=True)
-        self._listener.start()
+        self._cpus = CpuSplit.start()
+        try:
+            if self._cpus is not None:
+                # Now, while it is one thread: the threads it starts (its thread
+                # pools) inherit its half, and size themselves by it.
+                self._cpus.hold_other(self._process.pid)
+                self._cpus.hold_self()
+            # A process that died at once is reported by `result()`, with its exit
+            # code.
+            with contextlib.suppress(BrokenPipeError):
+                self._process.stdin.write(job)
+                self._process.stdin.close()
+            self._listener = threading.Thread(target=self._listen, daemon=True)
+            self._listener.start()
+        except BaseException:  # no second process left running, no CPU left held
+            self._process.kill()
+            self._process.wait()
+            self._pipe.close()
+            if self._cpus is not None:
+                self._cpus.restore()
+            raise
 
     def _listen(self):
         try:
@@ -172,12 +287,18 @@ class RemoteChain:
             self._outcome = ("failed", e, traceback.format_exc())
         finally:
             self._pipe.close()
+            # The other chain has ended: this one may use every CPU again.
+            if self._cpus is not None:
+                self._cpus.restore()
             if self._outcome is None or self._outcome[0] != "done":
                 self._stages.failed.set()
 
     def result(self):
         """Wait for the other process; return ``(value, timings)`` or raise its
-        error (with its traceback as a note)."""
+        error (with its traceback as a note). This process's chain is done, so
+        the other gets every CPU meanwhile."""
+        if self._cpus is not None:
+            self._cpus.release_other()
         self._listener.join()
         code = self._process.wait()
         if self._outcome is None:
@@ -199,6 +320,8 @@ class RemoteChain:
             self._process.kill()
         self._process.wait()
         self._listener.join()
+        if self._cpus is not None:
+            self._cpus.restore()
 
 
 def worker_main(fd: int) -> None:
