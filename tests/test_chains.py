@@ -156,9 +156,13 @@ _needs_split = pytest.mark.skipif(
 
 
 def _thread_cpus(pid: int) -> list[frozenset]:
-    return [
-        frozenset(os.sched_getaffinity(int(t))) for t in os.listdir(f"/proc/{pid}/task")
-    ]
+    out = []
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            out.append(frozenset(os.sched_getaffinity(int(t))))
+        except ProcessLookupError:  # the thread ended meanwhile
+            pass
+    return out
 
 
 def _started(said, line="sleep ..."):
@@ -234,3 +238,50 @@ def test_no_split_when_turned_off(monkeypatch):
     if before is not None:
         assert os.sched_getaffinity(0) == before
     remote.result()
+
+
+@_needs_split
+def test_a_failure_while_starting_leaves_no_process_and_no_cpu_held(monkeypatch):
+    import threading
+
+    before = frozenset(os.sched_getaffinity(0))
+    started = []
+    real_spawn = CpuSplit.spawn
+
+    def spawn(self, start):
+        process = real_spawn(self, start)
+        started.append(process)
+        return process
+
+    def refuse(self):
+        raise KeyboardInterrupt  # e.g. Ctrl-C just as the listener starts
+
+    monkeypatch.setattr(CpuSplit, "spawn", spawn)
+    monkeypatch.setattr(threading.Thread, "start", refuse)
+    with pytest.raises(KeyboardInterrupt):
+        _remote("chain_sleeps")
+    monkeypatch.undo()
+    (process,) = started
+    assert process.poll() is not None  # killed and reaped
+    assert set(_thread_cpus(os.getpid())) == {before}
+
+
+@_needs_split
+def test_the_second_process_is_held_from_its_start():
+    split = CpuSplit.start()
+    import subprocess
+    import sys
+
+    process = split.spawn(
+        lambda: subprocess.Popen(
+            [sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+    )
+    try:
+        # Its first instruction already ran on the second half.
+        assert process.communicate(timeout=60)[0].strip() == str(sorted(split.other))
+    finally:
+        split.restore()
+    assert set(_thread_cpus(os.getpid())) == {split.cpus}

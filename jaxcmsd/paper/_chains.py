@@ -31,18 +31,21 @@ process's CPUs (Linux: every thread's affinity; `CpuSplit`). Unheld, each proces
 had thread pools for every core (XLA's, OpenBLAS's), the two took turns on the
 cores and spent the difference waiting and spinning: measured on the 2-core
 machine, cold default runs, 64-70 s held against 67-84 s unheld, and 118-127 s
-of CPU against 126-156 s (README, "Time"). The second process is held
-from its start, while it is one thread, so its pools are made for its half (one
+of CPU against 126-156 s (README, "Time"). This process gets the lower half of
+its CPUs (``floor(n / 2)``), the second process the rest; the split was measured
+on two CPUs only. The second process is started from a thread held on its half,
+so it is held from its first instruction and its pools are made for its half (one
 thread here). A product split over one thread rounds differently from one split
 over two, so the gray-box coverage's standard errors (the noisy fit's and the
 spread over them) differ from a one-process run's in their last bits (2e-15
 relative, measured); every other value is the same, and a default run gives the
-same bits each time. When one chain ends, the other gets every CPU back (the
-second process by this one, which changes its threads' affinities; this one when
-the second's outcome arrives), and the caller's threads get their own affinities
-back when the run ends, failed or not. ``JAXCMSD_SPLIT_CPUS=off`` leaves
-affinities alone (the report is then a one-process run's, bit for bit); so does a
-process with one CPU or a system without per-thread affinity.
+same bits each time. When one chain ends, the other gets all the CPUs back (the
+second process from this one, which changes its threads' affinities, when this
+chain is done; this one when the second's outcome arrives, with the caller's
+threads given their own affinities back, and again when `result()` or `stop()`
+returns, failed or not). ``JAXCMSD_SPLIT_CPUS=off`` leaves affinities alone (the
+report is then a one-process run's, bit for bit); so does a process with one CPU
+or a system without per-thread affinity.
 """
 
 import contextlib
@@ -148,12 +151,15 @@ class CpuSplit:
 
     `CpuSplit.start()` returns one, or `None` where nothing is split
     (``JAXCMSD_SPLIT_CPUS=off``, fewer than two CPUs, no per-thread affinity).
-    `hold_self()` puts this process on the first half, `hold_other(pid)` the
-    second process on the second (unless it was released already);
-    `release_other()` gives the second process every CPU (this process has
-    finished its chain); `restore()` gives this process's threads their own
-    affinities back (new threads: every CPU). Each may be called more than once,
-    from any thread.
+    `cpus` are the CPUs this process's calling thread had then; this process gets
+    the lower half (``floor(n / 2)`` of them), the second process the rest.
+    `spawn(start)` starts the second process held; `hold_self()` puts this process
+    on its half, `hold_other(pid)` the second process on its half (unless it was
+    released already); `release_other()` gives the second process all of `cpus`
+    (this process has finished its chain); `restore()` gives this process's
+    threads their own affinities back (threads started since: `cpus`). Each
+    changes the threads that exist when it runs, may be called more than once,
+    and from any thread.
     """
 
     def __init__(self, cpus: frozenset):
@@ -178,13 +184,33 @@ class CpuSplit:
         cpus = frozenset(os.sched_getaffinity(0))
         return cls(cpus) if len(cpus) >= 2 else None
 
+    def _save(self) -> None:
+        for tid in _threads(os.getpid()):
+            with contextlib.suppress(OSError):
+                self._saved.setdefault(tid, os.sched_getaffinity(tid))
+
+    def spawn(self, start):
+        """`start()`, which starts the second process, run with this thread on the
+        second half: a process starts on its starter's CPUs, so it is held from its
+        first instruction (its thread pools, OpenBLAS's at NumPy's import among
+        them, are made for its half). Then it is held, and this process on the
+        first half. Returns what `start()` returns (a `subprocess.Popen`)."""
+        with self._lock:
+            self._save()
+            mine = self._saved.get(threading.get_native_id(), self.cpus)
+            os.sched_setaffinity(0, self.other)
+        try:
+            process = start()
+        finally:
+            os.sched_setaffinity(0, mine)
+        self.hold_other(process.pid)
+        self.hold_self()
+        return process
+
     def hold_self(self) -> None:
         with self._lock:
-            me = os.getpid()
-            for tid in _threads(me):
-                with contextlib.suppress(OSError):
-                    self._saved.setdefault(tid, os.sched_getaffinity(tid))
-            _set_affinity(me, self.mine)
+            self._save()
+            _set_affinity(os.getpid(), self.mine)
 
     def hold_other(self, pid: int) -> None:
         with self._lock:
@@ -234,27 +260,36 @@ class RemoteChain:
         env["PYTHONPATH"] = os.pathsep.join(
             os.path.abspath(p) if p else os.getcwd() for p in sys.path
         )
-        try:
-            self._process = subprocess.Popen(
+        self._cpus = None
+
+        def start():
+            return subprocess.Popen(
                 [sys.executable, "-m", "jaxcmsd.paper._worker", str(write)],
                 stdin=subprocess.PIPE,
                 stdout=sys.__stderr__.fileno() if sys.__stderr__ else None,
                 pass_fds=(write,),
                 env=env,
             )
+
+        try:
+            self._cpus = CpuSplit.start()
+            if self._cpus is None:
+                self._process = start()
+            else:  # the second process held from its start (see the docstring)
+                self._process = self._cpus.spawn(start)
         except BaseException:
             os.close(read)
+            process = getattr(self, "_process", None)
+            if process is not None:  # started, then holding it failed
+                process.kill()
+                process.wait()
+            if self._cpus is not None:
+                self._cpus.restore()
             raise
         finally:
             os.close(write)
         self._pipe = os.fdopen(read, "rb")
-        self._cpus = CpuSplit.start()
         try:
-            if self._cpus is not None:
-                # Now, while it is one thread: the threads it starts (its thread
-                # pools) inherit its half, and size themselves by it.
-                self._cpus.hold_other(self._process.pid)
-                self._cpus.hold_self()
             # A process that died at once is reported by `result()`, with its exit
             # code.
             with contextlib.suppress(BrokenPipeError):
@@ -265,6 +300,8 @@ class RemoteChain:
         except BaseException:  # no second process left running, no CPU left held
             self._process.kill()
             self._process.wait()
+            with contextlib.suppress(OSError):
+                self._process.stdin.close()
             self._pipe.close()
             if self._cpus is not None:
                 self._cpus.restore()
@@ -287,7 +324,7 @@ class RemoteChain:
             self._outcome = ("failed", e, traceback.format_exc())
         finally:
             self._pipe.close()
-            # The other chain has ended: this one may use every CPU again.
+            # The other chain has ended: this one may use all its CPUs again.
             if self._cpus is not None:
                 self._cpus.restore()
             if self._outcome is None or self._outcome[0] != "done":
@@ -301,6 +338,8 @@ class RemoteChain:
             self._cpus.release_other()
         self._listener.join()
         code = self._process.wait()
+        if self._cpus is not None:  # again: a thread started while it restored
+            self._cpus.restore()
         if self._outcome is None:
             raise RuntimeError(
                 f"the process running the {self.label} ended with exit code {code} "
@@ -316,12 +355,14 @@ class RemoteChain:
     def stop(self):
         """Stop the other process (this process's chain failed or was
         interrupted) and wait for it."""
-        if self._process.poll() is None:
-            self._process.kill()
-        self._process.wait()
-        self._listener.join()
-        if self._cpus is not None:
-            self._cpus.restore()
+        try:
+            if self._process.poll() is None:
+                self._process.kill()
+            self._process.wait()
+            self._listener.join()
+        finally:
+            if self._cpus is not None:
+                self._cpus.restore()
 
 
 def worker_main(fd: int) -> None:
