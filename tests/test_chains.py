@@ -52,6 +52,13 @@ def _remote(target, *args):
     return remote, stages, said
 
 
+def _started(said, line="sleep ..."):
+    deadline = time.monotonic() + 60
+    while line not in said and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert line in said
+
+
 def test_second_process_gives_the_same_bits_in_the_callers_precision():
     x = np.linspace(0, 5, 1001)
     for x64 in (True, False):
@@ -89,9 +96,7 @@ def test_a_second_process_that_dies_is_a_clear_error():
 
 def test_stop_kills_a_running_second_process():
     remote, _, said = _remote("chain_sleeps")
-    deadline = time.monotonic() + 60
-    while "sleep ..." not in said and time.monotonic() < deadline:
-        time.sleep(0.05)
+    _started(said)
     start = time.monotonic()
     remote.stop()
     assert time.monotonic() - start < 30
@@ -163,13 +168,6 @@ def _thread_cpus(pid: int) -> list[frozenset]:
         except ProcessLookupError:  # the thread ended meanwhile
             pass
     return out
-
-
-def _started(said, line="sleep ..."):
-    deadline = time.monotonic() + 60
-    while line not in said and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert line in said
 
 
 @_needs_split

@@ -153,13 +153,12 @@ class CpuSplit:
     (``JAXCMSD_SPLIT_CPUS=off``, fewer than two CPUs, no per-thread affinity).
     `cpus` are the CPUs this process's calling thread had then; this process gets
     the lower half (``floor(n / 2)`` of them), the second process the rest.
-    `spawn(start)` starts the second process held; `hold_self()` puts this process
-    on its half, `hold_other(pid)` the second process on its half (unless it was
-    released already); `release_other()` gives the second process all of `cpus`
-    (this process has finished its chain); `restore()` gives this process's
-    threads their own affinities back (threads started since: `cpus`). Each
-    changes the threads that exist when it runs, may be called more than once,
-    and from any thread.
+    `spawn(start)` starts the second process on its half and holds this process
+    on its own; `release_other()` gives the second process all of `cpus` (this
+    process has finished its chain); `restore()` gives this process's threads
+    their own affinities back (threads started since: `cpus`). Each changes the
+    threads that exist when it runs, may be called more than once, and from any
+    thread.
     """
 
     def __init__(self, cpus: frozenset):
@@ -169,7 +168,6 @@ class CpuSplit:
         self.mine, self.other = frozenset(ordered[:half]), frozenset(ordered[half:])
         self._saved = {}
         self._held = None
-        self._released = False
         self._lock = threading.Lock()
 
     @classmethod
@@ -193,41 +191,29 @@ class CpuSplit:
         """`start()`, which starts the second process, run with this thread on the
         second half: a process starts on its starter's CPUs, so it is held from its
         first instruction (its thread pools, OpenBLAS's at NumPy's import among
-        them, are made for its half). Then it is held, and this process on the
-        first half. Returns what `start()` returns (a `subprocess.Popen`)."""
+        them, are made for its half). Then this process is held on the first half.
+        Returns what `start()` returns (a `subprocess.Popen`)."""
         with self._lock:
             self._save()
             mine = self._saved.get(threading.get_native_id(), self.cpus)
             os.sched_setaffinity(0, self.other)
-        try:
-            process = start()
-        finally:
-            os.sched_setaffinity(0, mine)
-        self.hold_other(process.pid)
-        self.hold_self()
-        return process
-
-    def hold_self(self) -> None:
-        with self._lock:
-            self._save()
+            try:
+                process = start()
+            finally:
+                os.sched_setaffinity(0, mine)
+            self._held = process.pid
             _set_affinity(os.getpid(), self.mine)
-
-    def hold_other(self, pid: int) -> None:
-        with self._lock:
-            if not self._released:
-                self._held = pid
-                _set_affinity(pid, self.other)
+        return process
 
     def release_other(self) -> None:
         with self._lock:
-            self._released = True
             if self._held is not None:
                 _set_affinity(self._held, self.cpus)
                 self._held = None
 
     def restore(self) -> None:
         with self._lock:
-            self._released, self._held = True, None
+            self._held = None
             for tid in _threads(os.getpid()):
                 with contextlib.suppress(OSError):
                     os.sched_setaffinity(tid, self._saved.get(tid, self.cpus))
@@ -279,12 +265,7 @@ class RemoteChain:
                 self._process = self._cpus.spawn(start)
         except BaseException:
             os.close(read)
-            process = getattr(self, "_process", None)
-            if process is not None:  # started, then holding it failed
-                process.kill()
-                process.wait()
-            if self._cpus is not None:
-                self._cpus.restore()
+            self._restore_cpus()
             raise
         finally:
             os.close(write)
@@ -303,9 +284,12 @@ class RemoteChain:
             with contextlib.suppress(OSError):
                 self._process.stdin.close()
             self._pipe.close()
-            if self._cpus is not None:
-                self._cpus.restore()
+            self._restore_cpus()
             raise
+
+    def _restore_cpus(self):
+        if self._cpus is not None:
+            self._cpus.restore()
 
     def _listen(self):
         try:
@@ -324,9 +308,7 @@ class RemoteChain:
             self._outcome = ("failed", e, traceback.format_exc())
         finally:
             self._pipe.close()
-            # The other chain has ended: this one may use all its CPUs again.
-            if self._cpus is not None:
-                self._cpus.restore()
+            self._restore_cpus()  # the other chain has ended: all CPUs again
             if self._outcome is None or self._outcome[0] != "done":
                 self._stages.failed.set()
 
@@ -338,8 +320,7 @@ class RemoteChain:
             self._cpus.release_other()
         self._listener.join()
         code = self._process.wait()
-        if self._cpus is not None:  # again: a thread started while it restored
-            self._cpus.restore()
+        self._restore_cpus()  # again: a thread started while the listener restored
         if self._outcome is None:
             raise RuntimeError(
                 f"the process running the {self.label} ended with exit code {code} "
@@ -361,8 +342,7 @@ class RemoteChain:
             self._process.wait()
             self._listener.join()
         finally:
-            if self._cpus is not None:
-                self._cpus.restore()
+            self._restore_cpus()
 
 
 def worker_main(fd: int) -> None:
