@@ -23,10 +23,12 @@ The cost is ``sum_{k<N} x_k^T x_k + 0.01 u_k^T u_k``.
 
 - jaxcmsd: `jaxcmsd.sweep` of `AdaptiveLQR(forgetting_mode="exponential",
   redesign_every=50)` over `Scenarios(x0s, Disturbed(Switched(...), ...))` with
-  `Integrator.fixed_step()` (one diffrax Tsit5 step per sample), one chunk of all
-  scenarios (vmapped, jitted). Timed on the first call (trace, compile and run) and
-  as the best of `--repeats` later calls (run only); float64 (the headline: the
-  baseline is float64), and with `--float32` also in float32.
+  `Integrator.fixed_step()` (one Tsit5 step per sample, its stages unrolled from
+  diffrax's tableau), one chunk of all scenarios (vmapped, jitted). Timed on the
+  first call (trace, compile and run) and as the best of `--repeats` later calls
+  (run only); float64 (the headline: the baseline is float64), with
+  `Integrator.fixed_step(unroll_stages=False)` (diffrax's own `Tsit5.step`, its stage
+  loop) beside it unless `--no-diffrax-step`, and with `--float32` also in float32.
 - Baseline: the same loop as plain Python over samples with NumPy on the small
   arrays, one scenario after the other: the RLS update as above, theta by a Cholesky
   solve at each redesign, Tsit5 written out in NumPy (diffrax's coefficients, so the
@@ -291,26 +293,26 @@ def time_numpy(x0s, n_steps, npb, redesign):
 # --- jaxcmsd -------------------------------------------------------------------------
 
 
-def run_sweep(pb, n_steps):
+def run_sweep(pb, n_steps, unroll_stages=True):
     res = jc.sweep(
         pb.controller,
         jc.Scenarios(pb.x0s, pb.system),
         n_steps,
         dt=DT,
-        integrator=jc.Integrator.fixed_step(),
+        integrator=jc.Integrator.fixed_step(unroll_stages=unroll_stages),
         chunk_size=pb.x0s.shape[0],
     )
     return jax.block_until_ready(res)
 
 
-def time_jax(pb, n_steps, repeats):
+def time_jax(pb, n_steps, repeats, unroll_stages=True):
     t0 = time.perf_counter()
-    res = run_sweep(pb, n_steps)
+    res = run_sweep(pb, n_steps, unroll_stages)
     first = time.perf_counter() - t0
     warm = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = run_sweep(pb, n_steps)
+        res = run_sweep(pb, n_steps, unroll_stages)
         warm.append(time.perf_counter() - t0)
     return res, first, warm
 
@@ -345,6 +347,11 @@ def main():
     )
     parser.add_argument("--repeats", type=int, default=2, help="warm jaxcmsd runs")
     parser.add_argument("--float32", action="store_true", help="also time float32")
+    parser.add_argument(
+        "--no-diffrax-step",
+        action="store_true",
+        help="do not also time diffrax's own Tsit5 step (unroll_stages=False)",
+    )
     parser.add_argument("--json", help="write the measurements to this JSON file")
     args = parser.parse_args()
     wall0 = time.perf_counter()
@@ -364,6 +371,10 @@ def main():
     pb64 = problem(n_scen, jnp.float64)
     res64, first64, warm64 = time_jax(pb64, n_steps, args.repeats)
     jax_rows = {"float64": (res64, first64, warm64)}
+    if not args.no_diffrax_step:
+        jax_rows["float64, diffrax's step"] = time_jax(
+            pb64, n_steps, args.repeats, unroll_stages=False
+        )
     if args.float32:
         pb32 = problem(n_scen, jnp.float32)
         jax_rows["float32"] = time_jax(pb32, n_steps, args.repeats)
@@ -449,6 +460,20 @@ def main():
         )
         gap = rows["float32"]["max_relative_cost_difference_to_float64"]
         print(f"float32 vs float64 costs: max relative difference {gap:.2e}")
+    looped = "float64, diffrax's step"
+    if looped in rows:
+        d = jax_rows[looped][0]
+        rows[looped]["max_relative_cost_difference_to_unrolled"] = float(
+            np.max(np.abs(np.asarray(d.cost) - np.asarray(res64.cost))
+                   / np.abs(np.asarray(res64.cost)))
+        )  # fmt: skip
+        speedup = rows[looped]["run_s"] / rows["float64"]["run_s"]
+        rows["float64"]["speedup_over_diffrax_step"] = speedup
+        gap = rows[looped]["max_relative_cost_difference_to_unrolled"]
+        print(f"unrolled stages vs diffrax's step: {speedup:.2f}x faster to run, "
+              f"{rows[looped]['first_call_incl_compile_s']:.2f} s -> "
+              f"{rows['float64']['first_call_incl_compile_s']:.2f} s first call; "
+              f"max relative cost difference {gap:.1e}")  # fmt: skip
     h = rows["float64"]
     met = h["ratio_run"] >= TARGET
     print(
@@ -506,7 +531,8 @@ def main():
                 "Q": "I",
                 "R": "0.01 I",
             },
-            "integrator": "one Tsit5 step per sample (both sides)",
+            "integrator": "one Tsit5 step per sample (both sides; jaxcmsd's "
+            "stages unrolled, and diffrax's Tsit5.step beside it)",
             "x0": "uniform [-0.5, 0.5]^4, key(3)",
         },
         "jaxcmsd": rows,

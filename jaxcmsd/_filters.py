@@ -259,7 +259,8 @@ def extended_kalman_filter(
         isinstance(integrator.solver, diffrax.AbstractRungeKutta)
         and integrator.solver.scan_kind is None
     ):
-        # The direct step's stage loop as a plain loop: forward-mode differentiable.
+        # The direct step's stage loop as a plain loop: forward-mode differentiable
+        # (used by diffrax's step, `unroll_stages=False`; unrolled stages need none).
         solver = eqx.tree_at(lambda s: s.scan_kind, integrator.solver, "lax",
                              is_leaf=lambda x: x is None)  # fmt: skip
         integrator = integrator.replace(solver=solver)

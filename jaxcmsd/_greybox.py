@@ -808,9 +808,10 @@ def _forward_mode(integrator: Integrator) -> Integrator:
     """`integrator` made forward-mode differentiable: Jacobians are taken forwards
     (Levenberg-Marquardt, the covariance), and diffrax's default adjoint is
     reverse-mode only. A direct fixed step (`Integrator.fixed_step()`) keeps its
-    direct path with the solver's stage loop as a plain loop (what `ForwardMode`
-    would choose, without `diffeqsolve`'s overhead per interval); anything else
-    gets `diffrax.ForwardMode()`."""
+    direct path: an explicit Runge-Kutta step with unrolled stages (the default)
+    differentiates forwards as it is, and diffrax's step gets its stage loop as a
+    plain loop (what `ForwardMode` would choose, without `diffeqsolve`'s overhead
+    per interval); anything else gets `diffrax.ForwardMode()`."""
     solver = integrator.solver
     direct = (
         integrator.max_steps == 1

@@ -58,13 +58,21 @@ class Integrator(eqx.Module):
     the time and with a cheap reverse-mode gradient, which is what Monte-Carlo
     sweeps and tuning want; it is not error-controlled (measured CMSD cost gaps:
     7e-8 at ``dt = 0.1``, 4e-3 at ``dt = 0.2``), so check it against the default at
-    your sample time.
+    your sample time. Such a step of an explicit Runge-Kutta solver (Tsit5,
+    Dopri5, Dopri8, Bosh3, ...) is taken by jaxcmsd from the solver's Butcher
+    tableau with its stages unrolled (`unroll_stages`, default on): the same method
+    to rounding, ~1.4-2x faster to run, in forward and reverse mode alike, at the
+    price of one traced copy of the vector field per stage; `unroll_stages=False`
+    takes diffrax's `solver.step` (its stage loop: smaller programs, which compile
+    faster for many-stage methods such as Dopri8 under `jax.jacfwd`).
 
     **Fields:** `solver` (default `Dopri8()`); `stepsize_controller` (default
     `PIDController(rtol, atol)`); `rtol`, `atol` (default by dtype); `max_steps`;
     `adjoint` (default `RecursiveCheckpointAdjoint()`, reverse mode only: `jax.grad`;
     for forward mode, `jax.jacfwd` or optimistix's Jacobians, pass
-    `diffrax.ForwardMode()`, which `jax.grad` cannot use); `escape_radius`.
+    `diffrax.ForwardMode()`, which `jax.grad` cannot use; a direct fixed step with
+    `unroll_stages` differentiates both ways with the default); `escape_radius`;
+    `unroll_stages` (static, default `True`; used only by a direct fixed step).
     """
 
     solver: diffrax.AbstractSolver | None = None
@@ -74,16 +82,24 @@ class Integrator(eqx.Module):
     max_steps: int | None = eqx.field(static=True, default=None)
     adjoint: diffrax.AbstractAdjoint | None = None
     escape_radius: float = st.ESCAPE_RADIUS
+    unroll_stages: bool = eqx.field(static=True, default=True)
 
     @classmethod
-    def fixed_step(cls, solver=None, escape_radius: float = st.ESCAPE_RADIUS):
+    def fixed_step(
+        cls,
+        solver=None,
+        escape_radius: float = st.ESCAPE_RADIUS,
+        unroll_stages: bool = True,
+    ):
         """One fixed step of `solver` (default `diffrax.Tsit5()`) per sample
-        interval, taken directly (no adaptive loop)."""
+        interval, taken directly (no adaptive loop); an explicit Runge-Kutta
+        solver's stages unrolled unless `unroll_stages=False`."""
         return cls(
             solver=diffrax.Tsit5() if solver is None else solver,
             stepsize_controller=diffrax.ConstantStepSize(),
             max_steps=1,
             escape_radius=escape_radius,
+            unroll_stages=bool(unroll_stages),
         )
 
     def replace(self, **changes) -> "Integrator":
@@ -422,12 +438,14 @@ def zoh_scan(
     """
     solver, solve_kwargs = integrator.setup(dt.dtype)
     max_steps = 512 if integrator.max_steps is None else integrator.max_steps
+
     # Every interval is integrated over [0, dt] in local time s, and the system sees
     # t = t_k + s: the same steps (bitwise) for every interval of an autonomous
     # system, and the true time for a time-varying one.
-    term = diffrax.ODETerm(
-        lambda s, y, args: args[0].vector_field(args[2] + s, y, args[1])
-    )
+    def field(s, y, args):
+        return args[0].vector_field(args[2] + s, y, args[1])
+
+    term = diffrax.ODETerm(field)
     zero = jnp.zeros((), dt.dtype)
     # A fixed step as long as the interval is one step of the solver: taken directly,
     # without diffeqsolve's adaptive loop and its checkpointing (the same result,
@@ -439,8 +457,20 @@ def zoh_scan(
         and isinstance(solve_kwargs["stepsize_controller"], diffrax.ConstantStepSize)
         and type(solve_kwargs["adjoint"]) is diffrax.RecursiveCheckpointAdjoint
     )
+    # An explicit Runge-Kutta step is then taken from the solver's Butcher tableau,
+    # its stages a plain Python loop (`_explicit_rk_step`).
+    unrolled = (
+        one_step
+        and integrator.unroll_stages
+        and isinstance(solver, diffrax.AbstractERK)
+        and isinstance(solver.tableau, diffrax.ButcherTableau)
+    )
 
     def solve(y0, args):
+        if unrolled:
+            y1 = _explicit_rk_step(solver.tableau, field, dt, y0, args)
+            escaped = solve_kwargs["event"].cond_fn(dt, y1, args)
+            return y1, _classify(diffrax.RESULTS.successful, y1, escaped)
         if one_step:
             state = solver.init(term, zero, dt, y0, args)
             y1, _, _, _, result = solver.step(
@@ -485,6 +515,48 @@ def zoh_scan(
     if not stateful:
         return states, us, code
     return states, us, code, records, c_final
+
+
+def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
+    """One step of length `dt` from local time 0 of the explicit Runge-Kutta method
+    with Butcher `tableau`, for ``y' = field(s, y, args)``.
+
+    diffrax's `AbstractERK.step` runs the stages as a loop (a checkpointed while loop
+    by default, reverse mode only; `scan_kind="lax"` a `lax.scan`) and computes what a
+    step inside `diffeqsolve` needs: the error estimate, the dense-output stages and,
+    for an FSAL method such as Tsit5, the vector field at the new state. One fixed
+    step per sample interval needs none of them. Here the stages are a Python loop,
+    so each is its own traced call that XLA fuses with its neighbours, a stage whose
+    weight is zero everywhere it would be used is not evaluated (Tsit5: 6 evaluations
+    instead of 7), and the step differentiates in forward and reverse mode alike.
+    Same method, same increments ``k_i = dt f(t_i, y_i)``: the result equals
+    diffrax's step to rounding (~1e-16 relative in float64, tested), and is ~1.3-2x
+    faster on the CMSD's closed loops (`benchmarks/adaptive.py`)."""
+    n = tableau.num_stages
+    # Stage i is needed if the solution weighs it or a needed later stage uses it.
+    needed = [False] * n
+    for i in reversed(range(n)):
+        needed[i] = bool(tableau.b_sol[i] != 0) or any(
+            needed[j] and tableau.a_lower[j - 1][i] != 0 for j in range(i + 1, n)
+        )
+
+    def combine(coefficients, ks):
+        # Python floats: weakly typed, so the state's dtype is kept.
+        terms = [float(a) * k for a, k in zip(coefficients, ks) if a != 0]
+        return y0 + sum(terms[1:], terms[0]) if terms else y0
+
+    ks = []
+    for i in range(n):
+        if needed[i]:
+            if i == 0:
+                t_i, y_i = float(tableau.c1) * dt, y0
+            else:
+                t_i = float(tableau.c[i - 1]) * dt
+                y_i = combine(tableau.a_lower[i - 1], ks)
+            ks.append(field(t_i, y_i, args) * dt)
+        else:
+            ks.append(None)
+    return combine(tableau.b_sol, ks)
 
 
 def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator):

@@ -88,7 +88,11 @@ def test_recovers_table_one_from_thirty_percent_off(convention):
     for name, value in zip(fit.names, np.asarray(fit.values)):
         assert float(getattr(fit.system, name)) == pytest.approx(value, rel=1e-12)
     assert fit.history[0] > 1.0 and fit.history[-1] < 1e-20
-    assert np.all(np.diff(np.asarray(fit.history)) <= 1e-30)  # never worse
+    # Never worse, to rounding: a rejected step's loss is evaluated again on another
+    # path (the primal of a linearisation), which XLA may round differently (seen:
+    # 3.6e-14 on a loss of ~2, with the unrolled fixed step).
+    history = np.asarray(fit.history)
+    assert np.all(np.diff(history) <= 1e-12 * history[:-1])
     assert set(fit.stderr) == set(CMSD_FREE)
 
 

@@ -1,6 +1,7 @@
 """The plant against independent references: SciPy DOP853, the matrix exponential,
 hand-written eq. (21), and JAX's own Jacobian."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +10,7 @@ import scipy.linalg
 from helpers import cmsd_rhs_numpy, params_dict, scipy_continuous, scipy_zoh
 
 import jaxcmsd as jc
+from jaxcmsd._simulate import _explicit_rk_step
 
 PAPER_X0 = np.array([0.7, 0.0, 0.1, 0.0])
 
@@ -104,3 +106,67 @@ def test_linearisation_is_the_jacobian_at_the_origin():
     )
     np.testing.assert_allclose(a, ja, atol=1e-15)
     np.testing.assert_allclose(b, jb, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "solver",
+    [diffrax.Tsit5(), diffrax.Dopri8(), diffrax.Bosh3(), diffrax.Heun()],
+    ids=lambda s: type(s).__name__,
+)
+def test_unrolled_fixed_step_is_diffraxs_step(solver):
+    """One direct fixed step per sample with its stages unrolled (the default)
+    against diffrax's own step (`unroll_stages=False`) and, in float64,
+    `diffeqsolve`'s single step; each dtype kept."""
+    u = np.asarray(jc.paper_input(100, 0.01))
+    unrolled = jc.Integrator.fixed_step(solver)
+    for dtype, tol in ((jnp.float64, 1e-14), (jnp.float32, 1e-6)):
+        args = (jnp.asarray(PAPER_X0, dtype), jnp.asarray(u, dtype), dtype(0.01))
+        ours = jc.simulate_plant(jc.CMSDParams(), *args, integrator=unrolled)
+        assert ours.dtype == dtype
+        refs = [unrolled.replace(unroll_stages=False)]
+        if dtype == jnp.float64:
+            refs.append(unrolled.replace(max_steps=2))  # diffeqsolve, one step
+        for ref in refs:
+            want = jc.simulate_plant(jc.CMSDParams(), *args, integrator=ref)
+            np.testing.assert_allclose(ours, want, rtol=0, atol=tol)
+    # The run moves (the comparison is not vacuous), and the solvers differ.
+    assert np.ptp(np.asarray(ours[:, 0])) > 0.01
+
+
+@pytest.mark.parametrize(
+    "solver, evaluations",
+    [
+        (diffrax.Tsit5(), 6),
+        (diffrax.Dopri5(), 6),
+        (diffrax.Bosh3(), 3),
+        (diffrax.Heun(), 2),
+        (diffrax.Dopri8(), 13),
+    ],
+    ids=lambda s: type(s).__name__ if isinstance(s, diffrax.AbstractSolver) else "",
+)
+def test_unrolled_step_has_the_methods_order_and_skips_unweighted_stages(
+    solver, evaluations
+):
+    """On y' = -y one step is exp(-h) to the method's order (its stability
+    function is exp's Taylor polynomial there, a closed form); an FSAL method's last
+    stage (weight zero) is not evaluated; float32 stays float32."""
+    order = solver.order(None)
+    errors = []
+    for h in (0.2, 0.1):
+        calls = []
+
+        def field(t, y, args):
+            calls.append(t)
+            return -y
+
+        y1 = _explicit_rk_step(solver.tableau, field, jnp.float64(h), jnp.ones(1), None)
+        assert len(calls) == evaluations
+        errors.append(abs(float(y1[0]) - np.exp(-h)))
+        # The local error is C h^(p+1) with C <= 1/(p+1)! for these methods.
+        assert errors[-1] <= h ** (order + 1), (h, float(y1[0]))
+    # Halving h divides it by ~2^(p+1) (Dopri8's is at rounding already).
+    if order < 8:
+        assert 0.7 < errors[0] / errors[1] / 2 ** (order + 1) < 1.4, errors
+    y32 = _explicit_rk_step(solver.tableau, lambda t, y, a: -y, jnp.float32(0.1),
+                            jnp.ones(2, jnp.float32), None)  # fmt: skip
+    assert y32.dtype == jnp.float32

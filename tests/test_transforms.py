@@ -120,6 +120,10 @@ def test_forward_mode_with_the_forward_adjoint_equals_reverse_mode_and_differenc
         lambda h: _closed_loop_cost(k1 + h * e, _FORWARD), 0.0, 1e-6
     )
     np.testing.assert_allclose(forward[0, 2], diff, rtol=1e-6)
+    # A direct fixed step with its stages unrolled (the default) differentiates
+    # forwards with the default adjoint too.
+    unrolled = jax.jacfwd(_closed_loop_cost)(k1, jc.Integrator.fixed_step())
+    np.testing.assert_allclose(unrolled, reverse, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -128,12 +132,14 @@ def test_forward_mode_with_the_forward_adjoint_equals_reverse_mode_and_differenc
 def test_forward_mode_through_the_reverse_only_default_names_the_fix(entry):
     plant = jc.CMSDParams.paper("table3")
     k1 = jnp.asarray(K1)
+    # diffrax's own fixed step (its stage loop is reverse-mode only), and below the
+    # adaptive default.
+    looped = jc.Integrator.fixed_step(unroll_stages=False)
     calls = {
         "simulate_plant": lambda s: jc.simulate_plant(
-            plant, s * X0, U[:5], DT, integrator=jc.Integrator.fixed_step())[-1, 0],
+            plant, s * X0, U[:5], DT, integrator=looped)[-1, 0],
         "rollout_plant": lambda s: jc.rollout_plant(
-            plant, jc.LinearController(s * k1), X0, 5, DT,
-            integrator=jc.Integrator.fixed_step()).cost,
+            plant, jc.LinearController(s * k1), X0, 5, DT, integrator=looped).cost,
         "closed_loop_runs": lambda s: _closed_loop_cost(s * k1, None),
     }  # fmt: skip
     with pytest.raises(TypeError, match=entry) as info:

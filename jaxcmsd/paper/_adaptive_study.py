@@ -6,7 +6,6 @@ study returns a typed result; `to_json()` gives its section of ``report.json``."
 import dataclasses
 import functools
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -434,9 +433,9 @@ def _tuned_law(p):
     )  # fmt: skip
 
 
-#: One Tsit5 step per sample, its stages in a plain `lax.scan` (diffrax's default
-#: loop is reverse-mode only), so that the tuning can use forward mode.
-_TUNING_INTEGRATOR = jc.Integrator.fixed_step(diffrax.Tsit5(scan_kind="lax"))
+#: One Tsit5 step per sample, its stages unrolled (the default of a fixed step),
+#: which forward mode differentiates: the tuning takes its gradient forwards.
+_TUNING_INTEGRATOR = jc.Integrator.fixed_step()
 
 
 def _tuning_objective(p, sc):

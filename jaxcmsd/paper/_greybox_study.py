@@ -31,7 +31,11 @@ _Z95 = 1.959964
 #: interval. The data come from the default adaptive integrator; at Te = 0.01 s one
 #: eighth-order step reproduces them to rounding (the recovery errors, ~1e-14, show
 #: it) and compiles about 3x faster than the adaptive loop (13 s against 4 s here).
-_STEP = jc.Integrator.fixed_step(diffrax.Dopri8())
+#: diffrax's step (its stage loop), not the unrolled stages: 13 unrolled copies of
+#: the plant under the fits' forward-mode Jacobians and the coverage vmap compile
+#: for longer than they save (the study alone, cold: 22.5-25.8 s with the loop,
+#: 30.2-30.8 s unrolled, 2026-12-24).
+_STEP = jc.Integrator.fixed_step(diffrax.Dopri8(), unroll_stages=False)
 
 
 def _values(params: CMSDParams) -> np.ndarray:
