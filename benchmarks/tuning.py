@@ -80,6 +80,10 @@ def tuning_step(n_states, repeats):
         return best, compile_s, float(value)
 
     fast, fast_compile, fast_value = step(jc.Integrator.fixed_step())
+    # The same fixed step by diffrax's own `Tsit5.step` (its stage loop).
+    looped, looped_compile, looped_value = step(
+        jc.Integrator.fixed_step(unroll_stages=False)
+    )
     # The default integrator: adaptive Dopri8 (rtol 1e-10, atol 1e-12 in float64).
     slow, slow_compile, slow_value = step(jc.Integrator())
     # A whole tune_qr iteration, held-out evaluation included.
@@ -103,6 +107,11 @@ def tuning_step(n_states, repeats):
         "step_s_adaptive_dopri8": slow,
         "compile_s_adaptive_dopri8": slow_compile,
         "speedup_vs_adaptive": slow / fast,
+        "step_s_fixed_tsit5_diffrax_step": looped,
+        "compile_s_fixed_tsit5_diffrax_step": looped_compile,
+        "speedup_vs_diffrax_step": looped / fast,
+        "relative_value_difference_to_diffrax_step": abs(fast_value - looped_value)
+        / abs(looped_value),
         "relative_value_difference": abs(fast_value - slow_value) / abs(slow_value),
         "tune_qr_iteration_s_with_1024_held_out": per_iteration,
     }
@@ -170,6 +179,11 @@ def main():
         f"{a['step_s_adaptive_dopri8']:.3f} s (compile "
         f"{a['compile_s_adaptive_dopri8']:.1f} s): {a['speedup_vs_adaptive']:.1f}x; "
         f"values differ by {a['relative_value_difference']:.1e} relative"
+        f"\n    the fixed step by diffrax's Tsit5.step (unroll_stages=False) "
+        f"{a['step_s_fixed_tsit5_diffrax_step']:.3f} s (compile "
+        f"{a['compile_s_fixed_tsit5_diffrax_step']:.1f} s): unrolled stages "
+        f"{a['speedup_vs_diffrax_step']:.2f}x faster, values differ by "
+        f"{a['relative_value_difference_to_diffrax_step']:.1e}"
         f"\n    one tune_qr iteration incl. 1024 held-out states: "
         f"{a['tune_qr_iteration_s_with_1024_held_out']:.3f} s   (target: step <= 1 s)"
     )

@@ -530,8 +530,9 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
     weight is zero everywhere it would be used is not evaluated (Tsit5: 6 evaluations
     instead of 7), and the step differentiates in forward and reverse mode alike.
     Same method, same increments ``k_i = dt f(t_i, y_i)``: the result equals
-    diffrax's step to rounding (~1e-16 relative in float64, tested), and is ~1.3-2x
-    faster on the CMSD's closed loops (`benchmarks/adaptive.py`)."""
+    diffrax's step to rounding (1e-14 absolute on the CMSD in float64, tested), and
+    is 1.1-1.5x faster to run on the CMSD's closed loops and their gradients
+    (`benchmarks/adaptive.py`, `benchmarks/tuning.py`)."""
     n = tableau.num_stages
     # Stage i is needed if the solution weighs it or a needed later stage uses it.
     needed = [False] * n
