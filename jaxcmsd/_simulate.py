@@ -4,7 +4,8 @@ Two forms share one implementation of the solver, the escape test and the status
 
 - **Sampled inputs, zero-order hold.** ``u`` has shape ``(N, m)`` and ``u[k]`` is
   held on ``[k dt, (k+1) dt)``. Each sample interval is its own
-  `diffrax.diffeqsolve`, chained by `lax.scan`. The solver therefore never steps
+  `diffrax.diffeqsolve` (one fixed step: that step, taken directly), chained by
+  `lax.scan`. The solver therefore never steps
   across an input switch, and nothing has to decide which side of a switching instant
   a stage evaluation falls on (the failure mode of a searchsorted-based ZOH control,
   diffrax issue #766): the switching instants are handled exactly by construction.
@@ -61,8 +62,10 @@ class Integrator(eqx.Module):
     your sample time. Such a step of an explicit Runge-Kutta solver (Tsit5,
     Dopri5, Dopri8, Bosh3, ...) is taken by jaxcmsd from the solver's Butcher
     tableau with its stages unrolled (`unroll_stages`, default on): the same method
-    to rounding, ~1.4-2x faster to run, in forward and reverse mode alike, at the
-    price of one traced copy of the vector field per stage; `unroll_stages=False`
+    to rounding, 1.1-1.5x faster to run (measured against diffrax's step in the same
+    runs of `benchmarks/adaptive.py` and `benchmarks/tuning.py`), differentiable in
+    forward and reverse mode alike, at the price of one traced copy of the vector
+    field per stage; `unroll_stages=False`
     takes diffrax's `solver.step` (its stage loop: smaller programs, which compile
     faster for many-stage methods such as Dopri8 under `jax.jacfwd`).
 
@@ -136,8 +139,30 @@ class Integrator(eqx.Module):
 _JVP_OF_CUSTOM_VJP = "can't apply forward-mode autodiff (jvp) to a custom_vjp function"
 
 
+def unrolled_step(integrator: Integrator) -> bool:
+    """Whether `integrator` takes each sample interval as one step of an explicit
+    Runge-Kutta method with its stages unrolled (`_explicit_rk_step`): a direct fixed
+    step (one step, constant step size, the default adjoint) of a diffrax explicit
+    solver with a plain Butcher tableau whose step is diffrax's own (a subclass that
+    overrides `init`, `step` or `func` keeps its step), and `unroll_stages`."""
+    solver = integrator.solver
+    return (
+        integrator.unroll_stages
+        and integrator.max_steps == 1
+        and isinstance(integrator.stepsize_controller, diffrax.ConstantStepSize)
+        and type(integrator.setup_adjoint()) is diffrax.RecursiveCheckpointAdjoint
+        and isinstance(solver, diffrax.AbstractERK)
+        and isinstance(solver.tableau, diffrax.ButcherTableau)
+        and not solver.tableau.implicit
+        and all(
+            getattr(type(solver), name) is getattr(diffrax.AbstractRungeKutta, name)
+            for name in ("init", "step", "func")
+        )
+    )
+
+
 @contextlib.contextmanager
-def forward_mode_hint(integrator: Integrator, what: str):
+def forward_mode_hint(integrator: Integrator, what: str, sampled: bool = True):
     """Re-raise JAX's bare error for `jax.jacfwd` / `jax.jvp` through a plant
     integrated with a reverse-mode-only adjoint (diffrax's `RecursiveCheckpointAdjoint`,
     the default, or `BacksolveAdjoint`) as one that names the `integrator` argument and
@@ -150,7 +175,9 @@ def forward_mode_hint(integrator: Integrator, what: str):
     transformation is applied to a function that calls the library (``jax.jacfwd(f)``,
     ``jax.jvp(f, ...)``). Under ``jax.jit`` around the transformation, or
     ``jax.jacfwd(jax.jit(f))``, JAX raises it later, outside the library, and its own
-    message stays (README, "Gradients")."""
+    message stays (README, "Gradients"). Nor with sampled inputs (`sampled`) taken
+    as unrolled steps (`unrolled_step`): they differentiate forwards as they are, so
+    the custom_vjp at fault is elsewhere."""
     try:
         yield
     except TypeError as err:
@@ -158,7 +185,11 @@ def forward_mode_hint(integrator: Integrator, what: str):
         reverse_only = isinstance(
             adjoint, (diffrax.RecursiveCheckpointAdjoint, diffrax.BacksolveAdjoint)
         )
-        if _JVP_OF_CUSTOM_VJP not in str(err) or not reverse_only:
+        if (
+            _JVP_OF_CUSTOM_VJP not in str(err)
+            or not reverse_only
+            or (sampled and unrolled_step(integrator))
+        ):
             raise
         raise TypeError(
             f"{what}: forward-mode differentiation (jax.jacfwd, jax.jvp, or a "
@@ -364,7 +395,7 @@ def simulate_plant(
         escape_radius=escape_radius,
         adjoint=adjoint,
     )
-    with forward_mode_hint(integrator, "simulate_plant"):
+    with forward_mode_hint(integrator, "simulate_plant", sampled=not callable(u)):
         return _simulate_plant(system, x0, u, dt, ts, integrator, bool(return_status))
 
 
@@ -459,12 +490,7 @@ def zoh_scan(
     )
     # An explicit Runge-Kutta step is then taken from the solver's Butcher tableau,
     # its stages a plain Python loop (`_explicit_rk_step`).
-    unrolled = (
-        one_step
-        and integrator.unroll_stages
-        and isinstance(solver, diffrax.AbstractERK)
-        and isinstance(solver.tableau, diffrax.ButcherTableau)
-    )
+    unrolled = one_step and unrolled_step(integrator)
 
     def solve(y0, args):
         if unrolled:

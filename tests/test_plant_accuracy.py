@@ -170,3 +170,24 @@ def test_unrolled_step_has_the_methods_order_and_skips_unweighted_stages(
     y32 = _explicit_rk_step(solver.tableau, lambda t, y, a: -y, jnp.float32(0.1),
                             jnp.ones(2, jnp.float32), None)  # fmt: skip
     assert y32.dtype == jnp.float32
+
+
+class _CountingTsit5(diffrax.Tsit5):
+    """A user's solver whose own `step` must be the one taken."""
+
+    def step(self, *args, **kwargs):
+        _CALLS.append("step")
+        return super().step(*args, **kwargs)
+
+
+_CALLS = []
+
+
+def test_a_solver_with_its_own_step_keeps_it():
+    u = jnp.zeros((3, 2))
+    own = jc.Integrator.fixed_step(_CountingTsit5())
+    mine = jc.simulate_plant(jc.CMSDParams(), PAPER_X0, u, 0.01, integrator=own)
+    assert _CALLS  # traced through the subclass's step, not the unrolled stages
+    fixed = jc.Integrator.fixed_step()
+    plain = jc.simulate_plant(jc.CMSDParams(), PAPER_X0, u, 0.01, integrator=fixed)
+    np.testing.assert_allclose(mine, plain, rtol=0, atol=1e-15)

@@ -172,3 +172,11 @@ def test_forward_mode_error_of_another_custom_vjp_is_not_blamed_on_the_integrato
     with pytest.raises(TypeError, match="custom_vjp") as info:
         jax.jacfwd(cost)(1.0)
     assert "rollout_plant" not in str(info.value)
+    # Nor with the default adjoint when the fixed step's stages are unrolled (they
+    # differentiate forwards): here too the controller is at fault.
+    fixed = jc.Integrator.fixed_step()
+    with pytest.raises(TypeError, match="custom_vjp") as info:
+        jax.jacfwd(lambda s: jc.rollout_plant(
+            plant, lambda x: -(s * k1) @ _reverse_only(x), X0, 5, DT,
+            integrator=fixed).cost)(1.0)  # fmt: skip
+    assert "rollout_plant" not in str(info.value)
