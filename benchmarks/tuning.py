@@ -64,7 +64,7 @@ def tuning_step(n_states, repeats):
     objective = jc.settling_cost(paper.TE)
     w = jc.DiagonalWeights.paper()
 
-    def step(integrator):
+    def step(integrator, memory=False):
         def loss(w):
             ctrl, _ = design.from_weights(w)
             runs = jc.closed_loop_runs(
@@ -77,12 +77,17 @@ def tuning_step(n_states, repeats):
         jax.block_until_ready(f(w))
         compile_s = time.perf_counter() - t0
         best, (value, _) = best_of(lambda: f(w), repeats)
-        return best, compile_s, float(value)
+        if not memory:
+            return best, compile_s, float(value)
+        # XLA's temporary buffers of the compiled value and gradient (one more
+        # compile, outside the timings).
+        temp = f.lower(w).compile().memory_analysis().temp_size_in_bytes
+        return best, compile_s, float(value), temp / 2**20
 
-    fast, fast_compile, fast_value = step(jc.Integrator.fixed_step())
+    fast, fast_compile, fast_value, fast_mb = step(jc.Integrator.fixed_step(), True)
     # The same fixed step by diffrax's own `Tsit5.step` (its stage loop).
-    looped, looped_compile, looped_value = step(
-        jc.Integrator.fixed_step(unroll_stages=False)
+    looped, looped_compile, looped_value, looped_mb = step(
+        jc.Integrator.fixed_step(unroll_stages=False), True
     )
     # The default integrator: adaptive Dopri8 (rtol 1e-10, atol 1e-12 in float64).
     slow, slow_compile, slow_value = step(jc.Integrator())
@@ -110,6 +115,8 @@ def tuning_step(n_states, repeats):
         "step_s_fixed_tsit5_diffrax_step": looped,
         "compile_s_fixed_tsit5_diffrax_step": looped_compile,
         "speedup_vs_diffrax_step": looped / fast,
+        "temp_mb_fixed_tsit5": fast_mb,
+        "temp_mb_fixed_tsit5_diffrax_step": looped_mb,
         "relative_value_difference_to_diffrax_step": abs(fast_value - looped_value)
         / abs(looped_value),
         "relative_value_difference": abs(fast_value - slow_value) / abs(slow_value),
@@ -183,7 +190,9 @@ def main():
         f"{a['step_s_fixed_tsit5_diffrax_step']:.3f} s (compile "
         f"{a['compile_s_fixed_tsit5_diffrax_step']:.1f} s): unrolled stages "
         f"{a['speedup_vs_diffrax_step']:.2f}x faster, values differ by "
-        f"{a['relative_value_difference_to_diffrax_step']:.1e}"
+        f"{a['relative_value_difference_to_diffrax_step']:.1e}; XLA temporary "
+        f"buffers {a['temp_mb_fixed_tsit5']:.1f} MB unrolled, "
+        f"{a['temp_mb_fixed_tsit5_diffrax_step']:.1f} MB diffrax's step"
         f"\n    one tune_qr iteration incl. 1024 held-out states: "
         f"{a['tune_qr_iteration_s_with_1024_held_out']:.3f} s   (target: step <= 1 s)"
     )

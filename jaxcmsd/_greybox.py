@@ -56,7 +56,7 @@ from jax import lax
 from . import _status as st
 from ._custom_types import all_finite, is_concrete
 from ._data import Dataset, IODataset
-from ._simulate import Integrator, simulate_plant
+from ._simulate import Integrator, direct_step, simulate_plant
 from ._system import AbstractSystem, as_parameters, get_param, replace_params
 
 __all__ = [
@@ -813,16 +813,7 @@ def _forward_mode(integrator: Integrator) -> Integrator:
     plain loop (what `ForwardMode` would choose, without `diffeqsolve`'s overhead
     per interval); anything else gets `diffrax.ForwardMode()`."""
     solver = integrator.solver
-    direct = (
-        integrator.max_steps == 1
-        and isinstance(integrator.stepsize_controller, diffrax.ConstantStepSize)
-        and (
-            integrator.adjoint is None
-            or type(integrator.adjoint) is diffrax.RecursiveCheckpointAdjoint
-        )
-        and isinstance(solver, diffrax.AbstractRungeKutta)
-    )
-    if direct:
+    if direct_step(integrator) and isinstance(solver, diffrax.AbstractRungeKutta):
         if solver.scan_kind is None:
             solver = eqx.tree_at(
                 lambda s: s.scan_kind, solver, "lax", is_leaf=lambda x: x is None

@@ -5,10 +5,10 @@ Two forms share one implementation of the solver, the escape test and the status
 - **Sampled inputs, zero-order hold.** ``u`` has shape ``(N, m)`` and ``u[k]`` is
   held on ``[k dt, (k+1) dt)``. Each sample interval is its own
   `diffrax.diffeqsolve` (one fixed step: that step, taken directly), chained by
-  `lax.scan`. The solver therefore never steps
-  across an input switch, and nothing has to decide which side of a switching instant
-  a stage evaluation falls on (the failure mode of a searchsorted-based ZOH control,
-  diffrax issue #766): the switching instants are handled exactly by construction.
+  `lax.scan`. The solver therefore never steps across an input switch, and nothing
+  has to decide which side of a switching instant a stage evaluation falls on (the
+  failure mode of a searchsorted-based ZOH control, diffrax issue #766): the
+  switching instants are handled exactly by construction.
 - **Continuous forcing.** ``u`` is a function ``t -> (m,)`` (e.g. ``F cos(w t)``) and
   the states are returned at the requested times ``ts``; one solve, dense output.
 
@@ -65,9 +65,9 @@ class Integrator(eqx.Module):
     to rounding, 1.1-1.5x faster to run (measured against diffrax's step in the same
     runs of `benchmarks/adaptive.py` and `benchmarks/tuning.py`), differentiable in
     forward and reverse mode alike, at the price of one traced copy of the vector
-    field per stage; `unroll_stages=False`
-    takes diffrax's `solver.step` (its stage loop: smaller programs, which compile
-    faster for many-stage methods such as Dopri8 under `jax.jacfwd`).
+    field per stage; `unroll_stages=False` takes diffrax's `solver.step` (its stage
+    loop: smaller programs, which compile faster for many-stage methods such as
+    Dopri8 under `jax.jacfwd`).
 
     **Fields:** `solver` (default `Dopri8()`); `stepsize_controller` (default
     `PIDController(rtol, atol)`); `rtol`, `atol` (default by dtype); `max_steps`;
@@ -139,18 +139,28 @@ class Integrator(eqx.Module):
 _JVP_OF_CUSTOM_VJP = "can't apply forward-mode autodiff (jvp) to a custom_vjp function"
 
 
+def direct_step(integrator: Integrator) -> bool:
+    """Whether `integrator` takes each sample interval as one step of its solver,
+    directly (without `diffeqsolve`): one step, a constant step size and the default
+    adjoint (the step is then differentiated as `RecursiveCheckpointAdjoint` would
+    differentiate one step)."""
+    return (
+        integrator.max_steps == 1
+        and isinstance(integrator.stepsize_controller, diffrax.ConstantStepSize)
+        and type(integrator.setup_adjoint()) is diffrax.RecursiveCheckpointAdjoint
+    )
+
+
 def unrolled_step(integrator: Integrator) -> bool:
     """Whether `integrator` takes each sample interval as one step of an explicit
-    Runge-Kutta method with its stages unrolled (`_explicit_rk_step`): a direct fixed
-    step (one step, constant step size, the default adjoint) of a diffrax explicit
-    solver with a plain Butcher tableau whose step is diffrax's own (a subclass that
-    overrides `init`, `step` or `func` keeps its step), and `unroll_stages`."""
+    Runge-Kutta method with its stages unrolled (`_explicit_rk_step`): a direct step
+    (`direct_step`) of a diffrax explicit solver with a plain Butcher tableau whose
+    step is diffrax's own (a subclass that overrides `init`, `step` or `func` keeps
+    its step), and `unroll_stages`."""
     solver = integrator.solver
     return (
         integrator.unroll_stages
-        and integrator.max_steps == 1
-        and isinstance(integrator.stepsize_controller, diffrax.ConstantStepSize)
-        and type(integrator.setup_adjoint()) is diffrax.RecursiveCheckpointAdjoint
+        and direct_step(integrator)
         and isinstance(solver, diffrax.AbstractERK)
         and isinstance(solver.tableau, diffrax.ButcherTableau)
         and not solver.tableau.implicit
@@ -481,16 +491,10 @@ def zoh_scan(
     # A fixed step as long as the interval is one step of the solver: taken directly,
     # without diffeqsolve's adaptive loop and its checkpointing (the same result,
     # tested; ~3x cheaper forward and backward, what Monte-Carlo tuning needs).
-    # (Only with the default adjoint: the step is then differentiated directly, which
-    # is what RecursiveCheckpointAdjoint would do with one step.)
-    one_step = (
-        max_steps == 1
-        and isinstance(solve_kwargs["stepsize_controller"], diffrax.ConstantStepSize)
-        and type(solve_kwargs["adjoint"]) is diffrax.RecursiveCheckpointAdjoint
-    )
+    one_step = direct_step(integrator)
     # An explicit Runge-Kutta step is then taken from the solver's Butcher tableau,
     # its stages a plain Python loop (`_explicit_rk_step`).
-    unrolled = one_step and unrolled_step(integrator)
+    unrolled = unrolled_step(integrator)
 
     def solve(y0, args):
         if unrolled:

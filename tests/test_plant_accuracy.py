@@ -129,7 +129,7 @@ def test_unrolled_fixed_step_is_diffraxs_step(solver):
         for ref in refs:
             want = jc.simulate_plant(jc.CMSDParams(), *args, integrator=ref)
             np.testing.assert_allclose(ours, want, rtol=0, atol=tol)
-    # The run moves (the comparison is not vacuous), and the solvers differ.
+    # The run moves: the comparison is not vacuous.
     assert np.ptp(np.asarray(ours[:, 0])) > 0.01
 
 
@@ -184,6 +184,7 @@ _CALLS = []
 
 
 def test_a_solver_with_its_own_step_keeps_it():
+    _CALLS.clear()
     u = jnp.zeros((3, 2))
     own = jc.Integrator.fixed_step(_CountingTsit5())
     mine = jc.simulate_plant(jc.CMSDParams(), PAPER_X0, u, 0.01, integrator=own)
