@@ -43,7 +43,7 @@ from jax import lax
 from ._controllers import AbstractDynamicController, check_u_max
 from ._custom_types import is_concrete
 from ._dare import sym
-from ._linalg import cho_solve, cholesky, solve
+from ._linalg import cho_solve, cholesky, inner, matmul, matvec, solve
 from ._rls import RecursiveLeastSquares
 
 
@@ -65,7 +65,7 @@ def _stein(ac, w, doublings: int):
 
     def double(carry, _):
         p, f, finite = carry
-        p_new, f_new = p + _mm(_mm(f.T, p), f), _mm(f, f)
+        p_new, f_new = p + matmul(matmul(f.T, p), f), matmul(f, f)
         ok_p, ok_f = jnp.all(jnp.isfinite(p_new)), jnp.all(jnp.isfinite(f_new))
         p = jnp.where(ok_p, p_new, 0)
         f = jnp.where(ok_f, f_new, 0)
@@ -76,13 +76,6 @@ def _stein(ac, w, doublings: int):
     )
     stable = finite & (jnp.sqrt(jnp.sum(f * f)) < 1)
     return sym(p), stable
-
-
-def _mm(a, b):
-    """``a @ b`` as a broadcast product and a sum: for the 4 x 4 products of the
-    doubling, batched by `vmap`, XLA fuses these where it would loop over small dots
-    (measured 2.4x faster for the whole adaptive loop)."""
-    return jnp.sum(a[:, :, None] * b[None, :, :], axis=1)
 
 
 def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
@@ -133,16 +126,19 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
     a, b, q, r, k = (v.astype(dtype) for v in (a, b, q, r, k))
     # Every gain of the iteration must stabilise (Hewer's theorem needs it of the
     # first; a step from one that does not is no Newton step at all).
+    # The small products are `matmul`'s fused sums (see `_stein`).
+    mm = matmul
     stable = jnp.ones((), bool)
     for _ in range(steps):
-        x, stable_k = _stein(a - b @ k, q + k.T @ r @ k, doublings)
+        x, stable_k = _stein(a - mm(b, k), q + mm(mm(k.T, r), k), doublings)
         stable = stable & stable_k
-        bx = b.T @ x
-        k = solve(sym(r + bx @ b), bx @ a)
-    x, stable_k = _stein(a - b @ k, q + k.T @ r @ k, doublings)
+        bx = mm(b.T, x)
+        k = solve(sym(r + mm(bx, b)), mm(bx, a))
+    x, stable_k = _stein(a - mm(b, k), q + mm(mm(k.T, r), k), doublings)
     stable = stable & stable_k
-    bx = b.T @ x
-    resid = a.T @ x @ a - (bx @ a).T @ solve(sym(r + bx @ b), bx @ a) + q - x
+    bx = mm(b.T, x)
+    bxa = mm(bx, a)
+    resid = mm(mm(a.T, x), a) - mm(bxa.T, solve(sym(r + mm(bx, b)), bxa)) + q - x
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
     finite = jnp.all(jnp.isfinite(k)) & jnp.all(jnp.isfinite(resid))
     size = jnp.max(jnp.abs(x))
@@ -307,7 +303,7 @@ class AdaptiveLQR(AbstractDynamicController):
         # freezes the update.
         psi = state.last_regressor
         updated = self._rls().update(state.rls, psi, x)
-        excited = (k > 0) & (jnp.sqrt(psi @ psi) >= self.min_excitation)
+        excited = (k > 0) & (jnp.sqrt(inner(psi, psi)) >= self.min_excitation)
         rls = jax.tree.map(lambda a, b: jnp.where(excited, a, b), updated, state.rls)
         state = AdaptiveState(
             rls, state.gain, psi, state.frozen + ((k > 0) & ~excited), state.rejected
@@ -315,8 +311,9 @@ class AdaptiveLQR(AbstractDynamicController):
         # 2. The redesign, on the samples k = M, 2M, ... (a real branch under vmap).
         due = (k > 0) & (k % self.redesign_every == 0)
         state = lax.cond(due, lambda s: self._redesign(s), lambda s: s, state)
-        # 3. The input.
-        u = -state.gain @ x
+        # 3. The input (`matvec`: under vmap the gain is batched, and a batched
+        # matrix-vector dot of this size is a slow loop on XLA:CPU).
+        u = -matvec(state.gain, x)
         if self.key is not None:
             sign = jax.random.rademacher(
                 jax.random.fold_in(self.key, k), (self.n_inputs,), dtype

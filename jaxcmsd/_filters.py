@@ -182,9 +182,9 @@ class _PlantStep(eqx.Module):
     def transition(self, x, u, k):
         # Interval k from its own start, t = k dt: a time-varying system (`Switched`,
         # `Disturbed`) sees its true time, as in `simulate_plant`.
-        xs, _, code = zoh_scan(self.system, x, self.dt, self.integrator,
-                               lambda _, u_k: u_k, u[None], k0=k)  # fmt: skip
-        return xs[1], code
+        run = zoh_scan(self.system, x, self.dt, self.integrator,
+                       lambda _, u_k: u_k, u[None], k0=k)  # fmt: skip
+        return run.final_state, run.code
 
     def __call__(self, x, p, u, k):
         x_pred, code = self.transition(x, u, k)

@@ -38,6 +38,55 @@ def matmul(a, b):
     return sum(a[..., :, i, None] * b[..., None, i, :] for i in range(k))
 
 
+def matvec(a, v):
+    """``a @ v`` for `a` `(..., m, n)` and `v` `(..., n)`; for at most
+    `_FUSED_MATMUL_UP_TO` columns, a sum of scaled columns. Under `vmap` with a batched
+    `a` (an adaptive law's gain) a matrix-vector dot is a batched dot, and XLA:CPU
+    loops over such tiny dots; a reduction over the short axis is no better (measured:
+    a quadratic form per sample in a 3000-step scan over 1024 states took 33-59 ms as
+    an einsum, 52-90 ms as products and a `jnp.sum`, 5.5-5.8 ms as these sums)."""
+    a, v = jnp.asarray(a), jnp.asarray(v)
+    n = a.shape[-1]
+    if n > _FUSED_MATMUL_UP_TO or a.ndim < 2 or v.ndim < 1:
+        return jnp.einsum("...ij,...j->...i", a, v)
+    return sum(a[..., :, j] * v[..., j, None] for j in range(n))
+
+
+def max_abs(v):
+    """``max_i |v_i|`` over a vector `v` `(n,)` (any array: over all its elements);
+    for at most `_FUSED_MATMUL_UP_TO` elements a chain of elementwise maxima (see
+    `matvec`: under `vmap` XLA:CPU ran the reduction of a sampled loop's escape check
+    as a library call of ~20 us per sample for 1024 states of 4). NaN propagates, as
+    in `jnp.max`."""
+    v = jnp.asarray(v)
+    if v.ndim != 1 or v.shape[0] > _FUSED_MATMUL_UP_TO or v.shape[0] == 0:
+        return jnp.max(jnp.abs(v))
+    out = jnp.abs(v[0])
+    for i in range(1, v.shape[0]):
+        out = jnp.maximum(out, jnp.abs(v[i]))
+    return out
+
+
+def inner(v, w):
+    """``sum_i v_i w_i`` over the last axis; for at most `_FUSED_MATMUL_UP_TO` terms
+    written out (see `matvec`)."""
+    v, w = jnp.asarray(v), jnp.asarray(w)
+    n = v.shape[-1]
+    if n > _FUSED_MATMUL_UP_TO:
+        return jnp.sum(v * w, axis=-1)
+    return sum(v[..., i] * w[..., i] for i in range(n))
+
+
+def quadratic_form(v, w):
+    """``v^T w v`` for `v` `(..., n)` and `w` `(..., n, n)`, by `matvec` and a sum
+    over the short axis written out (see `matvec`)."""
+    v, w = jnp.asarray(v), jnp.asarray(w)
+    n = v.shape[-1]
+    if n > _FUSED_MATMUL_UP_TO:
+        return jnp.einsum("...i,...ij,...j->...", v, w, v)
+    return inner(v, matvec(w, v))
+
+
 def cholesky(a: Float[Array, "*batch n n"]) -> Float[Array, "*batch n n"]:
     """Lower Cholesky factor ``L`` with ``a = L L^T``, as `jnp.linalg.cholesky`.
 

@@ -17,6 +17,7 @@ from jax import lax
 from . import _status as st
 from ._controllers import AbstractDynamicController, design_status
 from ._custom_types import check_fits
+from ._linalg import quadratic_form
 from ._model import PolynomialModel
 from ._simulate import (
     Integrator,
@@ -93,14 +94,18 @@ def check_weights(q, r, n: int, m: int, dtype):
 
 
 def _stage_cost(x, u, q, r):
-    """``x^T Q x + u^T R u`` for `x` `(..., n)`, `u` `(..., m)`."""
-    return jnp.einsum("...i,ij,...j->...", x, q, x) + jnp.einsum(
-        "...i,ij,...j->...", u, r, u
-    )
+    """``x^T Q x + u^T R u`` for `x` `(n,)`, `u` `(m,)`: as sums written out
+    (`jaxcmsd._linalg.quadratic_form`; an einsum under `vmap` is a batched dot of tiny
+    matrices, which XLA:CPU runs as a slow loop)."""
+    return quadratic_form(x, q) + quadratic_form(u, r)
 
 
-def _finish(states, inputs, code, cost, tol, records=None, controller_state=None):
-    unsettled = jnp.max(jnp.abs(states[-1])) > tol
+def _finish(states, inputs, code, cost, tol, records=None, controller_state=None,
+            final=None):  # fmt: skip
+    # `final` (``states[-1]``, from the scan's carry): a caller that keeps only the
+    # summaries then does not need the stacked states.
+    final = states[-1] if final is None else final
+    unsettled = jnp.max(jnp.abs(final)) > tol
     code = jnp.where((code == st.SUCCESS) & unsettled, st.NOT_CONVERGED, code)
     return Rollout(
         states, inputs, cost, code.astype(jnp.int32), records, controller_state
@@ -184,6 +189,12 @@ def rollout_model(
     weights `Q`, `R` that are not finite, symmetric and positive semi-definite
     (under `jit`, traced weights get an `eqx.error_if` on the cost instead).
     """
+    return model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius)[0]
+
+
+def model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius):
+    """`rollout_model` (its arguments positional), and the final state from the
+    scan's carry: `(Rollout, X_N)` (a sweep's summaries need no trajectory)."""
     check_steps(n_steps)
     x0 = check_state(x0, model.n)
     dtype = float_dtype(x0, model.B[0], name="rollout_model")
@@ -211,8 +222,9 @@ def rollout_model(
         return (x_next, code, cost), (x_next, u)
 
     init = (x0, design_status(controller), jnp.zeros((), dtype))
-    (_, code, cost), (xs, us) = lax.scan(body, init, None, length=n_steps)
-    return _finish(jnp.concatenate([x0[None], xs]), us, code, cost, tol)
+    (x_final, code, cost), (xs, us) = lax.scan(body, init, None, length=n_steps)
+    states = jnp.concatenate([x0[None], xs])
+    return _finish(states, us, code, cost, tol, final=x_final), x_final
 
 
 def rollout_plant(
@@ -269,6 +281,14 @@ def rollout_plant(
 
 def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
     """`rollout_plant` with its arguments resolved (the form vmapped by sweeps)."""
+    return plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator)[0]
+
+
+def plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
+    """`plant_rollout`, and the final state from the scan's carry: `(Rollout, X_N)`.
+    The cost is summed in the scan's carry too, so a sweep that keeps only costs,
+    statuses and final states never materialises the trajectories (measured on the
+    CMSD's sweeps: the stacked states and inputs were most of their run time)."""
     check_steps(n_steps)
     n, m = system.n_states, system.n_inputs
     x0 = check_state(x0, n)
@@ -279,9 +299,9 @@ def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
     system, x0, dt = prepared(system, x0, dt, dtype)
     q, r = check_weights(Q, R, n, m, dtype)
     check_controller(controller, x0, m)
-    records = c_final = None
+    cost_fn = lambda x, u: _stage_cost(x, u, q, r)  # noqa: E731
     if isinstance(controller, AbstractDynamicController):
-        states, us, code, records, c_final = zoh_scan(
+        run = zoh_scan(
             system,
             x0,
             dt,
@@ -292,9 +312,10 @@ def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
             code=design_status(controller),
             controller_state=controller.init(dtype),
             stateful=True,
+            stage_cost=cost_fn,
         )
     else:
-        states, us, code = zoh_scan(
+        run = zoh_scan(
             system,
             x0,
             dt,
@@ -303,6 +324,8 @@ def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
             None,
             length=n_steps,
             code=design_status(controller),
+            stage_cost=cost_fn,
         )
-    cost = jnp.sum(_stage_cost(states[:-1], us, q, r))
-    return _finish(states, us, code, cost, tol, records, c_final)
+    rollout = _finish(run.states, run.inputs, run.code, run.cost, tol, run.records,
+                      run.controller_state, final=run.final_state)  # fmt: skip
+    return rollout, run.final_state

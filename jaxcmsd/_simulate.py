@@ -24,6 +24,7 @@ and one explicit switch to a fixed step (`Integrator.fixed_step()`).
 
 import contextlib
 from collections.abc import Callable
+from typing import NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -34,6 +35,7 @@ from jax import lax
 
 from . import _status as st
 from ._custom_types import positive_finite
+from ._linalg import max_abs
 from ._system import AbstractSystem, as_parameters
 
 _DEFAULT_TOLERANCES = {
@@ -62,7 +64,7 @@ class Integrator(eqx.Module):
     your sample time. Such a step of an explicit Runge-Kutta solver (Tsit5,
     Dopri5, Dopri8, Bosh3, ...) is taken by jaxcmsd from the solver's Butcher
     tableau with its stages unrolled (`unroll_stages`, default on): the same method
-    to rounding, 1.1-1.5x faster to run (measured against diffrax's step in the same
+    to rounding, 1.0-2.6x faster to run (measured against diffrax's step in the same
     runs of `benchmarks/adaptive.py` and `benchmarks/tuning.py`), differentiable in
     forward and reverse mode alike, at the price of one traced copy of the vector
     field per stage; `unroll_stages=False` takes diffrax's `solver.step` (its stage
@@ -129,7 +131,7 @@ class Integrator(eqx.Module):
         solver = diffrax.Dopri8() if self.solver is None else self.solver
         adjoint = self.setup_adjoint()
         radius = self.escape_radius
-        event = diffrax.Event(lambda t, y, args, **kw: jnp.max(jnp.abs(y)) > radius)
+        event = diffrax.Event(lambda t, y, args, **kw: max_abs(y) > radius)
         return solver, dict(
             stepsize_controller=controller, adjoint=adjoint, event=event, throw=False
         )
@@ -438,7 +440,8 @@ def _simulate_plant(system, x0, u, dt, ts, integrator, return_status):
         states, code = _simulate_continuous(system, x0, u, ts.astype(dtype), integrator)
     else:
         u = check_finite(u.astype(dtype), "u")
-        states, _, code = zoh_scan(system, x0, dt, integrator, lambda x, u_k: u_k, u)
+        run = zoh_scan(system, x0, dt, integrator, lambda x, u_k: u_k, u)
+        states, code = run.states, run.code
     if return_status:
         return states, code
     return st.raise_on_failure(states, code, "simulate_plant")
@@ -456,7 +459,8 @@ def zoh_scan(
     controller_state=None,
     stateful: bool = False,
     k0=0,
-):
+    stage_cost=None,
+) -> "ZOHRun":
     """Integrate `system` over sample intervals with the input held on each.
 
     `input_fn(x_k, xs_k)` gives the input held on ``[k dt, (k+1) dt)`` from the
@@ -476,6 +480,14 @@ def zoh_scan(
     non-finite value fails its run, and that run's reverse-mode gradient is NaN: a
     controller must keep its own arithmetic finite, as `jaxcmsd.AdaptiveLQR` does
     for refused redesigns.)
+
+    With `stage_cost(x_k, u_k) -> scalar`, the sum of the stage costs over the
+    intervals (``u_k`` the input applied) is carried and returned as `cost`: a caller
+    that keeps only the cost and the final state (a sweep's summaries) then never
+    materialises the trajectory (XLA drops the unused stacked outputs; measured on
+    the CMSD's sweeps: most of their run time was the stacked states and inputs).
+
+    **Returns:** a `ZOHRun`.
     """
     solver, solve_kwargs = integrator.setup(dt.dtype)
     max_steps = 512 if integrator.max_steps is None else integrator.max_steps
@@ -520,7 +532,7 @@ def zoh_scan(
         return jax.tree.map(lambda p, q: jnp.where(alive, p, q), a, b)
 
     def interval(carry, xs_k):
-        k, x, code, c = carry
+        k, x, code, c, cost = carry
         if stateful:
             u_k, c_next, record = input_fn(x, xs_k, k, c)
         else:
@@ -528,23 +540,39 @@ def zoh_scan(
         u_k = jnp.asarray(u_k, x.dtype)
         t0 = k.astype(dt.dtype) * dt
         sys_k = system.on_interval(k, t0, dt)
-        x, u_k, code = st.held_step(
+        x_next, u_k, code = st.held_step(
             lambda y0, u: solve(y0, (sys_k, u, t0)), x, u_k, code
         )
+        if stage_cost is not None:
+            cost = cost + stage_cost(x, u_k)
         if stateful:
             # A failed run keeps the controller's last good state (finite).
             c_next = where(code == st.SUCCESS, c_next, c)
-        return (k + 1, x, code, c_next), (x, u_k, record)
+        return (k + 1, x_next, code, c_next, cost), (x_next, u_k, record)
 
     code = jnp.asarray(st.SUCCESS if code is None else code, jnp.int32)
-    init = (jnp.asarray(k0, jnp.int32), x0, code, c0 if stateful else None)
-    (_, _, code, c_final), (xs_out, us, records) = lax.scan(
+    cost0 = None if stage_cost is None else jnp.zeros((), x0.dtype)
+    init = (jnp.asarray(k0, jnp.int32), x0, code, c0 if stateful else None, cost0)
+    (_, x_final, code, c_final, cost), (xs_out, us, records) = lax.scan(
         interval, init, xs, length=length
     )
     states = jnp.concatenate([x0[None], xs_out])
-    if not stateful:
-        return states, us, code
-    return states, us, code, records, c_final
+    return ZOHRun(states, us, code, records, c_final, cost, x_final)
+
+
+class ZOHRun(NamedTuple):
+    """What `zoh_scan` returns: the states `(N+1, n)`, the inputs applied `(N, m)`,
+    the status; for a controller with memory its records (stacked) and final state
+    (else `None`); the carried cost (`None` without `stage_cost`); the final state
+    ``states[-1]``, from the scan's carry."""
+
+    states: jax.Array
+    inputs: jax.Array
+    code: jax.Array
+    records: object
+    controller_state: object
+    cost: jax.Array | None
+    final_state: jax.Array
 
 
 def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
@@ -559,9 +587,9 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
     so each is its own traced call that XLA fuses with its neighbours, a stage whose
     weight is zero everywhere it would be used is not evaluated (Tsit5: 6 evaluations
     instead of 7), and the step differentiates in forward and reverse mode alike.
-    Same method, same increments ``k_i = dt f(t_i, y_i)``: the result equals
+    Same method, the same stages ``f(t_i, y_i)``: the result equals
     diffrax's step to rounding (1e-14 absolute on the CMSD in float64, tested), and
-    is 1.1-1.5x faster to run on the CMSD's closed loops and their gradients
+    is 1.0-2.6x faster to run on the CMSD's closed loops and their gradients
     (`benchmarks/adaptive.py`, `benchmarks/tuning.py`)."""
     n = tableau.num_stages
     # Stage i is needed if the solution weighs it or a needed later stage uses it.
@@ -571,23 +599,27 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
             needed[j] and tableau.a_lower[j - 1][i] != 0 for j in range(i + 1, n)
         )
 
-    def combine(coefficients, ks):
-        # Python floats: weakly typed, so the state's dtype is kept.
-        terms = [float(a) * k for a, k in zip(coefficients, ks) if a != 0]
+    def combine(coefficients, fs):
+        # ``y0 + sum_j (a_j dt) f_j``: each coefficient scaled by `dt` once, as a
+        # scalar (Python floats: weakly typed, so the state's dtype is kept). Not
+        # ``sum_j a_j (dt f_j)``: the same to rounding, but with a `dt` that is a
+        # run-time value XLA:CPU then compiled the stages into much slower loops
+        # (measured 3x on the CMSD's sampled loops).
+        terms = [(float(a) * dt) * f for a, f in zip(coefficients, fs) if a != 0]
         return y0 + sum(terms[1:], terms[0]) if terms else y0
 
-    ks = []
+    fs = []
     for i in range(n):
         if needed[i]:
             if i == 0:
                 t_i, y_i = float(tableau.c1) * dt, y0
             else:
                 t_i = float(tableau.c[i - 1]) * dt
-                y_i = combine(tableau.a_lower[i - 1], ks)
-            ks.append(field(t_i, y_i, args) * dt)
+                y_i = combine(tableau.a_lower[i - 1], fs)
+            fs.append(field(t_i, y_i, args))
         else:
-            ks.append(None)
-    return combine(tableau.b_sol, ks)
+            fs.append(None)
+    return combine(tableau.b_sol, fs)
 
 
 def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator):

@@ -15,6 +15,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ._linalg import max_abs
+
 #: The escape radius of every run (true plant and identified model) unless told
 #: otherwise: a run with ``max_i |x_i| > ESCAPE_RADIUS`` has escaped.
 ESCAPE_RADIUS = 1e3
@@ -141,6 +143,6 @@ def bounded_status(y, escape_radius):
     state `y`."""
     return jnp.where(
         jnp.all(jnp.isfinite(y)),
-        jnp.where(jnp.max(jnp.abs(y)) > escape_radius, ESCAPED, SUCCESS),
+        jnp.where(max_abs(y) > escape_radius, ESCAPED, SUCCESS),
         NONFINITE,
     ).astype(jnp.int32)

@@ -31,7 +31,7 @@ from . import _status as st
 from ._checkpoint import Checkpoint, fingerprint
 from ._custom_types import positive_finite
 from ._model import PolynomialModel
-from ._rollout import Rollout, check_steps, plant_rollout, rollout_model
+from ._rollout import Rollout, check_steps, model_run, plant_run
 from ._scenarios import Scenarios, initial_state_grid, plant_dims
 from ._simulate import Integrator, forward_mode_hint, resolve_integrator
 from ._system import batch_axes
@@ -53,15 +53,18 @@ def check_scenarios(scenarios, dt):
 
 
 def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, integrator):
+    """`(Rollout, X_N)`, the final state from the scan's carry."""
     if isinstance(plant, PolynomialModel):
-        return rollout_model(plant, controller, x0, n_steps, Q=Q, R=R, tol=tol,
-                             escape_radius=integrator.escape_radius)  # fmt: skip
-    return plant_rollout(plant, controller, x0, n_steps, dt, Q, R, tol, integrator)
+        return model_run(plant, controller, x0, n_steps, Q, R, tol,
+                         integrator.escape_radius)  # fmt: skip
+    return plant_run(plant, controller, x0, n_steps, dt, Q, R, tol, integrator)
 
 
-def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
-    """Every scenario's closed loop, vmapped (not jitted: the building block of
-    `closed_loop_runs`, `sweep` and `tune_qr`)."""
+def vmapped_runs_and_finals(controller, scenarios, n_steps, dt, Q, R, tol,
+                            integrator):  # fmt: skip
+    """Every scenario's closed loop and final state, vmapped: `(Rollout, (B, n))`.
+    The final states come from the scans' carries, so a caller that keeps only
+    them, the costs and the statuses never materialises the trajectories."""
     plant = scenarios.plant
     plant_axes = batch_axes(plant) if scenarios.per_scenario_plant else None
     return eqx.filter_vmap(
@@ -70,6 +73,14 @@ def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
         ),  # fmt: skip
         in_axes=(0, plant_axes),
     )(scenarios.x0s, plant)
+
+
+def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
+    """Every scenario's closed loop, vmapped (not jitted: the building block of
+    `closed_loop_runs`, `sweep` and `tune_qr`)."""
+    return vmapped_runs_and_finals(
+        controller, scenarios, n_steps, dt, Q, R, tol, integrator
+    )[0]
 
 
 def closed_loop_runs(
@@ -132,9 +143,11 @@ class SweepResult(eqx.Module):
 
 
 def _summaries(controller, objective, scenarios, n_steps, dt, Q, R, tol, options):
-    runs = vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, options)
+    runs, finals = vmapped_runs_and_finals(
+        controller, scenarios, n_steps, dt, Q, R, tol, options
+    )
     value = None if objective is None else objective.per_run(runs)
-    return SweepResult(runs.cost, value, runs.status, runs.states[:, -1])
+    return SweepResult(runs.cost, value, runs.status, finals)
 
 
 @eqx.filter_jit
@@ -220,6 +233,9 @@ def gathered(tree):
     process: the results are then read as in a single-process program."""
 
     def gather(a):
+        # A tracer (a sweep inside the caller's `jit`) is gathered by its jit.
+        if isinstance(a, jax.core.Tracer):
+            return a
         if isinstance(a, jax.Array) and not a.is_fully_addressable:
             from jax.experimental import multihost_utils
 

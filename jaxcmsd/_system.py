@@ -119,9 +119,11 @@ class AbstractSystem(eqx.Module):
     def on_interval(self, k, t0, dt):
         """The system integrated over sample interval `k` (an `int32` scalar), which
         starts at `t0` and lasts `dt`, of a sampled-data run: itself, by default. A
-        system with something that changes on sample instants returns itself with
-        that interval's value fixed, so that no solver stage at an interval's ends
-        sees the next one's (`jaxcmsd.systems.Switched`, `SampledDisturbance`)."""
+        system with something that changes on sample instants returns the system of
+        that interval (itself with that interval's value fixed, or, for a
+        `jaxcmsd.systems.Switched` of two systems of one kind, the one whose
+        parameters hold there), so that no solver stage at an interval's ends sees
+        the next one's (`jaxcmsd.systems.Switched`, `SampledDisturbance`)."""
         return self
 
     def discretise(self, dt, x=None, u=None, dtype=None):

@@ -134,3 +134,32 @@ def test_vmapped_zoh_discretisation_over_plants_has_no_lapack_call():
         e = scipy.linalg.expm(blk * 0.01)
         np.testing.assert_allclose(ads[i], e[:4, :4], rtol=0, atol=1e-14)
         np.testing.assert_allclose(bds[i], e[:4, 4:], rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [1, 4, 8, 9])
+def test_written_out_products_match_numpy(n):
+    """`matvec`, `inner`, `quadratic_form` and `max_abs` (sums written out up to 8
+    terms, `jnp` reductions beyond) against NumPy, batched, vmapped and
+    differentiated (the gradient of ``v^T W v`` is ``(W + W^T) v``)."""
+    rng = np.random.default_rng(n)
+    a, w = rng.normal(size=(3, 2, n)), rng.normal(size=(3, n, n))
+    v, z = rng.normal(size=(3, n)), rng.normal(size=(3, n))
+    np.testing.assert_allclose(_linalg.matvec(a, v), np.einsum("bij,bj->bi", a, v),
+                               rtol=1e-13, atol=1e-14)  # fmt: skip
+    np.testing.assert_allclose(jax.vmap(_linalg.inner)(v, z), np.sum(v * z, -1),
+                               rtol=1e-13, atol=1e-14)  # fmt: skip
+    quad = jax.jit(jax.vmap(_linalg.quadratic_form))
+    np.testing.assert_allclose(quad(v, w), np.einsum("bi,bij,bj->b", v, w, v),
+                               rtol=1e-12, atol=1e-13)  # fmt: skip
+    grad = jax.vmap(jax.grad(_linalg.quadratic_form))(v, w)
+    sym2 = w + np.swapaxes(w, 1, 2)
+    np.testing.assert_allclose(grad, np.einsum("bij,bj->bi", sym2, v),
+                               rtol=1e-12, atol=1e-13)  # fmt: skip
+    np.testing.assert_array_equal(jax.vmap(_linalg.max_abs)(v), np.max(np.abs(v), -1))
+    # NaN propagates (an escape check then sees no escape; the finite check fails
+    # the run), as with jnp.max; float32 stays float32.
+    bad = v[0].copy()
+    bad[-1] = np.nan
+    assert np.isnan(_linalg.max_abs(bad))
+    v32, w32 = v[0].astype(np.float32), w[0].astype(np.float32)
+    assert _linalg.quadratic_form(v32, w32).dtype == jnp.float32

@@ -171,6 +171,44 @@ def test_switched_and_disturbed_systems():
         jc.simulate_plant(bad, x, jnp.zeros((3, 2)), DT)
 
 
+def test_a_switch_between_one_kind_of_system_selects_its_parameters():
+    """Two systems of one structure: the parameters are selected and one vector
+    field evaluated; the values and the gradients in every parameter of both equal
+    those of selecting between the two vector fields (what systems of different
+    kinds get). A sampled interval's system is then one `CMSDParams`."""
+    before = CMSDParams.paper("table3")
+    after = jc.replace_params(before, {"m2": 1.0, "k1": 0.7})
+    x, u = jnp.array([0.1, 0.2, -0.3, 0.4]), jnp.array([0.5, -0.5])
+
+    def both_fields(b, a, t):
+        return jnp.where(t < 10.0, b.vector_field(t, x, u), a.vector_field(t, x, u))
+
+    def selected(b, a, t):
+        return Switched(b, a, 10.0).vector_field(t, x, u)
+
+    for t in (9.99, 10.0):
+        np.testing.assert_array_equal(selected(before, after, t),
+                                      both_fields(before, after, t))  # fmt: skip
+        got, want = (
+            jax.grad(lambda b, a: jnp.sum(f(b, a, t) ** 2), argnums=(0, 1))(
+                before, after
+            )
+            for f in (selected, both_fields)
+        )
+        for leaf_got, leaf_want in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            np.testing.assert_allclose(leaf_got, leaf_want, rtol=1e-14, atol=1e-15)
+    sys_k = Switched(before, after, 10.0).on_interval(0, 9.99, DT)
+    assert isinstance(sys_k, CMSDParams) and float(sys_k.m2) == float(before.m2)
+    sys_k = Switched(before, after, 10.0).on_interval(1000, 10.0, DT)
+    assert float(sys_k.m2) == 1.0
+    # Different kinds keep both vector fields.
+    disturbed = Disturbed(before, SampledDisturbance(jnp.zeros((3, 2)), DT))
+    mixed = Switched(before, disturbed, 10.0)
+    assert isinstance(mixed.on_interval(0, 0.0, DT), Switched)
+    np.testing.assert_array_equal(mixed.vector_field(11.0, x, u),
+                                  before.vector_field(11.0, x, u))  # fmt: skip
+
+
 def test_bad_output_feedback_arguments(design):
     _, _, k, obs = design
     with pytest.raises(ValueError, match="noise_std must be >= 0"):

@@ -29,6 +29,30 @@ def controller():
     return jc.LinearController(jnp.asarray(paper.K1), 5.0)
 
 
+def test_a_sweep_never_materialises_the_trajectories():
+    """A sweep keeps costs, statuses and final states only, so its compiled program
+    holds no trajectory: the cost is summed and the final state kept in the scan's
+    carry (before, the stacked states, inputs and an adaptive law's gains took 18 MB
+    of temporary buffers here, 4.5 times one run's states). Also under the caller's
+    `jit`, with the same result as outside it."""
+    a, b = PLANT.discretise(paper.TE)
+    k, _, _ = jc.dlqr(a, b, jnp.eye(4), 0.01 * jnp.eye(2))
+    ctrl = jc.AdaptiveLQR.from_model(a, b, k, jnp.eye(4), 0.01 * jnp.eye(2),
+                                     forgetting=0.999, dither=0.05,
+                                     key=jax.random.key(0))  # fmt: skip
+    x0s = jc.sample_initial_states(jax.random.key(1), 64, 0.5)
+    n_steps = 2000
+
+    def costs(c, x0s):
+        return sweep(c, jc.Scenarios(x0s, PLANT), n_steps, dt=paper.TE,
+                     chunk_size=64).cost  # fmt: skip
+
+    compiled = jax.jit(costs).lower(ctrl, x0s).compile()
+    states_bytes = 64 * (n_steps + 1) * 4 * 8
+    assert compiled.memory_analysis().temp_size_in_bytes < states_bytes / 4
+    np.testing.assert_allclose(compiled(ctrl, x0s), costs(ctrl, x0s), rtol=1e-13)
+
+
 def test_sweep_chunks_equal_vmapped_runs_and_summaries_match_numpy(controller):
     key = jax.random.key(2)
     x0s = jnp.concatenate([

@@ -42,8 +42,9 @@ class Switched(_Composed):
 
     **Fields:** `before`, `after`, two systems with the same state and input sizes
     (typically one system with some parameters replaced, `jaxcmsd.replace_params`);
-    `t_switch` (s). Both vector fields are evaluated and one is selected, so the
-    switch is differentiable in every parameter of both.
+    `t_switch` (s). The switch is differentiable in every parameter of both: for two
+    systems of one structure the parameters are selected and one vector field
+    evaluated, otherwise both vector fields are evaluated and one is selected.
 
     **In a sampled-data loop** (`jaxcmsd.rollout_plant`, `simulate_plant`'s sampled
     form) each sample interval is one system's: `before`'s where the interval's
@@ -82,6 +83,11 @@ class Switched(_Composed):
         # The interval's system, as a switch at -inf or +inf (a pytree of the same
         # structure, so vmap and grad see one program).
         early = t0 + 0.5 * dt < self.t_switch
+        # Two systems of one structure: the interval's own, its parameters selected
+        # once per interval (see `vector_field`).
+        one = _select(early, before, after)
+        if one is not None:
+            return one
         inf = jnp.asarray(jnp.inf, jnp.result_type(t0, float))
         return Switched(before, after, jnp.where(early, inf, -inf))
 
@@ -91,9 +97,45 @@ class Switched(_Composed):
 
     def vector_field(self, t, x, u):
         early = jnp.asarray(t) < self.t_switch
+        # Two systems of one kind that differ only in array values (one system with
+        # parameters replaced, the usual case): the parameters are selected and the
+        # vector field evaluated once, half the work (measured on the CMSD's
+        # sampled loops, where the selection is one per interval). The same values
+        # and the same derivatives as selecting between the two vector fields,
+        # which is what systems of different kinds get.
+        one = _select(early, self.before, self.after)
+        if one is not None:
+            return one.vector_field(t, x, u)
         return jnp.where(
             early, self.before.vector_field(t, x, u), self.after.vector_field(t, x, u)
         )
+
+
+def _numeric(x) -> bool:
+    """Whether `x` is a number or an array of numbers (not, e.g., a PRNG key)."""
+    if not eqx.is_array_like(x):
+        return False
+    dtype = jnp.result_type(x)
+    return jnp.issubdtype(dtype, jnp.number) or jnp.issubdtype(dtype, jnp.bool_)
+
+
+def _select(early, before, after):
+    """`before`'s arrays where `early`, else `after`'s, in one system of their
+    common structure; `None` unless the two have one structure whose leaves are
+    numbers (arrays) or shared."""
+    leaves_b, tree_b = jax.tree.flatten(before)
+    leaves_a, tree_a = jax.tree.flatten(after)
+    if tree_b != tree_a:
+        return None
+    leaves = []
+    for b, a in zip(leaves_b, leaves_a):
+        if b is a:
+            leaves.append(b)
+        elif _numeric(b) and _numeric(a):
+            leaves.append(jnp.where(early, b, a))
+        else:
+            return None
+    return jax.tree.unflatten(tree_b, leaves)
 
 
 class SinusoidalDisturbance(eqx.Module):
