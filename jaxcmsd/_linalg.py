@@ -33,7 +33,7 @@ def matmul(a, b):
     matrices take 10.7 ms as dots, 1.9 ms as fused sums)."""
     a, b = jnp.asarray(a), jnp.asarray(b)
     k = a.shape[-1]
-    if k > _FUSED_MATMUL_UP_TO or a.ndim < 2 or b.ndim < 2:
+    if k > _FUSED_MATMUL_UP_TO or k == 0 or a.ndim < 2 or b.ndim < 2:
         return a @ b
     return sum(a[..., :, i, None] * b[..., None, i, :] for i in range(k))
 
@@ -47,7 +47,7 @@ def matvec(a, v):
     an einsum, 52-90 ms as products and a `jnp.sum`, 5.5-5.8 ms as these sums)."""
     a, v = jnp.asarray(a), jnp.asarray(v)
     n = a.shape[-1]
-    if n > _FUSED_MATMUL_UP_TO or a.ndim < 2 or v.ndim < 1:
+    if n > _FUSED_MATMUL_UP_TO or n == 0 or a.ndim < 2 or v.ndim < 1:
         return jnp.einsum("...ij,...j->...i", a, v)
     return sum(a[..., :, j] * v[..., j, None] for j in range(n))
 
@@ -72,7 +72,7 @@ def inner(v, w):
     written out (see `matvec`)."""
     v, w = jnp.asarray(v), jnp.asarray(w)
     n = v.shape[-1]
-    if n > _FUSED_MATMUL_UP_TO:
+    if n > _FUSED_MATMUL_UP_TO or n == 0:
         return jnp.sum(v * w, axis=-1)
     return sum(v[..., i] * w[..., i] for i in range(n))
 
@@ -82,7 +82,7 @@ def quadratic_form(v, w):
     over the short axis written out (see `matvec`)."""
     v, w = jnp.asarray(v), jnp.asarray(w)
     n = v.shape[-1]
-    if n > _FUSED_MATMUL_UP_TO:
+    if n > _FUSED_MATMUL_UP_TO or n == 0:
         return jnp.einsum("...i,...ij,...j->...", v, w, v)
     return inner(v, matvec(w, v))
 

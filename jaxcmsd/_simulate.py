@@ -476,8 +476,9 @@ def zoh_scan(
     adaptive law's model): `controller_state` is its initial state (a pytree) and
     `input_fn(x_k, xs_k, k, c_k)` returns ``(u_k, c_{k+1}, record_k)``; the state is
     carried, and from a failure on held, and the records (stacked) and the final
-    state are returned fourth and fifth. (A controller whose step computes a
-    non-finite value fails its run, and that run's reverse-mode gradient is NaN: a
+    controller state are returned (`ZOHRun.records`, `ZOHRun.controller_state`).
+    (A controller whose step computes a non-finite value fails its run, and that
+    run's reverse-mode gradient is NaN: a
     controller must keep its own arithmetic finite, as `jaxcmsd.AdaptiveLQR` does
     for refused redesigns.)
 

@@ -230,7 +230,8 @@ def concatenated(parts) -> SweepResult:
 def gathered(tree):
     """`tree` with every array that spans several processes (a sweep sharded over
     the devices of all processes under `jax.distributed`) gathered whole into each
-    process: the results are then read as in a single-process program."""
+    process: the results are then read as in a single-process program. Inside the
+    caller's `jit` (tracers) the tree is returned as it is."""
 
     def gather(a):
         # A tracer (a sweep inside the caller's `jit`) is gathered by its jit.

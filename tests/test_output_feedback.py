@@ -16,6 +16,7 @@ from jaxcmsd.systems import (
     SampledDisturbance,
     SinusoidalDisturbance,
     Switched,
+    composed,
 )
 
 DT = 0.01
@@ -197,6 +198,7 @@ def test_a_switch_between_one_kind_of_system_selects_its_parameters():
         )
         for leaf_got, leaf_want in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
             np.testing.assert_allclose(leaf_got, leaf_want, rtol=1e-14, atol=1e-15)
+    assert composed._select(True, before, after) is not None
     sys_k = Switched(before, after, 10.0).on_interval(0, 9.99, DT)
     assert isinstance(sys_k, CMSDParams) and float(sys_k.m2) == float(before.m2)
     sys_k = Switched(before, after, 10.0).on_interval(1000, 10.0, DT)
@@ -207,6 +209,19 @@ def test_a_switch_between_one_kind_of_system_selects_its_parameters():
     assert isinstance(mixed.on_interval(0, 0.0, DT), Switched)
     np.testing.assert_array_equal(mixed.vector_field(11.0, x, u),
                                   before.vector_field(11.0, x, u))  # fmt: skip
+    # One structure, leaves of different shapes (3 tones before, 4 after): no
+    # selection, which would broadcast one disturbance into the other's shape; the
+    # switch then runs each system as it is, before and after the switch.
+    tones = [SinusoidalDisturbance.random(jax.random.key(i), 2, rms=0.3, n_tones=n)
+             for i, n in ((1, 3), (2, 4))]  # fmt: skip
+    early, late = (Disturbed(before, d) for d in tones)
+    assert composed._select(True, early, late) is None
+    two = Switched(early, late, 0.2)
+    u_seq = jnp.tile(u, (40, 1))
+    got = jc.simulate_plant(two, x, u_seq, DT, integrator=jc.Integrator.fixed_step())
+    pre = jc.simulate_plant(early, x, u_seq[:20], DT,
+                            integrator=jc.Integrator.fixed_step())  # fmt: skip
+    np.testing.assert_array_equal(got[:21], pre)
 
 
 def test_bad_output_feedback_arguments(design):

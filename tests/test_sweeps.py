@@ -33,7 +33,7 @@ def test_a_sweep_never_materialises_the_trajectories():
     """A sweep keeps costs, statuses and final states only, so its compiled program
     holds no trajectory: the cost is summed and the final state kept in the scan's
     carry (before, the stacked states, inputs and an adaptive law's gains took 18 MB
-    of temporary buffers here, 4.5 times one run's states). Also under the caller's
+    of temporary buffers here, 4.5 times the runs' states). Also under the caller's
     `jit`, with the same result as outside it."""
     a, b = PLANT.discretise(paper.TE)
     k, _, _ = jc.dlqr(a, b, jnp.eye(4), 0.01 * jnp.eye(2))
@@ -43,14 +43,17 @@ def test_a_sweep_never_materialises_the_trajectories():
     x0s = jc.sample_initial_states(jax.random.key(1), 64, 0.5)
     n_steps = 2000
 
-    def costs(c, x0s):
-        return sweep(c, jc.Scenarios(x0s, PLANT), n_steps, dt=paper.TE,
-                     chunk_size=64).cost  # fmt: skip
+    def summaries(c, x0s):
+        res = sweep(c, jc.Scenarios(x0s, PLANT), n_steps, dt=paper.TE,
+                    chunk_size=64)  # fmt: skip
+        return res.cost, res.status, res.final_states
 
-    compiled = jax.jit(costs).lower(ctrl, x0s).compile()
+    compiled = jax.jit(summaries).lower(ctrl, x0s).compile()
+    # (Final states sliced from the stacked states instead kept them: 4.3 MB.)
     states_bytes = 64 * (n_steps + 1) * 4 * 8
     assert compiled.memory_analysis().temp_size_in_bytes < states_bytes / 4
-    np.testing.assert_allclose(compiled(ctrl, x0s), costs(ctrl, x0s), rtol=1e-13)
+    for got, want in zip(compiled(ctrl, x0s), summaries(ctrl, x0s)):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
 
 
 def test_sweep_chunks_equal_vmapped_runs_and_summaries_match_numpy(controller):

@@ -111,27 +111,43 @@ class Switched(_Composed):
         )
 
 
-def _numeric(x) -> bool:
-    """Whether `x` is a number or an array of numbers (not, e.g., a PRNG key)."""
-    if not eqx.is_array_like(x):
+def _selectable(b, a) -> bool:
+    """Whether leaves `b` and `a` are floating values of one shape and one dtype (a
+    Python float takes the other's), so that one can stand for the other."""
+    floating = [
+        eqx.is_array_like(x) and jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+        for x in (b, a)
+    ]
+    if not all(floating) or jnp.shape(b) != jnp.shape(a):
         return False
-    dtype = jnp.result_type(x)
-    return jnp.issubdtype(dtype, jnp.number) or jnp.issubdtype(dtype, jnp.bool_)
+    weak = isinstance(b, float) or isinstance(a, float)
+    return weak or jnp.result_type(b) == jnp.result_type(a)
+
+
+def _same(b, a) -> bool:
+    """Whether two leaves that are not selected are one and the same: the same
+    object, or equal Python scalars or strings."""
+    if b is a:
+        return True
+    plain = (bool, int, float, complex, str)
+    return isinstance(b, plain) and type(b) is type(a) and b == a
 
 
 def _select(early, before, after):
-    """`before`'s arrays where `early`, else `after`'s, in one system of their
-    common structure; `None` unless the two have one structure whose leaves are
-    numbers (arrays) or shared."""
+    """`before`'s parameters where `early`, else `after`'s, in one system of their
+    common structure. `None` (the caller then evaluates both systems) unless the two
+    have one structure whose leaves are floating values of one shape and dtype or
+    the same in both (a selection must not broadcast: two disturbances of different
+    lengths are two systems)."""
     leaves_b, tree_b = jax.tree.flatten(before)
     leaves_a, tree_a = jax.tree.flatten(after)
     if tree_b != tree_a:
         return None
     leaves = []
     for b, a in zip(leaves_b, leaves_a):
-        if b is a:
+        if _same(b, a):
             leaves.append(b)
-        elif _numeric(b) and _numeric(a):
+        elif _selectable(b, a):
             leaves.append(jnp.where(early, b, a))
         else:
             return None
