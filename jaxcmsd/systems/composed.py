@@ -43,7 +43,8 @@ class Switched(_Composed):
     **Fields:** `before`, `after`, two systems with the same state and input sizes
     (typically one system with some parameters replaced, `jaxcmsd.replace_params`);
     `t_switch` (s). The switch is differentiable in every parameter of both: for two
-    systems of one structure the parameters are selected and one vector field
+    systems of one structure whose parameters have one shape and dtype (one system
+    with parameters replaced) the parameters are selected and one vector field
     evaluated, otherwise both vector fields are evaluated and one is selected.
 
     **In a sampled-data loop** (`jaxcmsd.rollout_plant`, `simulate_plant`'s sampled
@@ -80,14 +81,14 @@ class Switched(_Composed):
     def on_interval(self, k, t0, dt):
         before = self.before.on_interval(k, t0, dt)
         after = self.after.on_interval(k, t0, dt)
-        # The interval's system, as a switch at -inf or +inf (a pytree of the same
-        # structure, so vmap and grad see one program).
         early = t0 + 0.5 * dt < self.t_switch
-        # Two systems of one structure: the interval's own, its parameters selected
-        # once per interval (see `vector_field`).
+        # Two systems of one kind: the interval's own, its parameters selected once
+        # per interval (see `vector_field`).
         one = _select(early, before, after)
         if one is not None:
             return one
+        # Otherwise the interval's system as a switch at -inf or +inf (a pytree of
+        # the same structure, so vmap and grad see one program).
         inf = jnp.asarray(jnp.inf, jnp.result_type(t0, float))
         return Switched(before, after, jnp.where(early, inf, -inf))
 
