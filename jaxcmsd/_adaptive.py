@@ -127,18 +127,22 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
     # Every gain of the iteration must stabilise (Hewer's theorem needs it of the
     # first; a step from one that does not is no Newton step at all).
     # The small products are `matmul`'s fused sums (see `_stein`).
-    mm = matmul
+    def cost_to_go(k):
+        """The Stein solve for gain `k`: its ``X`` and whether ``A - B K`` is stable."""
+        return _stein(a - matmul(b, k), q + matmul(matmul(k.T, r), k), doublings)
+
     stable = jnp.ones((), bool)
     for _ in range(steps):
-        x, stable_k = _stein(a - mm(b, k), q + mm(mm(k.T, r), k), doublings)
+        x, stable_k = cost_to_go(k)
         stable = stable & stable_k
-        bx = mm(b.T, x)
-        k = solve(sym(r + mm(bx, b)), mm(bx, a))
-    x, stable_k = _stein(a - mm(b, k), q + mm(mm(k.T, r), k), doublings)
+        bx = matmul(b.T, x)
+        k = solve(sym(r + matmul(bx, b)), matmul(bx, a))
+    x, stable_k = cost_to_go(k)
     stable = stable & stable_k
-    bx = mm(b.T, x)
-    bxa = mm(bx, a)
-    resid = mm(mm(a.T, x), a) - mm(bxa.T, solve(sym(r + mm(bx, b)), bxa)) + q - x
+    bx = matmul(b.T, x)
+    bxa = matmul(bx, a)
+    gain_term = matmul(bxa.T, solve(sym(r + matmul(bx, b)), bxa))
+    resid = matmul(matmul(a.T, x), a) - gain_term + q - x
     tol = 1e-6 if dtype == jnp.float64 else 1e-3
     finite = jnp.all(jnp.isfinite(k)) & jnp.all(jnp.isfinite(resid))
     size = jnp.max(jnp.abs(x))

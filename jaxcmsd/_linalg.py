@@ -42,9 +42,8 @@ def matvec(a, v):
     """``a @ v`` for `a` `(..., m, n)` and `v` `(..., n)`; for at most
     `_FUSED_MATMUL_UP_TO` columns, a sum of scaled columns. Under `vmap` with a batched
     `a` (an adaptive law's gain) a matrix-vector dot is a batched dot, and XLA:CPU
-    loops over such tiny dots; a reduction over the short axis is no better (measured:
-    a quadratic form per sample in a 3000-step scan over 1024 states took 33-59 ms as
-    an einsum, 52-90 ms as products and a `jnp.sum`, 5.5-5.8 ms as these sums)."""
+    loops over such tiny dots; a reduction over the short axis is no better (README,
+    "Fast vmapped loops on CPU")."""
     a, v = jnp.asarray(a), jnp.asarray(v)
     n = a.shape[-1]
     if n > _FUSED_MATMUL_UP_TO or n == 0 or a.ndim < 2 or v.ndim < 1:
@@ -56,8 +55,7 @@ def max_abs(v):
     """``max_i |v_i|`` over a vector `v` `(n,)` (any array: over all its elements);
     for at most `_FUSED_MATMUL_UP_TO` elements a chain of elementwise maxima (see
     `matvec`: under `vmap` XLA:CPU ran the reduction of a sampled loop's escape check
-    as a library call of ~20 us per sample for 1024 states of 4). NaN propagates, as
-    in `jnp.max`."""
+    as a library call per sample). NaN propagates, as in `jnp.max`."""
     v = jnp.asarray(v)
     if v.ndim != 1 or v.shape[0] > _FUSED_MATMUL_UP_TO or v.shape[0] == 0:
         return jnp.max(jnp.abs(v))

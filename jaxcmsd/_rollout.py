@@ -100,11 +100,10 @@ def _stage_cost(x, u, q, r):
     return quadratic_form(x, q) + quadratic_form(u, r)
 
 
-def _finish(states, inputs, code, cost, tol, records=None, controller_state=None,
-            final=None):  # fmt: skip
-    # `final` (``states[-1]``, from the scan's carry): a caller that keeps only the
+def _finish(states, inputs, code, cost, final, tol, records=None,
+            controller_state=None):  # fmt: skip
+    # `final` is ``states[-1]`` from the scan's carry: a caller that keeps only the
     # summaries then does not need the stacked states.
-    final = states[-1] if final is None else final
     unsettled = jnp.max(jnp.abs(final)) > tol
     code = jnp.where((code == st.SUCCESS) & unsettled, st.NOT_CONVERGED, code)
     return Rollout(
@@ -224,7 +223,7 @@ def model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius):
     init = (x0, design_status(controller), jnp.zeros((), dtype))
     (x_final, code, cost), (xs, us) = lax.scan(body, init, None, length=n_steps)
     states = jnp.concatenate([x0[None], xs])
-    return _finish(states, us, code, cost, tol, final=x_final), x_final
+    return _finish(states, us, code, cost, x_final, tol), x_final
 
 
 def rollout_plant(
@@ -326,6 +325,6 @@ def plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
             code=design_status(controller),
             stage_cost=cost_fn,
         )
-    rollout = _finish(run.states, run.inputs, run.code, run.cost, tol, run.records,
-                      run.controller_state, final=run.final_state)  # fmt: skip
+    rollout = _finish(run.states, run.inputs, run.code, run.cost, run.final_state,
+                      tol, run.records, run.controller_state)  # fmt: skip
     return rollout, run.final_state

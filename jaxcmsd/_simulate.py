@@ -605,7 +605,7 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
         # scalar (Python floats: weakly typed, so the state's dtype is kept). Not
         # ``sum_j a_j (dt f_j)``: the same to rounding, but with a `dt` that is a
         # run-time value XLA:CPU then compiled the stages into much slower loops
-        # (measured 3x on the CMSD's sampled loops).
+        # (README, "Fast vmapped loops on CPU").
         terms = [(float(a) * dt) * f for a, f in zip(coefficients, fs) if a != 0]
         return y0 + sum(terms[1:], terms[0]) if terms else y0
 

@@ -32,8 +32,8 @@ def controller():
 def test_a_sweep_never_materialises_the_trajectories():
     """A sweep keeps costs, statuses and final states only, so its compiled program
     holds no trajectory: the cost is summed and the final state kept in the scan's
-    carry (before, the stacked states, inputs and an adaptive law's gains took 18 MB
-    of temporary buffers here, 4.5 times the runs' states). Also under the caller's
+    carry (this test's program on the code before that: 18 MB of temporary buffers,
+    the stacked states, inputs and the adaptive law's gains). Also under the caller's
     `jit`, with the same result as outside it."""
     a, b = PLANT.discretise(paper.TE)
     k, _, _ = jc.dlqr(a, b, jnp.eye(4), 0.01 * jnp.eye(2))
@@ -49,7 +49,8 @@ def test_a_sweep_never_materialises_the_trajectories():
         return res.cost, res.status, res.final_states
 
     compiled = jax.jit(summaries).lower(ctrl, x0s).compile()
-    # (Final states sliced from the stacked states instead kept them: 4.3 MB.)
+    # (Final states sliced from the stacked states keep those: 4.3 MB, measured once
+    # with `_summaries` patched to slice them.)
     states_bytes = 64 * (n_steps + 1) * 4 * 8
     assert compiled.memory_analysis().temp_size_in_bytes < states_bytes / 4
     for got, want in zip(compiled(ctrl, x0s), summaries(ctrl, x0s)):
