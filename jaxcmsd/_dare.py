@@ -333,8 +333,31 @@ def should_throw(throw, return_status):
     return bool(throw)
 
 
-def _raise_if_failed(x, code, name):
+# `jaxcmsd.dlqe` solves the dual DARE, of ``(A^T, C^T, G QN G^T, RN)``: its failures
+# are told in its own arguments' names.
+_DUAL_NAMES = (
+    ("B is", "C is"),
+    ("Q is not finite", "G or QN is not finite"),
+    ("Q must be", "QN must be"),
+    ("R is", "RN is"),
+    ("R must be", "RN must be"),
+    ("(A, B) stabilizable and (A, Q) detectable",
+     "(A, C) detectable and (A, G QN G^T) stabilizable"),
+    ("(A, B) not stabilizable", "(A, C) not detectable"),
+)  # fmt: skip
+
+
+def failure_messages(name):
+    """The failure messages of a DARE solved for `name` ("dlqe": the dual)."""
     messages = [m.replace("solve_dare", name) for m in _MESSAGES]
+    if name == "dlqe":
+        for old, new in _DUAL_NAMES:
+            messages = [m.replace(old, new) for m in messages]
+    return messages
+
+
+def _raise_if_failed(x, code, name):
+    messages = failure_messages(name)
     return eqx.branched_error_if(x, code != OK, code, messages)
 
 

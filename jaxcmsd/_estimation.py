@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._dare import DEFAULT_MAX_STEPS, should_throw
 from ._linalg import lu_factor, lu_solve, solve
-from ._lqr import _eigvals, dlqr
+from ._lqr import _dlqr, _eigvals
 
 
 def _matrix(x, name, shape, fn):
@@ -66,7 +67,10 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
     (complex; no gradient). With `return_status=True`, `(L, P, E, ok)`.
 
     **Raises:** `ValueError` for shapes that do not fit (scalar `QN`, `RN` are
-    accepted for one noise input or one output); a failed DARE as `jaxcmsd.dlqr`.
+    accepted for one noise input or one output); a failed DARE as `jaxcmsd.dlqr`
+    does, with messages in `dlqe`'s terms: "dlqe: no stabilising solution found (is
+    (A, C) detectable and (A, G QN G^T) stabilizable? ...)", "dlqe: RN must be
+    symmetric positive definite", "dlqe: C is not finite", ...
     """
     a = _square(A, "dlqe")
     n = a.shape[0]
@@ -83,9 +87,10 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
     rn = _matrix(RN, "RN", (q, q), "dlqe")
     dtype = _floats("dlqe", a, g, c, qn, rn)
     a, g, c, qn, rn = (m.astype(dtype) for m in (a, g, c, qn, rn))
-    out = dlqr(a.T, c.T, g @ qn @ g.T, rn, throw=throw, return_status=return_status)
-    k, x, e = out[:3]
-    return (k.T, x, e) + tuple(out[3:])
+    throw = should_throw(throw, return_status)
+    k, x, e, ok = _dlqr(a.T, c.T, g @ qn @ g.T, rn, None, DEFAULT_MAX_STEPS, throw,
+                        True, "dlqe")  # fmt: skip
+    return (k.T, x, e, ok) if return_status else (k.T, x, e)
 
 
 def ctrb(A, B):

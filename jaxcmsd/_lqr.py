@@ -38,11 +38,15 @@ def _eigvals(ac):
     )
 
 
-def _scalar_r(R, B):
-    """A scalar `R` for one input becomes ``[[R]]``, as python-control accepts."""
+def _one_input(B, R):
+    """A 1-D `B` `(n,)` is one input `(n, 1)` (as `jaxcmsd.lqr`, `ctrb` and `dlqe`
+    take it; python-control refuses it), and a scalar `R` for one input becomes
+    ``[[R]]``, as python-control accepts."""
+    if np.ndim(B) == 1:
+        B = jnp.reshape(jnp.asarray(B), (-1, 1))
     if np.ndim(R) == 0 and np.ndim(B) == 2 and np.shape(B)[1] == 1:
-        return jnp.reshape(jnp.asarray(R), (1, 1))
-    return R
+        R = jnp.reshape(jnp.asarray(R), (1, 1))
+    return B, R
 
 
 @eqx.filter_jit
@@ -94,9 +98,9 @@ def dlqr(
 
     **Arguments:**
 
-    - `A`: `(n, n)`; `B`: `(n, m)`; `Q`: symmetric `(n, n)`; `R`: symmetric
-      positive definite `(m, m)` (a scalar for one input, as python-control
-      accepts); `S`: `(n, m)` or `None` (zero).
+    - `A`: `(n, n)`; `B`: `(n, m)` (or `(n,)` for one input); `Q`: symmetric
+      `(n, n)`; `R`: symmetric positive definite `(m, m)` (a scalar for one input,
+      as python-control accepts); `S`: `(n, m)` or `None` (zero).
     - `throw`, `return_status`, `max_steps`: as for `jaxcmsd.solve_dare`: `throw`
       defaults to `None`, meaning `not return_status`, so `return_status=True`
       alone never raises on a failed solve; an explicit `throw=True` with it still
@@ -117,7 +121,7 @@ def dlqr(
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
-    R = _scalar_r(R, B)
+    B, R = _one_input(B, R)
     k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, True, "dlqr")
     return (k, x, e, ok) if return_status else (k, x, e)
 
@@ -150,6 +154,6 @@ def lqr_gain(
     if int(max_steps) < 1:
         raise ValueError(f"lqr_gain: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
-    R = _scalar_r(R, B)
+    B, R = _one_input(B, R)
     k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, False, "lqr_gain")
     return (k, ok) if return_status else k

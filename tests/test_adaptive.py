@@ -5,6 +5,7 @@ against finite differences."""
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -270,3 +271,32 @@ def test_the_adaptive_studys_scenario_sets_are_their_own_draws():
             expected = getattr(before, f) * (factor if f == field else 1.0)
             assert float(getattr(after, f)[i]) == pytest.approx(expected, rel=1e-15)
     assert sc.size == 3 and sc.per_scenario_plant
+
+
+def test_the_adaptive_studys_tuning_gradient_matches_finite_differences():
+    # The gradient `reproduce` tunes with: forward mode through the paper's
+    # adaptive law (directional forgetting, dither and design weights as
+    # parameters), RLS, the Newton DARE and the plant, on the study's own
+    # scenarios (both changes; 1100 samples, the change at sample 1000).
+    from jaxcmsd.paper import _adaptive_study as ads
+
+    sc = ads._mixed(2, jax.random.key(3), 1100, jnp.float64)
+    p0 = ads.initial_tuning_parameters(jnp.float64)
+    value, grad = ads._value_and_grad(p0, sc)
+    objective = eqx.filter_jit(ads._tuning_objective)
+    np.testing.assert_allclose(value, objective(p0, sc), rtol=1e-12)
+    flat_grad, _ = jax.flatten_util.ravel_pytree(grad)  # log_1m_lam, log_dither, Q, R
+    flat_p, unravel = jax.flatten_util.ravel_pytree(p0)
+    assert flat_grad.shape == (8,) and np.all(np.isfinite(flat_grad))
+    # Every parameter matters: forgetting, dither, the four Q and two R weights.
+    assert np.all(np.abs(np.asarray(flat_grad)) > 1e-8 * abs(float(value)))
+    h = 1e-4  # central differences: the objective is smooth here (no refusals)
+    for v in (np.eye(8)[0], np.eye(8)[1], np.eye(8)[7],
+              np.random.default_rng(0).normal(size=8)):  # fmt: skip
+        v = jnp.asarray(v / np.linalg.norm(v))
+        up = objective(unravel(flat_p + h * v), sc)
+        down = objective(unravel(flat_p - h * v), sc)
+        # atol: the objective (~1e-3) is rounded to ~1e-16 by 1100 samples, its
+        # difference quotient to ~1e-12 (the forgetting factor's gradient is 2e-8).
+        np.testing.assert_allclose(flat_grad @ v, (up - down) / (2 * h), rtol=1e-5,
+                                   atol=2e-12)  # fmt: skip

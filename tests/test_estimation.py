@@ -63,6 +63,13 @@ def test_lqr_and_dlqr_accept_a_scalar_r_for_one_input():
     np.testing.assert_allclose(sd, sd_ref, rtol=1e-9)
     with pytest.raises(ValueError, match="R must have shape"):
         jc.lqr(*_random_system(5, m=2)[:3], 0.5)
+    # A 1-D B is one input in both (python-control refuses it; jaxcmsd's ctrb and
+    # dlqe take 1-D vectors too), the same as its column.
+    np.testing.assert_allclose(jc.lqr(a, b[:, 0], q, 0.5)[0], k, rtol=1e-12)
+    np.testing.assert_allclose(jc.dlqr(ad, bd[:, 0], qd, 0.5)[0], kd, rtol=1e-12)
+    np.testing.assert_allclose(jc.lqr_gain(ad, bd[:, 0], qd, 0.5), kd, rtol=1e-12)
+    with pytest.raises(ValueError, match="dlqr: B must have shape"):
+        jc.dlqr(ad, bd[:3, 0], qd, 0.5)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -97,6 +104,38 @@ def test_dlqe_on_the_cmsd_measuring_the_positions():
     l1_ref, _, _ = control.dlqe(np.asarray(a1), np.asarray(b0[:, :1]), c[:1],
                                 1e-2, 1e-4)  # fmt: skip
     np.testing.assert_allclose(l1, l1_ref, rtol=1e-8, atol=1e-12)
+
+
+def test_dlqe_gradient_jit_vmap_and_float32():
+    rng = np.random.default_rng(4)
+    a, _, _, _ = _random_system(4)
+    a = a / np.max(np.abs(np.linalg.eigvals(a))) * 1.05
+    g, c = rng.normal(size=(4, 2)), rng.normal(size=(2, 4))
+    qn, rn = np.diag([0.3, 0.7]), np.array([[0.2, 0.05], [0.05, 0.4]])
+
+    def f(scale, a):
+        gain, p, _ = jc.dlqe(a, g, c, scale * qn, rn)
+        return jnp.sum(gain**2) + jnp.sum(p**2)
+
+    grads = jax.jit(jax.grad(f, argnums=(0, 1)))(1.0, jnp.asarray(a))
+    h = 1e-6
+    np.testing.assert_allclose(grads[0], (f(1.0 + h, a) - f(1.0 - h, a)) / (2 * h),
+                               rtol=1e-6)  # fmt: skip
+    da = np.zeros_like(a)
+    da[2, 0] = 1.0
+    fd_a = (f(1.0, a + h * da) - f(1.0, a - h * da)) / (2 * h)
+    np.testing.assert_allclose(grads[1][2, 0], fd_a, rtol=1e-6)
+    # vmap over the measurement noise under jit, against python-control.
+    scales = jnp.array([0.1, 1.0, 10.0])
+    gains = jax.jit(jax.vmap(lambda s: jc.dlqe(a, g, c, qn, s * rn)[0]))(scales)
+    for s, gain in zip(scales, gains):
+        np.testing.assert_allclose(gain, control.dlqe(a, g, c, qn, float(s) * rn)[0],
+                                   rtol=1e-9, atol=1e-12)  # fmt: skip
+    l32, p32, e32 = jc.dlqe(*(np.asarray(m, np.float32) for m in (a, g, c, qn, rn)))
+    assert l32.dtype == p32.dtype == jnp.float32 and e32.dtype == jnp.complex64
+    l_ref, p_ref, _ = control.dlqe(a, g, c, qn, rn)
+    np.testing.assert_allclose(l32, l_ref, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(p32, p_ref, rtol=1e-3, atol=1e-5)
 
 
 def test_ctrb_obsv_and_rank_tests():
@@ -157,6 +196,28 @@ def test_care_without_a_stabilising_solution_is_an_error_or_a_flag():
     assert np.all(np.isnan(np.asarray(e)))
     with pytest.raises(ValueError, match="iterations"):
         jc.lqr(a, b, q, r, iterations=0)
+
+
+def test_dlqe_failures_are_told_in_dlqe_s_own_terms():
+    """dlqe solves the dual DARE (A^T, C^T, G QN G^T, RN); its errors name
+    dlqe's arguments, not dlqr's."""
+    a, g, c = np.diag([1.1, 0.5]), np.eye(2), np.array([[0.0, 1.0]])
+    undetectable = r"dlqe: no stabilising .* \(A, C\) detectable"
+    with pytest.raises(eqx.EquinoxRuntimeError, match=undetectable):
+        jc.dlqe(a, g, c, np.eye(2), 1.0)  # the unstable mode is not measured
+    c = np.array([[1.0, 1.0]])
+    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: RN must be symmetric"):
+        jc.dlqe(a, g, c, np.eye(2), -1.0)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: C is not finite"):
+        jc.dlqe(a, g, np.array([[1.0, np.inf]]), np.eye(2), 1.0)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: QN must be symmetric"):
+        jc.dlqe(a, g, c, np.array([[1.0, 1.0], [0.0, 1.0]]), 1.0)
+    # As a flag: finite placeholders, NaN eigenvalues.
+    gain, p, e, ok = jc.dlqe(a, g, np.array([[0.0, 1.0]]), np.eye(2), 1.0,
+                             return_status=True)  # fmt: skip
+    assert not bool(ok)
+    assert np.all(np.isfinite(gain)) and np.all(np.isfinite(p))
+    assert np.all(np.isnan(np.asarray(e)))
 
 
 def _numpy_kalman(a, b, c, qn, rn, ys, us, x0, p0):
@@ -246,6 +307,52 @@ def test_ekf_of_a_linear_plant_equals_the_kalman_filter_of_its_zoh_model():
     assert int(ekf.status) == jc.SUCCESS
     np.testing.assert_allclose(ekf.states, kf.states, rtol=1e-6, atol=1e-8)
     np.testing.assert_allclose(ekf.covariances, kf.covariances, rtol=1e-6, atol=1e-12)
+
+
+def test_kalman_filters_in_float32_and_the_ekf_s_gradient(linear_problem):
+    """Both filters keep float32 and stay within its rounding of float64; the
+    EKF's gradient with respect to a physical parameter (through diffrax and its
+    Jacobians) equals central differences."""
+    a, b, c, qn, rn, ys, us = linear_problem
+    args = (a, b, c, qn, rn, ys[:100], us[:100])
+    f32 = [np.asarray(m, np.float32) for m in args]
+    r64 = jc.kalman_filter(*args, x0=np.zeros(4), P0=np.eye(4))
+    r32 = jc.kalman_filter(*f32, x0=np.zeros(4, np.float32),
+                           P0=np.eye(4, dtype=np.float32))  # fmt: skip
+    assert r32.states.dtype == r32.covariances.dtype == jnp.float32
+    assert int(r32.status) == jc.SUCCESS
+    np.testing.assert_allclose(r32.states, r64.states, atol=2e-4)
+
+    plant = jc.CMSDParams.paper("table3")
+    measure = lambda x: x[jnp.array([0, 2])]  # noqa: E731
+    rng = np.random.default_rng(6)
+    u = 0.5 * rng.normal(size=(60, 2))
+    truth = np.asarray(jc.simulate_plant(plant, jnp.array([1.0, 0.0, -0.8, 0.0]), u,
+                                         0.01))  # fmt: skip
+    y = truth[1:, [0, 2]] + 1e-2 * rng.normal(size=(60, 2))
+    qn, rn = 1e-6 * np.eye(4), 1e-4 * np.eye(2)
+
+    def ekf(system, y, u, qn, rn, x0, p0):
+        return jc.extended_kalman_filter(system, y, u, 0.01, measure=measure, QN=qn,
+                                         RN=rn, x0=x0, P0=p0)  # fmt: skip
+
+    e64 = ekf(plant, y, u, qn, rn, np.zeros(4), np.eye(4))
+    e32 = ekf(plant.astype(jnp.float32), *(np.asarray(m, np.float32) for m in
+              (y, u, qn, rn, np.zeros(4), np.eye(4))))  # fmt: skip
+    assert e32.states.dtype == jnp.float32 and int(e32.status) == jc.SUCCESS
+    np.testing.assert_allclose(e32.states, e64.states, atol=2e-3)
+
+    @jax.jit
+    def loss(m2):
+        system = jc.replace_params(plant, {"m2": m2})
+        out = ekf(system, y, u, qn, rn, jnp.zeros(4), jnp.eye(4))
+        return jnp.sum(out.innovations**2)
+
+    m2 = jnp.asarray(float(plant.m2))
+    g = jax.jit(jax.grad(loss))(m2)
+    h = 1e-5
+    np.testing.assert_allclose(g, (loss(m2 + h) - loss(m2 - h)) / (2 * h), rtol=1e-5)
+    assert abs(float(g)) > 0
 
 
 def _kalman_reference(models, c, qn, rn, ys, us, x0, p0):

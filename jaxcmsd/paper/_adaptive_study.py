@@ -60,8 +60,9 @@ class OutputFeedbackStudy:
     **Fields:** `grid` `(G,)`, `extent`, `horizon_s`, `tol` (a run is held when
     ``max |x_N| <= tol``); `rows`, one dict per design and feedback (fraction held,
     status counts); `maps` (``"<design> (<feedback>)"`` -> status `(G, G)`);
-    `paper_run`, per feedback: cost, largest input, status and (output feedback) the
-    RMS estimation error of each state after the first second.
+    `paper_run`, per design and feedback (keys as `maps`'s): cost, largest input,
+    status and (output feedback) the RMS estimation error of each state after the
+    first second.
     """
 
     grid: np.ndarray
@@ -105,7 +106,7 @@ def output_feedback(designs: dict, observer_model, n_grid: int, extent: float,
                     n_steps: int, dtype, seed: int) -> OutputFeedbackStudy:  # fmt: skip
     """Each design with the true state and with an observer on x1, x2 (1 cm noise):
     the region of attraction over ``(x1, 0, x2, 0)`` and the run from the paper's
-    initial state."""
+    initial state (for every design)."""
     plant = CMSDParams.paper(CONTROL_CONVENTION).astype(dtype)
     integrator = jc.Integrator.fixed_step()
     c = jnp.asarray(_C, dtype)
@@ -138,24 +139,23 @@ def output_feedback(designs: dict, observer_model, n_grid: int, extent: float,
                 "fraction": float((s == jc.SUCCESS).mean()),
                 "counts": status_counts(s),
             })  # fmt: skip
-            if name == next(iter(designs)):
-                r = jc.rollout_plant(
-                    plant, loop, x0, n_steps, TE, tol=OUTPUT_FEEDBACK_TOL,
-                    integrator=integrator,
-                )  # fmt: skip
-                run = {
-                    "status": jc.status_name(int(r.status)),
-                    "cost": float(r.cost),
-                    "max_abs_u": float(jnp.max(jnp.abs(r.inputs))),
-                }
-                if feedback == "output":
-                    skip = int(round(1.0 / TE))
-                    err = r.records[skip:] - r.states[skip:-1]
-                    run["estimate_rms_after_1s"] = dict(zip(
-                        ("x1", "Ω1", "x2", "Ω2"),
-                        np.sqrt(np.mean(np.asarray(err) ** 2, axis=0)).tolist(),
-                    ))  # fmt: skip
-                paper_run[f"{name} ({feedback})"] = run
+            r = jc.rollout_plant(
+                plant, loop, x0, n_steps, TE, tol=OUTPUT_FEEDBACK_TOL,
+                integrator=integrator,
+            )  # fmt: skip
+            run = {
+                "status": jc.status_name(int(r.status)),
+                "cost": float(r.cost),
+                "max_abs_u": float(jnp.max(jnp.abs(r.inputs))),
+            }
+            if feedback == "output":
+                skip = int(round(1.0 / TE))
+                err = r.records[skip:] - r.states[skip:-1]
+                run["estimate_rms_after_1s"] = dict(zip(
+                    ("x1", "Ω1", "x2", "Ω2"),
+                    np.sqrt(np.mean(np.asarray(err) ** 2, axis=0)).tolist(),
+                ))  # fmt: skip
+            paper_run[f"{name} ({feedback})"] = run
     return OutputFeedbackStudy(grid, extent, n_steps * TE, OUTPUT_FEEDBACK_TOL,
                                tuple(rows), maps, paper_run)  # fmt: skip
 

@@ -76,6 +76,7 @@ sf = jc.rollout_plant(plant, k1, jnp.asarray(X0), n, TE, integrator=FIXED)
 of = jc.rollout_plant(plant, lqg, jnp.asarray(X0), n, TE, tol=0.05, integrator=FIXED)
 print(f"state feedback:  cost {float(sf.cost):.2f}, {jc.status_name(int(sf.status))}")
 print(f"output feedback: cost {float(of.cost):.2f}, {jc.status_name(int(of.status))}")
+assert int(sf.status) == int(of.status) == jc.SUCCESS
 ts = np.arange(n) * TE
 fig, axes = plt.subplots(1, 2, figsize=(10, 3))
 for ax, i, name in zip(axes, (1, 3), ("Ω1", "Ω2")):
@@ -88,15 +89,20 @@ plt.show()
 # %% [markdown]
 # The region of attraction from rest over (x1, x2), with the state and with the
 # observer: the estimate starts at zero, so far from the origin the first inputs
-# act on a wrong state. (A coarse 9 x 9 grid here; `reproduce` uses a finer one.)
+# act on a wrong state. (A coarse 9 x 9 grid here; `reproduce` uses a finer one,
+# and an observer that predicts by the identified degree-3 model: there the first
+# wrong inputs happen to push harder, and output feedback holds more of the grid
+# than the state. The README's "Control from measurements" says why.)
 
 # %%
 kw = dict(extent=4.0, n_grid=9, coords=(0, 2), dt=TE, tol=0.05, integrator=FIXED)
 roa_sf = jc.region_of_attraction(k1, plant, n, **kw)
 roa_of = jc.region_of_attraction(lqg, plant, n, **kw)
+held = {}
 for name, roa in (("state", roa_sf), ("output", roa_of)):
-    held = float(np.mean(np.asarray(roa.status) == jc.SUCCESS))
-    print(f"{name} feedback: {100 * held:.0f} % of the grid held")
+    held[name] = float(np.mean(np.asarray(roa.status) == jc.SUCCESS))
+    print(f"{name} feedback: {100 * held[name]:.0f} % of the grid held")
+assert 0 < held["output"] < held["state"]
 fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
 g = np.asarray(roa_sf.grid)
 for ax, (name, roa) in zip(axes, (("state", roa_sf), ("output", roa_of))):
@@ -167,6 +173,7 @@ for name, r in runs.items():
           f"{float(jnp.mean(after_change(r))):.4f}, max |u| "
           f"{float(jnp.max(jnp.abs(r.inputs))):.2f}, statuses "
           f"{np.unique(np.asarray(r.status), return_counts=True)}")  # fmt: skip
+    assert np.all(np.asarray(r.status) == jc.SUCCESS)
 
 # %% [markdown]
 # The adaptive law's gains in one scenario (solid) and the oracle's (dashed). The
@@ -243,6 +250,7 @@ tuned = float(jnp.mean(jnp.stack([value_and_grad(p, test[j * 8:(j + 1) * 8])[0]
                                   for j in range(2)])))  # fmt: skip
 print(f"held out: {baseline:.5f} -> {tuned:.5f} ({100 * (tuned / baseline - 1):+.1f} %)"
       f"; forgetting {1 - float(jnp.exp(p[0])):.5f}, dither {float(jnp.exp(p[1])):.4f}")
+assert tuned < baseline
 
 # %%
 print(f"notebook: {time.perf_counter() - T_START:.1f} s")
