@@ -40,7 +40,8 @@ The cost is ``sum_{k<N} x_k^T x_k + 0.01 u_k^T u_k``.
   (`scipy.linalg.solve_discrete_are`, then ``K = (R + B^T X B)^-1 B^T X A``; the old
   gain is kept if SciPy raises or the gain is not finite), where jaxcmsd takes one
   Newton (Hewer) step warm-started from the gain in use (`jaxcmsd.newton_dare`,
-  kept only if finite and stabilising for the estimate; one step need not solve the
+  kept only if there is an estimate (RLS's information matrix positive definite)
+  and the step is finite and stabilising for it; one step need not solve the
   DARE, and is kept all the same).
   The dither signs are jaxcmsd's (``rademacher(fold_in(key, k))``, computed with JAX
   in the setup, not timed). The baseline is timed on the first

@@ -86,7 +86,8 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
     ``A_c = A - B K``, by Smith's doubling (`doublings` squarings: exact to rounding
     where ``rho(A_c)^(2^doublings)`` is negligible; with the default 12, 4096
     terms, ``rho`` up to about 0.995 in float64: the CMSD's LQR loop at 0.01 s has
-    0.990; for a slower loop `X` is inaccurate and `converged` says so), then sets
+    0.990; for a slower loop `X` is truncated and `converged` is False, and slower
+    still stability is not certified, so `ok` is False), then sets
     ``K <- (R + B^T X B)^-1 B^T X A``. One more Stein solve, for the final gain,
     gives the returned `X` and the checks.
 

@@ -337,12 +337,13 @@ def should_throw(throw, return_status):
 # are told in its own arguments' names.
 _DUAL_NAMES = (
     ("B is", "C is"),
-    ("Q is not finite", "G or QN is not finite"),
-    ("Q must be", "QN must be"),
+    ("Q is not finite", "G QN G^T is not finite"),
+    ("Q must be", "G QN G^T must be"),
     ("R is", "RN is"),
     ("R must be", "RN must be"),
     ("(A, B) stabilizable and (A, Q) detectable",
      "(A, C) detectable and (A, G QN G^T) stabilizable"),
+    ("a closed-loop eigenvalue", "an eigenvalue of A - L C"),
     ("(A, B) not stabilizable", "(A, C) not detectable"),
 )  # fmt: skip
 

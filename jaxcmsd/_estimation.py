@@ -56,7 +56,8 @@ def _square(a, fn, name="A"):
     return a
 
 
-def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
+def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False,
+         max_steps: int = DEFAULT_MAX_STEPS):  # fmt: skip
     """Steady-state Kalman gain of ``x[k+1] = A x[k] + B u[k] + G w[k]``,
     ``y[k] = C x[k] + v[k]``, ``cov(w) = QN``, ``cov(v) = RN``, as python-control's
     `dlqe`: the DARE's dual, ``(L^T, P) = dlqr(A^T, C^T, G QN G^T, RN)``.
@@ -64,14 +65,19 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
     **Returns:** `(L, P, E)`: the gain `L` `(n, q)` of the estimator
     ``xhat[k+1] = A xhat[k] + B u[k] + L (y[k] - C xhat[k])``, the steady-state
     prediction error covariance `P` `(n, n)`, and the eigenvalues `E` of ``A - L C``
-    (complex; no gradient). With `return_status=True`, `(L, P, E, ok)`.
+    (complex; no gradient). With `return_status=True`, `(L, P, E, ok)`. `throw`,
+    `return_status` and `max_steps` (the doubling's steps) are as for
+    `jaxcmsd.dlqr`.
 
     **Raises:** `ValueError` for shapes that do not fit (scalar `QN`, `RN` are
     accepted for one noise input or one output); a failed DARE as `jaxcmsd.dlqr`
     does, with messages in `dlqe`'s terms: "dlqe: no stabilising solution found (is
     (A, C) detectable and (A, G QN G^T) stabilizable? ...)", "dlqe: RN must be
-    symmetric positive definite", "dlqe: C is not finite", ...
+    symmetric positive definite", "dlqe: C is not finite", "dlqe: G QN G^T must be
+    symmetric", ...
     """
+    if int(max_steps) < 1:
+        raise ValueError(f"dlqe: max_steps must be >= 1, got {max_steps}")
     a = _square(A, "dlqe")
     n = a.shape[0]
     g = jnp.asarray(G)
@@ -88,7 +94,7 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False):
     dtype = _floats("dlqe", a, g, c, qn, rn)
     a, g, c, qn, rn = (m.astype(dtype) for m in (a, g, c, qn, rn))
     throw = should_throw(throw, return_status)
-    k, x, e, ok = _dlqr(a.T, c.T, g @ qn @ g.T, rn, None, DEFAULT_MAX_STEPS, throw,
+    k, x, e, ok = _dlqr(a.T, c.T, g @ qn @ g.T, rn, None, int(max_steps), throw,
                         True, "dlqe")  # fmt: skip
     return (k.T, x, e, ok) if return_status else (k.T, x, e)
 

@@ -38,11 +38,17 @@ def _eigvals(ac):
     )
 
 
-def _one_input(B, R):
+def _one_input(A, B, R, name):
     """A 1-D `B` `(n,)` is one input `(n, 1)` (as `jaxcmsd.lqr`, `ctrb` and `dlqe`
     take it; python-control refuses it), and a scalar `R` for one input becomes
     ``[[R]]``, as python-control accepts."""
     if np.ndim(B) == 1:
+        n = np.shape(A)[0] if np.ndim(A) == 2 else None
+        if np.shape(B)[0] != n:
+            raise ValueError(
+                f"{name}: B must have shape (n, m) or (n,) = ({n},) to match A "
+                f"{np.shape(A)}, got {np.shape(B)}"
+            )
         B = jnp.reshape(jnp.asarray(B), (-1, 1))
     if np.ndim(R) == 0 and np.ndim(B) == 2 and np.shape(B)[1] == 1:
         R = jnp.reshape(jnp.asarray(R), (1, 1))
@@ -121,7 +127,7 @@ def dlqr(
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
-    B, R = _one_input(B, R)
+    B, R = _one_input(A, B, R, "dlqr")
     k, x, e, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, True, "dlqr")
     return (k, x, e, ok) if return_status else (k, x, e)
 
@@ -154,6 +160,6 @@ def lqr_gain(
     if int(max_steps) < 1:
         raise ValueError(f"lqr_gain: max_steps must be >= 1, got {max_steps}")
     throw = should_throw(throw, return_status)
-    B, R = _one_input(B, R)
+    B, R = _one_input(A, B, R, "lqr_gain")
     k, _, _, ok = _dlqr(A, B, Q, R, S, int(max_steps), throw, False, "lqr_gain")
     return (k, ok) if return_status else k

@@ -68,7 +68,7 @@ def test_lqr_and_dlqr_accept_a_scalar_r_for_one_input():
     np.testing.assert_allclose(jc.lqr(a, b[:, 0], q, 0.5)[0], k, rtol=1e-12)
     np.testing.assert_allclose(jc.dlqr(ad, bd[:, 0], qd, 0.5)[0], kd, rtol=1e-12)
     np.testing.assert_allclose(jc.lqr_gain(ad, bd[:, 0], qd, 0.5), kd, rtol=1e-12)
-    with pytest.raises(ValueError, match="dlqr: B must have shape"):
+    with pytest.raises(ValueError, match=r"dlqr: B must have shape .* got \(3,\)"):
         jc.dlqr(ad, bd[:3, 0], qd, 0.5)
 
 
@@ -210,8 +210,20 @@ def test_dlqe_failures_are_told_in_dlqe_s_own_terms():
         jc.dlqe(a, g, c, np.eye(2), -1.0)
     with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: C is not finite"):
         jc.dlqe(a, g, np.array([[1.0, np.inf]]), np.eye(2), 1.0)
-    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: QN must be symmetric"):
+    with pytest.raises(eqx.EquinoxRuntimeError,
+                       match=r"dlqe: G QN G\^T must be symmetric"):  # fmt: skip
         jc.dlqe(a, g, c, np.array([[1.0, 1.0], [0.0, 1.0]]), 1.0)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"dlqe: G QN G\^T is not finite"):
+        jc.dlqe(a, g, c, np.diag([1.0, np.inf]), 1.0)
+    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: RN is not finite"):
+        jc.dlqe(a, g, c, np.eye(2), np.nan)
+    # An unmeasured mode on the unit circle: the doubling cannot converge.
+    not_converged = (r"dlqe: the doubling .* eigenvalue of A - L C .* "
+                     r"\(A, C\) not detectable\?\); raise max_steps")  # fmt: skip
+    with pytest.raises(eqx.EquinoxRuntimeError, match=not_converged):
+        jc.dlqe(np.diag([1.0, 0.5]), g, np.array([[0.0, 1.0]]), np.eye(2), 1.0)
+    with pytest.raises(ValueError, match="dlqe: max_steps must be >= 1"):
+        jc.dlqe(a, g, c, np.eye(2), 1.0, max_steps=0)
     # As a flag: finite placeholders, NaN eigenvalues.
     gain, p, e, ok = jc.dlqe(a, g, np.array([[0.0, 1.0]]), np.eye(2), 1.0,
                              return_status=True)  # fmt: skip
