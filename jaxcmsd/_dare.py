@@ -348,17 +348,11 @@ _DUAL_NAMES = (
 )  # fmt: skip
 
 
-def failure_messages(name):
-    """The failure messages of a DARE solved for `name` ("dlqe": the dual)."""
+def _raise_if_failed(x, code, name):
     messages = [m.replace("solve_dare", name) for m in _MESSAGES]
-    if name == "dlqe":
+    if name == "dlqe":  # the dual
         for old, new in _DUAL_NAMES:
             messages = [m.replace(old, new) for m in messages]
-    return messages
-
-
-def _raise_if_failed(x, code, name):
-    messages = failure_messages(name)
     return eqx.branched_error_if(x, code != OK, code, messages)
 
 

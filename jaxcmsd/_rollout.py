@@ -275,16 +275,12 @@ def rollout_plant(
         adjoint=adjoint,
     )
     with forward_mode_hint(integrator, "rollout_plant"):
-        return plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator)
-
-
-def plant_rollout(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
-    """`rollout_plant` with its arguments resolved (the form vmapped by sweeps)."""
-    return plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator)[0]
+        return plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator)[0]
 
 
 def plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
-    """`plant_rollout`, and the final state from the scan's carry: `(Rollout, X_N)`.
+    """`rollout_plant` with its arguments resolved (the form vmapped by sweeps), and
+    the final state from the scan's carry: `(Rollout, X_N)`.
     The cost is summed in the scan's carry too, so a sweep that keeps only costs,
     statuses and final states never materialises the trajectories (measured on the
     CMSD's sweeps: the stacked states and inputs were most of their run time)."""
