@@ -40,11 +40,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from . import _status as st
 from ._controllers import AbstractDynamicController, check_u_max
-from ._custom_types import is_concrete
+from ._custom_types import checked, is_concrete
 from ._dare import sym
 from ._linalg import cho_solve, cholesky, inner, matmul, matvec, solve
 from ._rls import RecursiveLeastSquares
+from ._weights import check_weight, weight_is_bad
 
 
 def _stein(ac, w, doublings: int):
@@ -103,8 +105,9 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
     with finite gradients also where `ok` is `False`.
 
     **Raises:** `ValueError` for shapes that do not fit (`A` `(n, n)`, `B` `(n, m)`,
-    `Q` `(n, n)`, `R` `(m, m)`, `K` `(m, n)`), naming them, and for `steps` or
-    `doublings` that are not ints >= 0.
+    `Q` `(n, n)`, `R` `(m, m)`, `K` `(m, n)`), naming them, for a concrete `Q` that
+    is not finite, symmetric and positive semi-definite or `R` that is not positive
+    definite, and for `steps` or `doublings` that are not ints >= 0.
     """
     for name, value in (("steps", steps), ("doublings", doublings)):
         if (
@@ -125,6 +128,10 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
         )
     dtype = jnp.result_type(a, b, q, r, k, float)
     a, b, q, r, k = (v.astype(dtype) for v in (a, b, q, r, k))
+    if is_concrete((q, r)):  # (traced weights: `ok` says what their solve gives)
+        check_weight(q, "newton_dare: Q")
+        check_weight(r, "newton_dare: R", definite=True)
+
     # Every gain of the iteration must stabilise (Hewer's theorem needs it of the
     # first; a step from one that does not is no Newton step at all).
     # The small products are `matmul`'s fused sums (see `_stein`).
@@ -152,6 +159,10 @@ def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
     return k, x, ok, ok & small
 
 
+def _bad_dither(d):
+    return ~jnp.all(jnp.isfinite(d) & (d >= 0))
+
+
 class AdaptiveState(eqx.Module):
     """The adaptive law's memory: the RLS state, the gain in use, the last regressor
     ``[x; u]``, and counters of frozen updates and rejected redesigns."""
@@ -173,11 +184,13 @@ class AdaptiveLQR(AbstractDynamicController):
       ``B``).
     - `gain0` `(m, n)`: the gain used until the first redesign (e.g. the paper's
       ``K_1``); it should stabilise the plant.
-    - `Q` `(n, n)`, `R` `(m, m)`: the design weights.
+    - `Q` `(n, n)`, `R` `(m, m)`: the design weights: `Q` finite, symmetric and
+      positive semi-definite, `R` finite, symmetric and positive definite (as the
+      DARE needs them; other weights would make every redesign fail).
     - `forgetting`: ``lam`` in (0, 1]; `p0`: the prior covariance (scalar or
       matrix), as `jaxcmsd.RecursiveLeastSquares`.
-    - `dither`: the dither's amplitude (scalar or `(m,)`; 0 for none); `key`: its PRNG
-      key.
+    - `dither`: the dither's amplitude, finite and ``>= 0`` (scalar or `(m,)`; 0 for
+      none); `key`: its PRNG key.
     - `min_excitation`: the condition monitor's threshold on ``|psi|_2``.
     - `u_max`: input saturation as `jaxcmsd.LinearController` (None: none).
     - static: `forgetting_mode` (``"exponential"``, ``"directional"``,
@@ -186,6 +199,11 @@ class AdaptiveLQR(AbstractDynamicController):
     Its `Rollout.records` are the gains in use at each sample, `(N, m, n)`; its
     `Rollout.controller_state` the final `AdaptiveState` (the estimate, and the
     counts of frozen updates and rejected redesigns).
+
+    Concrete weights or a dither that are not valid are a `ValueError` at
+    construction, naming them and the value. Traced ones (a controller built under
+    `jit` or `vmap`) cannot be refused: its `design_status` is then `DESIGN_FAILED`,
+    so that its runs are not made and report that status (finite, held states).
 
     In `closed_loop_runs`, `sweep` and `region_of_attraction` one controller serves
     every scenario, so every run has the same dither sequence (the scenarios differ
@@ -226,6 +244,13 @@ class AdaptiveLQR(AbstractDynamicController):
                 f"AdaptiveLQR: dither must be a scalar or of shape ({m},), got "
                 f"{jnp.shape(self.dither)}"
             )
+        if is_concrete(self.dither):
+            checked(self.dither, _bad_dither, "AdaptiveLQR: dither must be finite "
+                    "and >= 0")  # fmt: skip
+        for name, definite in (("Q", False), ("R", True)):
+            if is_concrete(getattr(self, name)):
+                check_weight(getattr(self, name), f"AdaptiveLQR: {name}",
+                             definite=definite)  # fmt: skip
         if (self.key is None and is_concrete(self.dither)
                 and np.any(np.asarray(self.dither) != 0)):  # fmt: skip
             raise ValueError(
@@ -256,6 +281,18 @@ class AdaptiveLQR(AbstractDynamicController):
     @property
     def n_inputs(self) -> int:
         return self.gain0.shape[0]
+
+    def design_status(self):
+        """`DESIGN_FAILED` if the weights or the dither are not valid (traced values:
+        concrete ones were refused at construction), else `SUCCESS`."""
+        if is_concrete((self.Q, self.R, self.dither)):
+            return jnp.asarray(st.SUCCESS, jnp.int32)
+        bad = (
+            weight_is_bad(jnp.asarray(self.Q))
+            | weight_is_bad(jnp.asarray(self.R), definite=True)
+            | _bad_dither(jnp.asarray(self.dither))
+        )
+        return jnp.where(bad, st.DESIGN_FAILED, st.SUCCESS).astype(jnp.int32)
 
     def _rls(self):
         return RecursiveLeastSquares(
@@ -329,4 +366,3 @@ class AdaptiveLQR(AbstractDynamicController):
             u = jnp.clip(u, -u_max, u_max)
         state = eqx.tree_at(lambda s: s.last_regressor, state, jnp.concatenate([x, u]))
         return u, state, state.gain
-

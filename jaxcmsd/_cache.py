@@ -111,16 +111,44 @@ def faster_cpu_compiles() -> tuple[str, ...]:
     return added
 
 
+def _expanded(path, what: str) -> Path:
+    """`path` with a leading ``~`` or ``~user`` expanded; `ValueError` naming `what`
+    if it cannot be (no such user, no home directory)."""
+    try:
+        return Path(path).expanduser()
+    except RuntimeError:  # pathlib: "Could not determine home directory."
+        user = Path(path).parts[0]
+        raise ValueError(
+            f"{what}={str(path)!r}: cannot expand {user!r} (no such user, or no home "
+            "directory)"
+        ) from None
+
+
+def _default_cache_dir() -> tuple[Path, Path, str]:
+    """The default cache directory, the existing folder it must lie under and what
+    that folder is: the home directory (``~/.cache/jaxcmsd/jax``), or the parent of
+    an absolute ``XDG_CACHE_HOME`` (a relative one is ignored, as the XDG
+    specification says)."""
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    if xdg and os.path.isabs(xdg):
+        base = Path(xdg)
+        return base / "jaxcmsd" / "jax", base.parent, "XDG_CACHE_HOME's folder"
+    home = _expanded("~", "HOME")
+    return home / ".cache" / "jaxcmsd" / "jax", home, "the home directory"
+
+
 def compilation_cache_dir() -> Path | None:
     """The directory `enable_compilation_cache` would use (from the environment), or
-    `None` when ``JAXCMSD_CACHE_DIR`` disables the cache."""
+    `None` when ``JAXCMSD_CACHE_DIR`` disables the cache.
+
+    **Raises:** `ValueError` when the environment names a directory that cannot be
+    spelled out (``JAXCMSD_CACHE_DIR=~nouser/x``, or no home directory)."""
     value = os.environ.get(ENV)
     if value is not None:
         if value.strip().lower() in _OFF:
             return None
-        return Path(value).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "jaxcmsd" / "jax"
+        return _expanded(value, ENV)
+    return _default_cache_dir()[0]
 
 
 def enable_compilation_cache(
@@ -163,7 +191,21 @@ def enable_compilation_cache(
         if callbacks:
             cache_programs_with_callbacks()
         return Path(already)
-    directory = compilation_cache_dir() if path is None else Path(path).expanduser()
+    try:
+        directory = compilation_cache_dir() if path is None else _expanded(path, "path")
+        if directory is not None and path is None and os.environ.get(ENV) is None:
+            # The default is made under the home directory (or XDG_CACHE_HOME's
+            # folder) only where that exists: a HOME pointing nowhere is not created.
+            _, anchor, what = _default_cache_dir()
+            if not anchor.is_dir():
+                raise ValueError(f"{what} {anchor} does not exist")
+    except ValueError as e:
+        warnings.warn(
+            f"jaxcmsd: no compilation cache directory: {e}; running without a cache "
+            f"(set {ENV} to a folder, or {ENV}=off)",
+            stacklevel=2,
+        )
+        return None
     if directory is None:
         return None
     try:

@@ -5,10 +5,18 @@ and started again with the same arguments continues where it stopped.
 **Format.** A checkpoint is one `.npz` per record, written by `jaxcmsd.io.save_npz`
 (a temporary file, fsync, then an atomic rename: a reader sees the old record or
 the new one, never half of one), with a JSON header holding the kind of run, a
-*fingerprint* of its arguments and the record's own metadata. Pytrees (weights,
-optimizer states) are stored as their leaves ``leaf_0 .. leaf_{L-1}``; loading
-rebuilds them on the structure the resumed run makes from its own arguments, and
-refuses a record whose leaves do not fit it.
+*fingerprint* of its arguments, the record's name, its own metadata and a SHA-256
+checksum over all of these and the arrays (names, dtypes, shapes and bytes). Pytrees
+(weights, optimizer states) are stored as their leaves ``leaf_0 .. leaf_{L-1}``;
+loading rebuilds them on the structure the resumed run makes from its own arguments.
+
+**Verification.** Nothing in a record is trusted: `Checkpoint.load` refuses a record
+of another kind of run, of other arguments, under another name (a renamed or swapped
+file), without a checksum or whose checksum does not fit its content; the run that
+loads it then checks the content against what it expects there (`mismatch`: exactly
+the arrays of the shapes and dtypes it would write; and its own checks of the
+values and the metadata: the position of a block, finiteness, counts). Every refusal
+is a one-line `ValueError` naming the file.
 
 **Fingerprint.** A SHA-256 over everything that determines the result: array
 contents (bytes, shape, dtype), pytree structures (without memory addresses),
@@ -16,12 +24,15 @@ numbers and strings, and for functions their qualified names, bytecode and
 constants, what their closures and defaults hold (which is where optax keeps an
 optimizer's hyperparameters: ``adam(0.1)`` and ``adam(0.2)`` differ) and the
 module-level values they read. A checkpoint written for other arguments is refused
-with a `ValueError` naming the directory. What functions they call compute is seen
-only by name: use a new directory after changing a library or helper's code.
+with a `ValueError` naming the directory and the file. What functions they call
+compute is seen only by name: use a new directory after changing a library or
+helper's code.
 """
 
 import functools
 import hashlib
+import json
+import os
 import re
 import types
 from pathlib import Path
@@ -29,7 +40,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .io import load_npz, save_npz
+from .io import check_folder_writable, load_npz, save_npz
 
 _MAX_DEPTH = 64
 
@@ -129,53 +140,186 @@ def fingerprint(*parts) -> str:
     return h.hexdigest()
 
 
+def checked_directory(directory, what: str) -> Path:
+    """`directory` as a `Path`, created if it is missing, once it is certain that it
+    can hold this process's records: not an empty path (which would silently mean
+    the current folder), not a file, not under a file, not through a symbolic link
+    that leads nowhere, and a new file can be created in it (tried, not asked:
+    `os.access` does not see every read-only mount).
+
+    **Raises:** `ValueError` naming `what` (e.g. ``"checkpoint_dir"``) and the path.
+    """
+    if not isinstance(directory, (str, os.PathLike)):
+        raise ValueError(
+            f"{what} must be a path (str or os.PathLike), got "
+            f"{type(directory).__name__}"
+        )
+    try:
+        path = check_folder_writable(directory)
+    except ValueError as e:  # an empty path
+        raise ValueError(f"{what} is {e}") from None
+    except OSError as e:
+        raise ValueError(f"{what} {Path(directory)}: {e.strerror or e}") from None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(
+            f"{what} {path}: cannot write there ({e.strerror or e})"
+        ) from None
+    return path
+
+
+def checksum(kind: str, key: str, name: str, meta, arrays: dict) -> str:
+    """The SHA-256 (hex) of a record: its kind, fingerprint, name and metadata (as
+    canonical JSON), then every array's name, dtype, shape and C-order bytes, by
+    name (each descriptor fixes the byte count that follows it)."""
+    h = hashlib.sha256()
+    head = json.dumps([kind, key, name, meta], sort_keys=True, separators=(",", ":"))
+    h.update(head.encode() + b"\n")
+    for k in sorted(arrays):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(json.dumps([k, a.dtype.str, list(a.shape)]).encode() + b"\n")
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 class Checkpoint:
     """A run's checkpoint directory: records `name.npz` of one kind of run with one
     fingerprint.
 
-    **Arguments:** `directory` (created if missing); `kind`, e.g. ``"tune_qr"``;
+    **Arguments:** `directory` (created if missing; `ValueError` for a path that
+    cannot hold records, see `checked_directory`); `kind`, e.g. ``"tune_qr"``;
     `key`, the run's `fingerprint`.
     """
 
     def __init__(self, directory, kind: str, key: str):
-        self.directory = Path(directory)
+        self.directory = checked_directory(directory, "checkpoint_dir")
         self.kind, self.key = kind, key
-        if self.directory.exists() and not self.directory.is_dir():
-            raise ValueError(f"checkpoint_dir {self.directory} is not a directory")
-        self.directory.mkdir(parents=True, exist_ok=True)
 
     def path(self, name: str) -> Path:
         return self.directory / f"{name}.npz"
 
     def save(self, name: str, arrays: dict, meta: dict | None = None) -> Path:
-        """Write record `name` atomically."""
-        header = {"kind": self.kind, "fingerprint": self.key, "meta": meta or {}}
+        """Write record `name` atomically, with its checksum."""
+        arrays = {k: np.asarray(v) for k, v in arrays.items()}
+        meta = meta or {}
+        header = {
+            "kind": self.kind,
+            "fingerprint": self.key,
+            "name": name,
+            "meta": meta,
+            "sha256": checksum(self.kind, self.key, name, meta, arrays),
+        }
         return save_npz(self.path(name), arrays, header)
 
-    def load(self, name: str):
-        """Record `name` as `(arrays, meta)`, or `None` if there is none.
+    def refused(self, name: str, problem: str) -> ValueError:
+        """The error for record `name` that does not fit the run: `problem` says
+        what (one line)."""
+        return ValueError(
+            f"checkpoint_dir {self.directory}: {name}.npz {problem}; delete the file "
+            "to recompute what it held (or use another directory)"
+        )
 
-        **Raises:** `ValueError` if it belongs to another kind of run or to other
-        arguments, or cannot be read."""
+    def load(self, name: str):
+        """Record `name` as `(arrays, meta)`, or `None` if there is none. The caller
+        checks the content against its run (`mismatch`, and its own checks of the
+        values and `meta`, raising `refused`).
+
+        **Raises:** `ValueError` naming the file if it cannot be read, belongs to
+        another kind of run or to other arguments, is named otherwise (a renamed or
+        swapped file), has no checksum or one that does not fit its content."""
         path = self.path(name)
         if not path.exists():
             return None
-        arrays, header = load_npz(path)
-        meta = header.get("meta", {})
-        kind = meta.get("kind") if isinstance(meta, dict) else None
+        try:
+            arrays, header = load_npz(path)
+        except ValueError as e:
+            reason = str(e).removeprefix(f"{path}: ")
+            raise self.refused(name, f"cannot be read ({reason})") from None
+        record = header.get("meta")
+        if not isinstance(record, dict):
+            record = {}
+        kind = record.get("kind")
         if kind != self.kind:
             raise ValueError(
                 f"checkpoint_dir {self.directory}: {path.name} is not a {self.kind} "
                 f"checkpoint (it is {kind!r}); use another directory"
             )
-        if meta.get("fingerprint") != self.key:
+        if record.get("fingerprint") != self.key:
             raise ValueError(
-                f"checkpoint_dir {self.directory} holds a {self.kind} checkpoint of "
-                f"other arguments (fingerprint {str(meta.get('fingerprint'))[:12]}, "
-                f"these arguments {self.key[:12]}); resume with the same arguments, "
-                "or use another directory (or delete this one) to start afresh"
+                f"checkpoint_dir {self.directory}: {path.name} holds a {self.kind} "
+                "checkpoint of other arguments (fingerprint "
+                f"{str(record.get('fingerprint'))[:12]}, these arguments "
+                f"{self.key[:12]}); resume with the same arguments, or use another "
+                "directory (or delete this one) to start afresh"
             )
-        return arrays, meta.get("meta", {})
+        stored = record.get("sha256")
+        if not isinstance(stored, str):
+            raise self.refused(
+                name, "has no checksum (written by an older jaxcmsd, or edited)"
+            )
+        meta = record.get("meta")
+        digest = checksum(self.kind, self.key, record.get("name"), meta, arrays)
+        if digest != stored:
+            raise self.refused(
+                name,
+                f"does not match its checksum (its content hashes to {digest[:12]}, "
+                f"its header says {stored[:12]}): the file was modified or is corrupt",
+            )
+        if record.get("name") != name:
+            raise self.refused(
+                name, f"is the record {record.get('name')!r} (a renamed or copied file)"
+            )
+        if not isinstance(meta, dict):
+            raise self.refused(name, "has no metadata object")
+        return arrays, meta
+
+
+def mismatch(arrays: dict, expected: dict) -> str | None:
+    """How `arrays` differ from `expected` (name -> anything with `shape` and
+    `dtype`, e.g. a `jax.ShapeDtypeStruct`): other names, shapes or dtypes (dtypes
+    compared exactly, byte order too); `None` if they do not."""
+    if set(arrays) != set(expected):
+        missing, extra = (
+            sorted(set(expected) - set(arrays)),
+            sorted(set(arrays) - set(expected)),
+        )
+        return (
+            f"holds other arrays than this run writes (missing {missing}, extra "
+            f"{extra})"
+        )
+    for k in sorted(expected):
+        a, want = arrays[k], expected[k]
+        shape, dtype = tuple(want.shape), np.dtype(want.dtype)
+        if a.shape != shape or a.dtype != dtype:
+            return (
+                f"has {k} of {a.dtype.str} {list(a.shape)}, this run writes "
+                f"{dtype.str} {list(shape)}"
+            )
+    return None
+
+
+def nonfinite(arrays: dict, names) -> str | None:
+    """Which of the arrays `names` holds values that are not finite, or `None`."""
+    for k in names:
+        bad = int(np.size(arrays[k]) - np.count_nonzero(np.isfinite(arrays[k])))
+        if bad:
+            return f"has {k} with {bad} value(s) that are not finite"
+    return None
+
+
+def tree_spec(tree, prefix: str) -> dict:
+    """The shapes and dtypes `tree_arrays(tree, prefix)` would have (name ->
+    `jax.ShapeDtypeStruct`), without copying anything."""
+    out = {}
+    for i, leaf in enumerate(jax.tree.leaves(tree)):
+        if _is_key(leaf):
+            leaf = jax.eval_shape(jax.random.key_data, leaf)
+        # As `np.asarray` makes it (a Python float is float64 there).
+        array = isinstance(leaf, (jax.Array, jax.ShapeDtypeStruct, np.ndarray))
+        dtype = leaf.dtype if array else np.asarray(leaf).dtype
+        out[f"{prefix}{i}"] = jax.ShapeDtypeStruct(np.shape(leaf), dtype)
+    return out
 
 
 def tree_arrays(tree, prefix: str) -> dict:
@@ -188,27 +332,13 @@ def tree_arrays(tree, prefix: str) -> dict:
     return out
 
 
-def tree_from(arrays: dict, prefix: str, like, what: str):
-    """`like`'s structure with the leaves ``{prefix}{i}`` of `arrays` (each of the
-    shape and dtype of `like`'s leaf; `ValueError` otherwise)."""
+def tree_from(arrays: dict, prefix: str, like):
+    """`like`'s structure with the leaves ``{prefix}{i}`` of `arrays`, which the
+    caller has checked against ``tree_spec(like, prefix)`` (`mismatch`)."""
     leaves, treedef = jax.tree.flatten(like)
-    names = [f"{prefix}{i}" for i in range(len(leaves))]
-    stored = sorted(
-        k for k in arrays if k.startswith(prefix) and k[len(prefix) :].isdigit()
-    )
-    if len(stored) != len(leaves):
-        raise ValueError(
-            f"{what}: the checkpoint has {len(stored)} leaves, the run {len(leaves)}"
-        )
     out = []
-    for name, leaf in zip(names, leaves):
-        a = arrays[name]
-        ref = np.asarray(jax.random.key_data(leaf) if _is_key(leaf) else leaf)
-        if a.shape != ref.shape or a.dtype != ref.dtype:
-            raise ValueError(
-                f"{what}: checkpoint leaf {name} is {a.dtype}{list(a.shape)}, the run "
-                f"needs {ref.dtype}{list(ref.shape)}"
-            )
+    for i, leaf in enumerate(leaves):
+        a = arrays[f"{prefix}{i}"]
         if _is_key(leaf):
             a = jax.random.wrap_key_data(a, impl=jax.random.key_impl(leaf))
         elif isinstance(leaf, jax.Array):

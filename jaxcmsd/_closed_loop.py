@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._custom_types import escape_radius_checked
 from ._gains import closed_loop_coefficients
 from ._kron import monomials, unique_to_kron
 from ._model import PolynomialModel
@@ -138,6 +139,7 @@ class PolynomialClosedLoop(eqx.Module):
         if x0s.ndim != 2 or x0s.shape[1] != n:
             raise ValueError(f"x0s must have shape (B, {n}), got {x0s.shape}")
         check_steps(n_steps)
+        escape_radius = escape_radius_checked(escape_radius, "rollout_batch")
         dtype = jnp.result_type(float, x0s, self.state_coefficients)
         m = self.input_coefficients.shape[0]
         q, r = check_weights(Q, R, n, m, dtype)

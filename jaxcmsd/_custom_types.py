@@ -4,7 +4,8 @@ Dimension names: ``n`` state dimension (4 for the CMSD), ``m`` input dimension (
 ``N`` number of samples, ``T`` number of output times, ``*batch`` leading batch axes.
 
 Also the checks of the values of these types (`checked`, `positive_finite`,
-`all_finite`), so that every module rejects a bad value the same way.
+`all_finite`, `increasing_times`), so that every module rejects a bad value the same
+way.
 """
 
 import math
@@ -108,6 +109,82 @@ def all_finite(value, name: str, dtype=None) -> Array:
     return checked(value, _not_all_finite, f"{name} must be finite", dtype)
 
 
+def increasing_times(value, name: str, dtype=None) -> Array:
+    """`value` as a 1-D array of times, checked finite and strictly increasing (as
+    `checked`).
+
+    **Raises:** `ValueError` naming `name` for a value that is not 1-D, and for a
+    concrete one that is not finite ("`name` must be finite, got ...", the first
+    bad entry named) or that does not increase ("`name` must be strictly increasing,
+    got `name`[i] = ... after `name`[i-1] = ...", the first such `i`); for a traced
+    value, `eqx.error_if`s with those messages on the returned array.
+    """
+    if np.ndim(value) != 1:
+        raise ValueError(f"{name} must have shape (T,), got shape {np.shape(value)}")
+    x = all_finite(value, name, dtype)
+    if not is_concrete(x):
+        return eqx.error_if(
+            x, _not_increasing(x), f"{name} must be strictly increasing"
+        )
+    with jax.ensure_compile_time_eval():
+        t = np.asarray(x)
+    late = np.flatnonzero(~(np.diff(t) > 0))
+    if late.size:
+        i = int(late[0]) + 1
+        raise ValueError(
+            f"{name} must be strictly increasing, got {name}[{i}] = {t[i]} after "
+            f"{name}[{i - 1}] = {t[i - 1]}"
+        )
+    return x
+
+
+def nonnegative_finite(value, name: str):
+    """A tolerance: `value` checked to be a real scalar, finite and ``>= 0``.
+
+    A concrete value is returned as given (a Python float stays one: a tolerance is
+    configuration, and a static one compiles as before); a traced one is returned
+    with an `eqx.error_if`, as `checked`.
+
+    **Raises:** `ValueError` "`name` must be a finite number >= 0, got ..." (also for a
+    bool, a string, a complex number or an array).
+    """
+    return _real_scalar(
+        value, _not_nonnegative_finite, f"{name} must be a finite number >= 0"
+    )
+
+
+def escape_radius_checked(value, what: str):
+    """An escape radius: `value` checked to be a real scalar ``> 0`` (`inf`: no
+    escape check). A NaN would switch the divergence check off silently
+    (``max |y| > nan`` is never true). Returned as `nonnegative_finite` does.
+
+    **Raises:** `ValueError` "`what`: escape_radius must be a scalar > 0 (inf: no
+    escape check), got ..."."""
+    return _real_scalar(
+        value,
+        _not_positive,
+        f"{what}: escape_radius must be a scalar > 0 (inf: no escape check)",
+    )
+
+
+def _real_scalar(value, bad, message: str):
+    """`value` as given if concrete and not `bad`, else with an `eqx.error_if`; a
+    `ValueError` "`message`, got ..." for what is not a real number."""
+    if (
+        value is None
+        or isinstance(value, (bool, str, bytes))
+        or getattr(value, "dtype", None) == np.bool_
+        or np.ndim(value) != 0
+        or np.iscomplexobj(value)
+    ):
+        raise ValueError(f"{message}, got {value!r}")
+    try:
+        x = checked(value, bad, message)
+    except TypeError:  # not a number at all (an object)
+        raise ValueError(f"{message}, got {value!r}") from None
+    return value if is_concrete(value) else x
+
+
 # The checks' predicates, compiled once per shape and dtype (evaluated eagerly on a
 # concrete value, each operation would be a small program of its own to compile).
 @jax.jit
@@ -116,8 +193,23 @@ def _not_positive_finite(x):
 
 
 @jax.jit
+def _not_nonnegative_finite(x):
+    return ~(jnp.isfinite(x) & (x >= 0))
+
+
+@jax.jit
+def _not_positive(x):
+    return ~(x > 0)
+
+
+@jax.jit
 def _not_all_finite(x):
     return ~jnp.all(jnp.isfinite(x))
+
+
+@jax.jit
+def _not_increasing(x):
+    return jnp.any(jnp.diff(x) <= 0)
 
 
 def floating_dtype(dtype, name: str = "dtype"):

@@ -30,8 +30,10 @@ of the residual by the Stein equation's conditioning. Every solve is a plain-JAX
 or Cholesky (`jaxcmsd._linalg`), never LAPACK, which can deadlock when vmapped on
 CPU.
 
-**Checks.** The result is accepted when the inputs are finite, `Q` is symmetric, `R`
-is symmetric positive definite, the doubling converged within `max_steps` and the
+**Checks.** The result is accepted when the inputs are finite, `Q` is symmetric
+positive semi-definite (a negative `Q` can have a stabilising solution, e.g. for a
+stable `A`, but it is no cost: it was returned as a success), `R` is symmetric
+positive definite, the doubling converged within `max_steps` and the
 closed loop is stable, ``rho(A - B K) < 1`` (Gelfand's formula by repeated squaring:
 no eigensolver). That last test is what "stabilising" means, so a solution of the
 DARE that is not the stabilising one is never returned as a success.
@@ -66,6 +68,7 @@ from ._linalg import (
     solve_lower,
     spectral_radius,
 )
+from ._weights import weight_is_bad
 
 # Failure codes; index 0 is success. The order is the order of precedence.
 _MESSAGES = (
@@ -77,6 +80,7 @@ _MESSAGES = (
     "solve_dare: S is not finite",
     "solve_dare: Q must be symmetric",
     "solve_dare: R must be symmetric positive definite",
+    "solve_dare: Q must be symmetric positive semi-definite",
     "solve_dare: no stabilising solution found (is (A, B) stabilizable and (A, Q) "
     "detectable? the doubling needs both)",
     "solve_dare: the doubling iteration did not converge in max_steps steps (a "
@@ -93,6 +97,7 @@ _MESSAGES = (
     _S_NONFINITE,
     _Q_ASYMMETRIC,
     _R_NOT_SPD,
+    _Q_NOT_PSD,
     _NOT_STABILISING,
     _NOT_CONVERGED,
 ) = range(len(_MESSAGES))
@@ -200,6 +205,7 @@ def _forward(a, b, q, r, s, max_steps):
             ~jnp.all(jnp.isfinite(s)),
             asymmetric(q),
             ~r_spd,
+            weight_is_bad(q),  # here: not positive semi-definite
         ],
         [
             _A_NONFINITE,
@@ -209,6 +215,7 @@ def _forward(a, b, q, r, s, max_steps):
             _S_NONFINITE,
             _Q_ASYMMETRIC,
             _R_NOT_SPD,
+            _Q_NOT_PSD,
         ],
         OK,
     )
@@ -412,9 +419,10 @@ def solve_dare(
       iteration needs about ``log2(1 / (1 - rho(A - B K)))`` steps plus a few.
 
     **Returns:** `X`, shape `(n, n)`, symmetric. With `return_status=True`,
-    `(X, ok)` with `ok` a boolean scalar: `False` when an input is not finite, `Q`
-    is not symmetric, `R` is not symmetric positive definite, the doubling did not
-    converge within `max_steps`, or no stabilising solution was found (not
+    `(X, ok)` with `ok` a boolean scalar: `False` when an input is not finite, `R`
+    is not symmetric positive definite, `Q` is not symmetric positive
+    semi-definite, the doubling did not converge within `max_steps`, or no
+    stabilising solution was found (not
     stabilisable / not detectable, or a closed-loop eigenvalue within 64 rounding
     units of the unit circle). Where `ok` is `False`, `X` is the zero matrix:
     a finite placeholder, never NaN, so that a vmapped sweep carries on (its
@@ -428,7 +436,8 @@ def solve_dare(
     explicit `throw=True`), an `eqx.EquinoxRuntimeError` (a `JaxRuntimeError`
     under `jax.jit`) with one of the messages "solve_dare: A is not finite"
     (likewise B, Q, R, S), "solve_dare: Q must be symmetric", "solve_dare: R must
-    be symmetric positive definite", "solve_dare: no stabilising solution found
+    be symmetric positive definite", "solve_dare: Q must be symmetric positive
+    semi-definite", "solve_dare: no stabilising solution found
     (is (A, B) stabilizable and (A, Q) detectable? ...)", "solve_dare: the
     doubling iteration did not converge in max_steps steps ...".
 

@@ -6,9 +6,20 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._custom_types import all_finite, positive_finite
+from ._custom_types import all_finite, checked, positive_finite
 from ._simulate import simulate_plant
 from ._system import AbstractSystem
+
+
+def _times_finite(dt, last: int, what: str):
+    """`dt`, checked to keep the last sample time ``last * dt`` finite in its dtype
+    (``dt = 1e308`` is finite, but the sample times it makes are not)."""
+    return checked(
+        dt,
+        lambda d: ~jnp.isfinite(d * last),
+        f"{what}: dt must keep the sample times k dt finite up to k = {last} (in "
+        f"{dt.dtype})",
+    )
 
 
 class Dataset(eqx.Module):
@@ -66,7 +77,8 @@ class Dataset(eqx.Module):
             )
         self.states = states
         self.inputs = inputs
-        self.dt = positive_finite(dt, "Dataset: dt", states.dtype)
+        dt = positive_finite(dt, "Dataset: dt", states.dtype)
+        self.dt = _times_finite(dt, inputs.shape[-2], "Dataset")
         self.clean_states = clean_states
 
     @property
@@ -122,7 +134,8 @@ class IODataset(eqx.Module):
         # concrete array: ValueError naming it; a traced one: eqx.error_if).
         self.outputs = all_finite(outputs, "IODataset: outputs")
         self.inputs = all_finite(inputs, "IODataset: inputs")
-        self.dt = positive_finite(dt, "IODataset: dt", outputs.dtype)
+        dt = positive_finite(dt, "IODataset: dt", outputs.dtype)
+        self.dt = _times_finite(dt, outputs.shape[-2] - 1, "IODataset")
 
     @property
     def n_samples(self) -> int:

@@ -28,9 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._custom_types import is_concrete
 from ._dare import DEFAULT_MAX_STEPS, should_throw
 from ._linalg import lu_factor, lu_solve, solve
 from ._lqr import _dlqr, _eigvals
+from ._weights import check_weight, weight_is_bad
 
 
 def _matrix(x, name, shape, fn):
@@ -69,12 +71,20 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False,
     `return_status` and `max_steps` (the doubling's steps) are as for
     `jaxcmsd.dlqr`.
 
+    `QN` and `RN` are covariances: `QN` must be finite, symmetric and positive
+    semi-definite, `RN` finite, symmetric and positive definite (the DARE needs it).
+    A concrete one that is not is refused at once (also with `return_status=True`);
+    a traced one is an error on every returned value, or with `return_status=True`
+    `ok = False` with zero `L`, `P` and NaN `E`.
+
     **Raises:** `ValueError` for shapes that do not fit (scalar `QN`, `RN` are
-    accepted for one noise input or one output); a failed DARE as `jaxcmsd.dlqr`
-    does, with messages in `dlqe`'s terms: "dlqe: no stabilising solution found (is
-    (A, C) detectable and (A, G QN G^T) stabilizable? ...)", "dlqe: RN must be
-    symmetric positive definite", "dlqe: C is not finite", "dlqe: G QN G^T must be
-    symmetric", ...
+    accepted for one noise input or one output), and "dlqe: QN must be finite,
+    symmetric and positive semi-definite, got ..." (or "dlqe: RN must be finite,
+    symmetric and positive definite, got ...") for a concrete `QN` (`RN`) that is
+    not; for traced ones the same messages as an `eqx.error_if`; a failed DARE as
+    `jaxcmsd.dlqr` does, with messages in `dlqe`'s terms: "dlqe: no stabilising
+    solution found (is (A, C) detectable and (A, G QN G^T) stabilizable? ...)",
+    "dlqe: C is not finite", ...
     """
     if int(max_steps) < 1:
         raise ValueError(f"dlqe: max_steps must be >= 1, got {max_steps}")
@@ -93,10 +103,49 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False,
     rn = _matrix(RN, "RN", (q, q), "dlqe")
     dtype = _floats("dlqe", a, g, c, qn, rn)
     a, g, c, qn, rn = (m.astype(dtype) for m in (a, g, c, qn, rn))
+    code = _noise_code(qn, rn)
     throw = should_throw(throw, return_status)
+    if code is not None:
+        # A member with a bad QN or RN gets the trivial problem (A = 0, no noise:
+        # P = 0, L = 0), so that the DARE neither fails nor raises for it and its
+        # failure is told in QN's or RN's terms below.
+        bad = code != 0
+        a, qn = jnp.where(bad, 0, a), jnp.where(bad, 0, qn)
+        rn = jnp.where(bad, jnp.eye(q, dtype=dtype), rn)
     k, x, e, ok = _dlqr(a.T, c.T, g @ qn @ g.T, rn, None, int(max_steps), throw,
                         True, "dlqe")  # fmt: skip
+    if code is not None:
+        ok = ok & ~bad
+        k, x = jnp.where(bad, 0, k), jnp.where(bad, 0, x)
+        e = jnp.where(bad, jnp.nan, e)
+        if throw:
+            k, x, e = eqx.branched_error_if((k, x, e), bad, code, _NOISE_MESSAGES)
     return (k.T, x, e, ok) if return_status else (k.T, x, e)
+
+
+_NOISE_MESSAGES = (
+    "",
+    "dlqe: QN must be finite, symmetric and positive semi-definite",
+    "dlqe: RN must be finite, symmetric and positive definite",
+)
+
+
+def _noise_code(qn, rn):
+    """`dlqe`'s noise covariances checked: a concrete one that is not a covariance
+    (`QN` positive semi-definite, `RN` positive definite) is a `ValueError` now.
+    Returns `None` when both are concrete, else the failure code of the traced ones
+    (an `int32` scalar: 0 valid, 1 `QN`, 2 `RN`; the index into `_NOISE_MESSAGES`).
+    """
+    failed = []
+    for name, value, definite in (("QN", qn, False), ("RN", rn, True)):
+        if is_concrete(value):
+            check_weight(value, f"dlqe: {name}", definite=definite)
+            failed.append(jnp.zeros((), bool))
+        else:
+            failed.append(weight_is_bad(value, definite=definite))
+    if is_concrete((qn, rn)):
+        return None
+    return jnp.select(failed, [1, 2], 0).astype(jnp.int32)
 
 
 def ctrb(A, B):

@@ -16,6 +16,15 @@ positive semi-definite in float32 too; ``S`` is factored by jaxcmsd's LAPACK-fre
 Cholesky. A step whose innovation covariance is not positive definite, or whose
 plant interval fails (escape, solver failure), flags the run's `status` and holds the
 estimate (the rest of the run is the last good estimate), so no NaN is returned.
+
+**Bad values.** The noise covariances `QN`, `RN` and the prior covariance `P0` must
+be finite, symmetric and positive semi-definite, the prior `x0`, the inputs and the
+measurements finite. A concrete value that is not is a `ValueError` naming it, before
+anything is compiled. A traced one cannot be refused: a traced `QN`, `RN`, `P0` or
+`x0` that is not valid fails the whole run (status `NONFINITE`; the estimates are
+zeros, the covariances zeros, the innovations zeros: finite placeholders), and a
+non-finite traced input or measurement fails its own step (the estimate before it is
+held).
 """
 
 from collections.abc import Callable
@@ -26,17 +35,19 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
+from ._custom_types import all_finite, is_concrete, positive_finite
 from ._estimation import _matrix
 from ._linalg import cho_solve, cholesky
 from ._simulate import (
     Integrator,
-    check_finite,
+    check_dt,
     check_system,
     check_vector_field,
     prepared,
     zoh_scan,
 )
 from ._system import AbstractSystem
+from ._weights import check_weight, weight_is_bad
 
 
 class KalmanResult(eqx.Module):
@@ -45,7 +56,9 @@ class KalmanResult(eqx.Module):
     **Fields:** `states` `(N+1, n)`: the estimates ``x[0] .. x[N]`` (``x[0]`` the
     prior); `covariances` `(N+1, n, n)`; `innovations` `(N, q)`, ``y[k] - h(x-[k])``;
     `status` the run's status (`SUCCESS`, or the first failure: `NONFINITE` for an
-    innovation covariance that is not positive definite, or the plant's).
+    innovation covariance that is not positive definite, a non-finite input or
+    measurement, or a traced `QN`, `RN`, `P0` or `x0` that is not valid; or the
+    plant's). Every array is finite, also after a failure.
     """
 
     states: jax.Array
@@ -70,7 +83,41 @@ def _update(x_pred, p_pred, y, h_x, h_jac, rn):
     return x, 0.5 * (p + p.T), innovation, ok
 
 
-def _filter(step, x0, p0, inputs, outputs):
+def _checked_values(fn, qn, rn, x0, p0, inputs, outputs, dtype):
+    """The filter's values checked in its `dtype`: `QN`, `RN`, `P0` finite,
+    symmetric and positive semi-definite, `x0`, `inputs`, `outputs` finite.
+
+    A concrete value that fails is a `ValueError` naming it (now, before anything
+    is compiled). Returns whether the traced `QN`, `RN`, `P0` and `x0` are valid (a
+    boolean scalar; `True` where all are concrete): the run is made only if they
+    are. (A traced non-finite input or measurement fails its own step instead.)
+    """
+    valid = jnp.ones((), bool)
+    for name, value in (("QN", qn), ("RN", rn), ("P0", p0)):
+        if is_concrete(value):
+            check_weight(value, f"{fn}: {name}", dtype=dtype)
+        else:
+            valid = valid & ~weight_is_bad(value.astype(dtype))
+    for name, value in (("x0", x0), ("inputs", inputs), ("outputs", outputs)):
+        if is_concrete(value):
+            all_finite(value, f"{fn}: {name}", dtype)
+    if not is_concrete(x0):
+        valid = valid & jnp.all(jnp.isfinite(x0))
+    return valid
+
+
+def _placeholders(valid, qn, rn, x0, p0):
+    """`QN`, `RN`, `x0`, `P0`, or where they are not `valid` the finite values of
+    a run that is not made (zeros; ``RN = I``, so that its steps stay finite)."""
+    eye = jnp.eye(rn.shape[0], dtype=rn.dtype)
+    return (jnp.where(valid, qn, 0), jnp.where(valid, rn, eye),
+            jnp.where(valid, x0, 0), jnp.where(valid, p0, 0))  # fmt: skip
+
+
+def _filter(step, x0, p0, inputs, outputs, valid):
+    """The filter's scan from the prior (`x0`, `p0` already `_placeholders`); a run
+    whose values are not `valid` starts failed, and so holds its placeholders."""
+
     def body(carry, kuy):
         x, p, code = carry
         k, u, y = kuy
@@ -90,7 +137,8 @@ def _filter(step, x0, p0, inputs, outputs):
         innovation = jnp.where(good, innovation, 0.0)
         return (x, p, new_code.astype(jnp.int32)), (x, p, innovation)
 
-    init = (x0, p0, jnp.asarray(st.SUCCESS, jnp.int32))
+    code0 = jnp.where(valid, st.SUCCESS, st.NONFINITE).astype(jnp.int32)
+    init = (x0, p0, code0)
     ks = jnp.arange(inputs.shape[0], dtype=jnp.int32)
     (_, _, code), (xs, ps, innovations) = lax.scan(body, init, (ks, inputs, outputs))
     return KalmanResult(
@@ -126,7 +174,9 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
     if outputs.ndim != 2 or outputs.shape[1] != q:
         raise ValueError(f"{fn}: outputs must have shape (N, {q}), got {outputs.shape}")
     big_n = outputs.shape[0]
-    inputs = jnp.zeros((big_n, m)) if inputs is None else jnp.asarray(inputs)
+    if inputs is None:
+        inputs = jnp.zeros((big_n, m), jnp.result_type(float, outputs))
+    inputs = jnp.asarray(inputs)
     if inputs.ndim == 1 and m == 1:
         inputs = inputs[:, None]
     if inputs.shape != (big_n, m):
@@ -137,7 +187,6 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
     return x0, p0, inputs, outputs
 
 
-@eqx.filter_jit
 def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanResult:
     """The time-varying Kalman filter of ``x[k+1] = A x[k] + B u[k] + w[k]``,
     ``y[k] = C x[k] + v[k]`` (``cov w = QN`` on the state, ``cov v = RN``), from the
@@ -150,7 +199,11 @@ def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanRes
     **Returns:** a `KalmanResult`. Its covariances equal the Riccati recursion's, and
     they converge to `jaxcmsd.dlqe`'s steady state (tested).
 
-    **Raises:** `ValueError` at trace time for shapes that do not fit.
+    **Raises:** `ValueError` at trace time for shapes that do not fit, and for a
+    concrete `QN`, `RN` or `P0` that is not finite, symmetric and positive
+    semi-definite or a concrete `x0`, `inputs` or `outputs` that is not finite
+    (naming it and the value; traced ones flag the status, see the module
+    docstring).
     """
     a = jnp.asarray(A)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
@@ -166,9 +219,15 @@ def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanRes
     rn = _matrix(RN, "RN", (q, q), "kalman_filter")
     x0, p0, inputs, outputs = _io("kalman_filter", x0, P0, inputs, outputs, n, m, q)
     dtype = jnp.result_type(float, a, b, c, qn, rn, x0, p0, inputs, outputs)
-    cast = lambda t: t.astype(dtype)  # noqa: E731
-    step = _LinearStep(*(cast(t) for t in (a, b, c, qn, rn)))
-    return _filter(step, cast(x0), cast(p0), cast(inputs), cast(outputs))
+    valid = _checked_values("kalman_filter", qn, rn, x0, p0, inputs, outputs, dtype)
+    return _kalman(*(t.astype(dtype) for t in (a, b, c, qn, rn, x0, p0, inputs,
+                                                outputs)), valid)  # fmt: skip
+
+
+@eqx.filter_jit
+def _kalman(a, b, c, qn, rn, x0, p0, inputs, outputs, valid):
+    qn, rn, x0, p0 = _placeholders(valid, qn, rn, x0, p0)
+    return _filter(_LinearStep(a, b, c, qn, rn), x0, p0, inputs, outputs, valid)
 
 
 class _PlantStep(eqx.Module):
@@ -229,7 +288,10 @@ def extended_kalman_filter(
 
     **Returns:** a `KalmanResult` (a failed plant interval flags its status).
 
-    **Raises:** `ValueError` at trace time for shapes that do not fit.
+    **Raises:** `ValueError` at trace time for shapes that do not fit, and for
+    concrete values as `kalman_filter` (and a concrete `dt` that is not positive and
+    finite); a traced `dt` that is not, or a system whose own `check()` fails, is an
+    `eqx.error_if` on the returned arrays.
     """
     import diffrax
 
@@ -265,17 +327,24 @@ def extended_kalman_filter(
                              is_leaf=lambda x: x is None)  # fmt: skip
         integrator = integrator.replace(solver=solver)
     dtype = jnp.result_type(float, qn, rn, x0, p0, inputs, outputs)
+    fn = "extended_kalman_filter"
+    valid = _checked_values(fn, qn, rn, x0, p0, inputs, outputs, dtype)
+    if is_concrete(check_dt(dt)):
+        # Now: inside the compiled `_ekf` an array `dt` is a tracer.
+        positive_finite(dt, f"{fn}: dt", dtype)
     cast = lambda t: jnp.asarray(t).astype(dtype)  # noqa: E731
     return _ekf(system, measure, cast(dt), cast(qn), cast(rn), integrator, cast(x0),
-                cast(p0), cast(inputs), cast(outputs))  # fmt: skip
+                cast(p0), cast(inputs), cast(outputs), valid)  # fmt: skip
 
 
 @eqx.filter_jit
-def _ekf(system, measure, dt, qn, rn, integrator, x0, p0, inputs, outputs):
+def _ekf(system, measure, dt, qn, rn, integrator, x0, p0, inputs, outputs, valid):
     # The rest of `simulate_plant`'s checks, once: the system's own (`check()`), its
-    # vector field's shape, finite inputs and prior, a positive finite dt.
+    # vector field's shape, a positive finite traced dt. (A traced x0 that is not
+    # finite is a placeholder here, its run failed; a non-finite input fails its
+    # step, as in `kalman_filter`.)
+    qn, rn, x0, p0 = _placeholders(valid, qn, rn, x0, p0)
     check_vector_field(system, x0, system.n_inputs)
     system, x0, dt = prepared(system, x0, dt, x0.dtype)
-    inputs = check_finite(inputs, "inputs")
     step = _PlantStep(system, measure, dt, qn, rn, integrator)
-    return _filter(step, x0, p0, inputs, outputs)
+    return _filter(step, x0, p0, inputs, outputs, valid)

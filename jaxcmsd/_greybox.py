@@ -54,7 +54,12 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._custom_types import all_finite, is_concrete
+from ._custom_types import (
+    all_finite,
+    increasing_times,
+    is_concrete,
+    nonnegative_finite,
+)
 from ._data import Dataset, IODataset
 from ._simulate import Integrator, direct_step, simulate_plant
 from ._system import AbstractSystem, as_parameters, get_param, replace_params
@@ -99,14 +104,18 @@ class Identifiability(eqx.Module):
         return jnp.where(s[-1] > 0, s[0] / jnp.where(s[-1] > 0, s[-1], 1), jnp.inf)
 
     def rank(self, rtol: float = 1e-6):
-        """How many directions have ``sigma > rtol sigma_max``."""
+        """How many directions have ``sigma > rtol sigma_max`` (`rtol` finite and
+        ``>= 0``)."""
+        rtol = nonnegative_finite(rtol, "rtol")
         s = self.singular_values
         return jnp.sum(s > rtol * s[0])
 
     def weak(self, rtol: float = 1e-3, min_weight: float = 0.05) -> list[str]:
         """The directions with ``sigma <= rtol sigma_max``, each as a string
         ``"sigma/sigma_max = 2e-09: 0.45 dm/m + 0.45 dc/c - ..."`` over the
-        parameters whose weight is at least `min_weight` (concrete values only)."""
+        parameters whose weight is at least `min_weight` (concrete values only;
+        `rtol` finite and ``>= 0``)."""
+        rtol = nonnegative_finite(rtol, "rtol")
         s = np.asarray(self.singular_values)
         v = np.asarray(self.directions)
         out = []
@@ -399,7 +408,8 @@ def _problem(system, data, ts, states, outputs, u_fn, measure, weights) -> _Prob
             if measure is None:
                 raise ValueError("outputs= needs measure= (indices or h(system, x))")
         dtype = jnp.result_type(float, y, ts_)
-        y, ts_ = y.astype(dtype), ts_.astype(dtype)
+        y = y.astype(dtype)
+        ts_ = increasing_times(ts_, "fit_parameters: ts", dtype)
         inputs, dt = None, None
     # Full states only where every state is measured: the unmeasured columns of a
     # Dataset are not data (shooting starts and scales come from a simulation).
@@ -713,8 +723,8 @@ def fit_parameters(
       `GradientTransformation` (run for `max_steps`, the best iterate kept).
     - `max_steps`: optimizer iterations (per stage; 0 evaluates the covariance
       and identifiability at the initial guess); `rtol`, `atol`: the
-      Levenberg-Marquardt tolerances (default ``1e-10, 1e-12`` in float64,
-      ``1e-5, 1e-7`` in float32).
+      Levenberg-Marquardt tolerances, finite and ``>= 0`` (default ``1e-10, 1e-12``
+      in float64, ``1e-5, 1e-7`` in float32).
     - `integrator`: a [`jaxcmsd.Integrator`][] (default `Integrator()`); with
       Levenberg-Marquardt its adjoint becomes `diffrax.ForwardMode()` (the
       Jacobian is taken forwards, also for the covariance).
@@ -728,7 +738,8 @@ def fit_parameters(
     **Raises:** `ValueError` at trace time for an unknown or non-floating
     parameter, shapes that do not fit, a missing `x0`, a transform on a
     parameter not in `free` or an initial value outside its transform's range,
-    or bad options; `eqx.error_if` for non-finite data or bad weights.
+    or bad options (among them an `rtol` or `atol` that is negative, NaN or
+    infinite); `eqx.error_if` for non-finite data or bad weights.
     """
     if not isinstance(system, AbstractSystem):
         raise ValueError(
@@ -743,6 +754,8 @@ def fit_parameters(
             raise ValueError(f"{name} must be >= {low}, got {value}")
     if not (np.isfinite(continuity) and continuity > 0):
         raise ValueError(f"continuity must be positive and finite, got {continuity}")
+    rtol = None if rtol is None else nonnegative_finite(rtol, "rtol")
+    atol = None if atol is None else nonnegative_finite(atol, "atol")
     lm = isinstance(optimizer, str)
     if lm and optimizer != "levenberg_marquardt":
         raise ValueError(

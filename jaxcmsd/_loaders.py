@@ -19,15 +19,45 @@ import numpy as np
 
 from ._data import IODataset
 from ._saved import load_dataset
-from .io import FORMAT_KEY, MAX_FILE_BYTES_ENV, max_file_bytes, read_npz
-
-# A decimal number as people write it (the command line's `decimal`): digits, an
-# optional fraction and exponent. Python's float() also takes "1_0", "inf", "nan".
-_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
-_INDEX = re.compile(r"\d+", re.ASCII)
-_COLUMN = re.compile(
-    rf"(?:[ \t]*{_DECIMAL.pattern}[ \t]*\n)*[ \t]*{_DECIMAL.pattern}[ \t]*", re.ASCII
+from .io import (
+    DECIMAL,
+    DIGITS,
+    FORMAT_KEY,
+    MAX_FILE_BYTES_ENV,
+    check_readable,
+    excerpt,
+    max_file_bytes,
+    read_npz,
 )
+
+# A whole column of decimals (`jaxcmsd.io.DECIMAL`), one per line, white space around
+# each: linear in the column's length too, as each line's parts are unambiguous.
+_COLUMN = re.compile(
+    rf"(?:[ \t]*{DECIMAL.pattern}[ \t]*\n)*[ \t]*{DECIMAL.pattern}[ \t]*", re.ASCII
+)
+
+# The characters a column of decimals may hold: a cell with any other is refused by
+# one C-speed `str.translate` before any pattern runs on it.
+_NOT_NUMERIC = str.maketrans("", "", "0123456789+-.eE \t\n")
+
+
+def _is_decimal(cell: str) -> bool:
+    return not cell.translate(_NOT_NUMERIC) and DECIMAL.fullmatch(cell) is not None
+
+
+#: The most column names a message lists.
+_NAMES_SHOWN = 20
+
+
+def _names(names, quoted: bool = True) -> str:
+    """The column names for a message: at most `_NAMES_SHOWN` of them, each shortened
+    (a header may hold a million names, or one of megabytes), quoted or not."""
+    shown = ", ".join(
+        excerpt(n) if quoted else excerpt(n)[1:-1] for n in list(names)[:_NAMES_SHOWN]
+    )
+    if len(names) > _NAMES_SHOWN:
+        shown += f", ... ({len(names):,} in all)"
+    return shown
 
 
 def _specs(value, what: str) -> tuple:
@@ -38,14 +68,14 @@ def _specs(value, what: str) -> tuple:
         specs = tuple(value)
     except TypeError:
         raise ValueError(
-            f"{what} must be column names or 0-based indices, got {value!r}"
+            f"{what} must be column names or 0-based indices, got {excerpt(value)}"
         ) from None
     if not specs or not all(
         isinstance(s, (str, int)) and not isinstance(s, bool) for s in specs
     ):
         raise ValueError(
             f"{what} must be a non-empty sequence of column names or 0-based "
-            f"indices, got {value!r}"
+            f"indices, got {excerpt(value)}"
         )
     return specs
 
@@ -107,15 +137,10 @@ def load_io_data(
     """
     inputs = _specs(inputs, "inputs")
     outputs = _specs(outputs, "outputs")
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"{path}: a folder, not a file")
-    if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    if _is_npz(path):
-        columns, file_dt = _npz_columns(path, outputs + inputs, max_samples)
-    else:
-        columns, file_dt = _csv_columns(path, outputs + inputs, max_samples)
+    path = check_readable(path)
+    roles = ("output",) * len(outputs) + ("input",) * len(inputs)
+    read = _npz_columns if _is_npz(path) else _csv_columns
+    columns, file_dt = read(path, outputs + inputs, roles, max_samples)
     lengths = {c.shape[0] for c in columns}
     if len(lengths) != 1:
         shown = ", ".join(
@@ -209,13 +234,31 @@ def _cells(path: Path, numbers: list[int], lines: list[str], names: list[str]):
         if len(row) != width:
             raise ValueError(
                 f"{path} line {number}: expected {width} cells "
-                f"({', '.join(names)}), got {len(row)}"
+                f"({_names(names, quoted=False)}), got {len(row)}"
             )
     return lambda j: [row[j] for row in rows]
 
 
+def _chosen_once(path: Path, specs, chosen, roles) -> None:
+    """Refuse a column chosen twice (by name and by index, say): an output that is
+    also an input would make a model of the identity, fitting perfectly."""
+    first = {}
+    for spec, which, role in zip(specs, chosen, roles):
+        if which in first:
+            spec0, role0 = first[which]
+            how = f"as an {role0} and as an {role}" if role0 != role else "twice"
+            alias = (
+                "" if spec0 == spec else f" (as {excerpt(spec0)} and {excerpt(spec)})"
+            )
+            raise ValueError(
+                f"{path}: column {excerpt(spec0)} is chosen {how}{alias}; choose each "
+                "column once"
+            )
+        first[which] = (spec, role)
+
+
 def _column_index(spec, names: list[str], path: Path) -> int:
-    available = ", ".join(repr(n) for n in names)
+    available = _names(names)
     if isinstance(spec, int):
         if not 0 <= spec < len(names):
             raise ValueError(
@@ -224,37 +267,39 @@ def _column_index(spec, names: list[str], path: Path) -> int:
             )
         return spec
     if names.count(spec) > 1:
-        raise ValueError(f"{path}: the header names column {spec!r} more than once")
+        raise ValueError(
+            f"{path}: the header names column {excerpt(spec)} more than once"
+        )
     if spec in names:
         return names.index(spec)
-    if _INDEX.fullmatch(spec):
+    if DIGITS.fullmatch(spec):
         return _column_index(int(spec), names, path)
-    raise ValueError(f"{path}: no column {spec!r}; its columns are {available}")
+    raise ValueError(f"{path}: no column {excerpt(spec)}; its columns are {available}")
 
 
 def _parse_column(path, cells, name, numbers) -> np.ndarray:
     # One match over the whole column is the fast path; cell by cell finds the bad
     # one (and is the rule: a cell is a decimal once stripped of white space).
-    if not _COLUMN.fullmatch("\n".join(cells)):
-        match = _DECIMAL.fullmatch
-        bad = next((i for i, c in enumerate(cells) if not match(c.strip())), None)
+    text = "\n".join(cells)
+    if text.translate(_NOT_NUMERIC) or not _COLUMN.fullmatch(text):
+        bad = next((i for i, c in enumerate(cells) if not _is_decimal(c.strip())), None)
         if bad is not None:
             raise ValueError(
-                f"{path} line {numbers[bad]}, column {name!r}: expected a decimal "
-                f"number, got {cells[bad].strip()!r}"
+                f"{path} line {numbers[bad]}, column {excerpt(name)}: expected a "
+                f"decimal number, got {excerpt(cells[bad].strip())}"
             )
         cells = [c.strip() for c in cells]
     values = np.array(cells, dtype=np.float64)
     if not np.all(np.isfinite(values)):  # e.g. 1e999
         bad = int(np.argmin(np.isfinite(values)))
         raise ValueError(
-            f"{path} line {numbers[bad]}, column {name!r}: {cells[bad]!r} is not a "
-            "finite float64"
+            f"{path} line {numbers[bad]}, column {excerpt(name)}: "
+            f"{excerpt(cells[bad])} is not a finite float64"
         )
     return values
 
 
-def _csv_columns(path: Path, specs, max_samples):
+def _csv_columns(path: Path, specs, roles, max_samples):
     numbers, lines = _csv_lines(path)
     if not lines:
         raise ValueError(f"{path}: empty (no header line of column names)")
@@ -263,10 +308,11 @@ def _csv_columns(path: Path, specs, max_samples):
     names = [n.strip() for n in _split(path, [header_number], [header])[0]]
     if len(names) > 1 and names[-1] == "":
         names = names[:-1]  # a trailing comma
-    if all(_DECIMAL.fullmatch(n) for n in names):
+    if all(DECIMAL.fullmatch(n) for n in names):
         raise ValueError(
             f"{path} line {header_number}: expected a header of column names, got "
-            f"numbers {header!r}; add a first line naming the columns (e.g. 'u,y')"
+            f"numbers {excerpt(header)}; add a first line naming the columns (e.g. "
+            "'u,y')"
         )
     if "" in names:
         raise ValueError(
@@ -280,6 +326,7 @@ def _csv_columns(path: Path, specs, max_samples):
     if not lines:
         raise ValueError(f"{path}: no data rows after the header")
     chosen = [_column_index(s, names, path) for s in specs]
+    _chosen_once(path, specs, chosen, roles)
     column = _cells(path, numbers, lines, names)
     columns = [_parse_column(path, column(j), names[j], numbers) for j in chosen]
     dt = None
@@ -309,54 +356,65 @@ def _npz_arrays(path: Path) -> dict:
 
 
 def _describe(arrays: dict) -> str:
-    return ", ".join(f"{k!r} {a.shape}" for k, a in sorted(arrays.items()))
+    items = sorted(arrays.items())
+    shown = ", ".join(f"{excerpt(k)} {a.shape}" for k, a in items[:_NAMES_SHOWN])
+    if len(items) > _NAMES_SHOWN:
+        shown += f", ... ({len(items):,} arrays in all)"
+    return shown
 
 
-def _npz_column(path: Path, arrays: dict, spec) -> np.ndarray:
+def _npz_column(path: Path, arrays: dict, spec) -> tuple[np.ndarray, tuple]:
+    """The column `spec` of an archive, and which it is: ``(key, j)`` (``j`` None for
+    a 1-D array)."""
     if not isinstance(spec, str):
         raise ValueError(
             f"{path}: the columns of an .npz file are chosen by key ('KEY' or "
-            f"'KEY:J'), got {spec!r}; it holds {_describe(arrays)}"
+            f"'KEY:J'), got {excerpt(spec)}; it holds {_describe(arrays)}"
         )
     key, column = spec, None
     if spec not in arrays and ":" in spec:
         head, _, tail = spec.rpartition(":")
-        if head in arrays and _INDEX.fullmatch(tail):
+        if head in arrays and DIGITS.fullmatch(tail):
             key, column = head, int(tail)
     if key not in arrays:
-        raise ValueError(f"{path}: no array {spec!r}; it holds {_describe(arrays)}")
+        raise ValueError(
+            f"{path}: no array {excerpt(spec)}; it holds {_describe(arrays)}"
+        )
     a = arrays[key]
     if a.dtype.kind not in "fiu":
         raise ValueError(
-            f"{path}: array {key!r} is {a.dtype}; a column holds real numbers "
+            f"{path}: array {excerpt(key)} is {a.dtype}; a column holds real numbers "
             "(float or integer)"
         )
     if column is None:
         if a.ndim == 2 and a.shape[1] == 1:
-            a = a[:, 0]
+            a, column = a[:, 0], 0
         elif a.ndim != 1:
             raise ValueError(
-                f"{path}: array {key!r} has shape {a.shape}; a column is 1-D, or one "
-                f"column of a 2-D array, e.g. '{key}:0'"
+                f"{path}: array {excerpt(key)} has shape {a.shape}; a column is 1-D, "
+                f"or one column of a 2-D array, e.g. {excerpt(key + ':0')}"
             )
     else:
         if a.ndim != 2 or not column < a.shape[1]:
             raise ValueError(
-                f"{path}: {spec!r}: array {key!r} has shape {a.shape}, no column "
-                f"{column}"
+                f"{path}: {excerpt(spec)}: array {excerpt(key)} has shape {a.shape}, "
+                f"no column {column}"
             )
         a = a[:, column]
     if a.dtype.kind != "f":
         a = a.astype(np.float64)
     if not np.all(np.isfinite(a)):
         bad = int(np.argmin(np.isfinite(a)))
-        raise ValueError(f"{path}: {spec!r} is not finite (sample {bad}: {a[bad]})")
-    return a
+        raise ValueError(
+            f"{path}: {excerpt(spec)} is not finite (sample {bad}: {a[bad]})"
+        )
+    return a, (key, column)
 
 
-def _npz_columns(path: Path, specs, max_samples):
+def _npz_columns(path: Path, specs, roles, max_samples):
     arrays = _npz_arrays(path)
-    columns = [_npz_column(path, arrays, s) for s in specs]
+    columns, chosen = zip(*(_npz_column(path, arrays, s) for s in specs))
+    _chosen_once(path, specs, chosen, roles)
     n = columns[0].shape[0]
     if max_samples is not None and n > max_samples:
         raise ValueError(

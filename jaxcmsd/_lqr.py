@@ -105,8 +105,9 @@ def dlqr(
     **Arguments:**
 
     - `A`: `(n, n)`; `B`: `(n, m)` (or `(n,)` for one input); `Q`: symmetric
-      `(n, n)`; `R`: symmetric positive definite `(m, m)` (a scalar for one input,
-      as python-control accepts); `S`: `(n, m)` or `None` (zero).
+      positive semi-definite `(n, n)`; `R`: symmetric positive definite `(m, m)`
+      (a scalar for one input, as python-control accepts); `S`: `(n, m)` or `None`
+      (zero).
     - `throw`, `return_status`, `max_steps`: as for `jaxcmsd.solve_dare`: `throw`
       defaults to `None`, meaning `not return_status`, so `return_status=True`
       alone never raises on a failed solve; an explicit `throw=True` with it still

@@ -15,11 +15,25 @@ given their limits as scikit-learn's ``r2_score`` does (``force_finite``): a per
 model scores as perfect (nrmse 0, R^2 1, fit 100 %), any other as no better than
 the mean (nrmse 1, R^2 0, fit 0 %); `vaf` likewise gives 100 or 0. No metric is
 ever NaN or inf; `rmse` still says how large the error is.
+
+"Constant" is judged at the precision of the data, not by an exact zero: a column
+whose spread is within rounding of its magnitude, ``std(y) <= 8 eps max|y|`` (``eps``
+of the dtype: a few units in the last place), is constant, and a model is perfect
+on it when its error is as small, ``rmse <= 8 eps max|y|``. Otherwise the rounding
+of ``mean(y)`` alone (``0.2`` repeated is not exactly its own mean) would divide an
+error by a standard deviation of ``1e-17`` (a fit of ``-9e14 %``). The standard
+deviation itself is computed about a sample of the column (``y - y[0]``), so that a
+constant column has a spread of exactly 0 whatever its length. A ratio too large
+for the dtype saturates at its largest finite value.
 """
 
 import jax.numpy as jnp
 
 from ._custom_types import all_finite
+
+# A column's spread (and a model's error on a constant column) within this many
+# units of rounding of its magnitude is no spread (no error) at all.
+_ROUNDING_UNITS = 8
 
 
 def _pair(y, y_hat):
@@ -68,11 +82,35 @@ def vaf(y, y_hat):
     **Raises:** `ValueError` for shapes that differ, no samples, or concrete data
     that are not finite (under `jit`, an `eqx.error_if` on the result).
     """
-    y, y_hat = _pair(y, y_hat)
-    var_err, var_y = jnp.var(y - y_hat, axis=0), jnp.var(y, axis=0)
-    ratio = jnp.where(var_err == 0, 0.0, var_err / jnp.where(var_y == 0, 1.0, var_y))
-    ratio = jnp.where((var_y == 0) & (var_err > 0), jnp.inf, ratio)
+    y, y_hat = _scaled(*_pair(y, y_hat))
+    var_err, var_y = _variance(y - y_hat), _variance(y)
+    tol2 = _tolerance(y) ** 2
+    constant = var_y <= tol2
+    ratio = var_err / jnp.where(constant, 1.0, var_y)
+    ratio = jnp.where(constant, jnp.where(var_err <= tol2, 0.0, jnp.inf), ratio)
     return jnp.maximum(1.0 - ratio, 0.0) * 100.0
+
+
+def _scaled(y, y_hat):
+    """`y` and `y_hat` in units of each column's largest ``|y|`` (the normalised
+    metrics do not depend on the units): no square of large data overflows, and the
+    rounding tolerance is the same for every column."""
+    scale = jnp.max(jnp.abs(y), axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    return y / scale, y_hat / scale
+
+
+def _variance(y):
+    """The population variance per column, about the column's first sample: exactly
+    0 for a constant column (``y - y[0]`` is exactly 0), of any length."""
+    d = y - y[:1]
+    return jnp.mean((d - jnp.mean(d, axis=0)) ** 2, axis=0)
+
+
+def _tolerance(y):
+    """The spread (or error) that is rounding, for `y` in the units of `_scaled`:
+    `_ROUNDING_UNITS` units of the dtype's precision."""
+    return _ROUNDING_UNITS * jnp.finfo(y.dtype).eps
 
 
 def _sqrt(x):
@@ -99,12 +137,15 @@ def rmse(y, y_hat):
 def _normalised(y, y_hat):
     """``rmse / std(y)`` per column, with the limits of the module's docstring for a
     constant column (0 for a perfect model, else 1)."""
-    y, y_hat = _pair(y, y_hat)
+    y, y_hat = _scaled(*_pair(y, y_hat))
     err = jnp.mean((y - y_hat) ** 2, axis=0)
-    var = jnp.var(y, axis=0)
-    constant = var == 0
+    var = _variance(y)
+    tol2 = _tolerance(y) ** 2
+    constant = var <= tol2
     ratio = _sqrt(err / jnp.where(constant, 1.0, var))
-    return jnp.where(constant, jnp.where(err == 0, 0.0, 1.0), ratio)
+    # Finite however small the spread (R^2 squares it: its own limit, below).
+    ratio = jnp.minimum(ratio, jnp.sqrt(jnp.finfo(ratio.dtype).max))
+    return jnp.where(constant, jnp.where(err <= tol2, 0.0, 1.0), ratio)
 
 
 def nrmse(y, y_hat):

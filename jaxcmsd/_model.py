@@ -9,7 +9,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import _status as st
-from ._custom_types import all_finite, is_concrete
+from ._custom_types import all_finite, escape_radius_checked, is_concrete
 from ._kron import input_kron, kron_power
 
 
@@ -104,7 +104,8 @@ class PolynomialModel(eqx.Module):
         **Arguments:**
 
         - `x0`: shape `(n,)`; `inputs`: shape `(N, m)`.
-        - `escape_radius`: a run with ``max |x_i| > escape_radius`` has diverged.
+        - `escape_radius`: a run with ``max |x_i| > escape_radius`` has diverged; a
+          scalar ``> 0`` (`inf`: no escape check, only the non-finite one).
         - `return_status`: as in [`jaxcmsd.simulate_plant`][]: if `True` return
           `(states, status)` with the states held at the last good sample after a
           failure (`ESCAPED` or `NONFINITE`); if `False` raise on failure.
@@ -117,6 +118,7 @@ class PolynomialModel(eqx.Module):
                 f"simulate needs x0 ({self.n},) and inputs (N, {self.m}); got "
                 f"{x0.shape} and {inputs.shape}"
             )
+        escape_radius = escape_radius_checked(escape_radius, "PolynomialModel.simulate")
 
         def step(x, u):
             y = self.step(x, u)

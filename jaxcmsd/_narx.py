@@ -22,7 +22,9 @@ A NARX model is also a state-space model in lagged (companion) form, with state
 (``simulate``, the Kronecker gains, saving) applies to it too.
 """
 
+import collections
 import itertools
+import math
 
 import equinox as eqx
 import jax
@@ -31,9 +33,21 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._custom_types import all_finite, is_concrete
+from ._custom_types import all_finite, check_fits, escape_radius_checked, is_concrete
 from ._data import IODataset
 from ._model import PolynomialModel
+
+
+def _term_words(degree: int) -> int:
+    """About how many machine words (an upper bound) a term of degree up to `degree`
+    takes at the peak of building a structure: its tuple (a header and one pointer
+    per index), its slot in the table, and the transient lists that the checks make
+    over the indices (equinox's check of a static field among them)."""
+    return 16 + 4 * degree
+
+
+#: More bytes than any machine has (a zebibyte): a count past it is not finished.
+_BEYOND_BYTES = 2**70
 
 
 def _integer(value, name, minimum=None):
@@ -47,6 +61,55 @@ def _integer(value, name, minimum=None):
         bound = "" if minimum is None else f" >= {minimum}"
         raise ValueError(f"{name} must be an integer{bound}, got {value!r}")
     return int(value)
+
+
+def _monomials(n_variables: int, degree: int) -> int:
+    """The monomials of degree exactly `degree` in `n_variables` variables,
+    ``C(n + d - 1, d)``."""
+    if degree < 0:
+        return 0
+    if n_variables == 0:
+        return int(degree == 0)
+    return math.comb(n_variables + degree - 1, degree)
+
+
+def _monomials_between(n_variables: int, lowest: int, highest: int) -> int:
+    """The monomials of degree `lowest..highest` in `n_variables` variables:
+    ``C(n + highest, highest) - C(n + lowest - 1, lowest - 1)``."""
+    lowest = max(lowest, 0)
+    if highest < lowest:
+        return 0
+    below = math.comb(n_variables + lowest - 1, lowest - 1) if lowest else 0
+    return math.comb(n_variables + highest, highest) - below
+
+
+def _polynomial_count(n_y: int, n_u: int, degree: int, lowest: int, cap: int, stop):
+    """How many terms `NARXStructure.polynomial` enumerates: the monomials of degree
+    `lowest..degree` in ``n_y + n_u`` variables with at most `cap` factors among the
+    last `n_u` (exact integers, from the closed forms). With a cap the count is a
+    sum over the input degree; it stops, returning None, once past `stop`."""
+    if cap >= degree or n_u == 0:
+        return _monomials_between(n_y + n_u, lowest, degree)
+    total = 0
+    for j in range(cap + 1):
+        total += _monomials(n_u, j) * _monomials_between(n_y, lowest - j, degree - j)
+        if total > stop:
+            return None
+    return total
+
+
+def _capped_monomials(n_y: int, n_vars: int, degree: int, cap: int) -> list:
+    """The monomials of degree `degree` with at most `cap` factors of index
+    ``>= n_y``, in the order of `itertools.combinations_with_replacement` (built from
+    their output and input parts, so that no excluded monomial is visited)."""
+    terms = [
+        ys + us
+        for j in range(min(cap, degree) + 1)
+        for ys in itertools.combinations_with_replacement(range(n_y), degree - j)
+        for us in itertools.combinations_with_replacement(range(n_y, n_vars), j)
+    ]
+    terms.sort()
+    return terms
 
 
 def _check_io(data, structure, what, owner="structure"):
@@ -112,24 +175,36 @@ class NARXStructure(eqx.Module):
         self.output_lags = _integer(output_lags, "output_lags", 0)
         self.input_lags = _integer(input_lags, "input_lags", 0)
         self.current_input = bool(current_input)
-        if self.n_variables == 0:
+        n_vars = self.n_variables
+        if n_vars == 0:
             raise ValueError(
                 "a NARX structure needs at least one regressor variable: output_lags "
                 "or input_lags >= 1, or current_input=True"
             )
-        terms = tuple(
-            tuple(sorted(_integer(v, "a term's variable index", 0) for v in t))
-            for t in terms
-        )
+        terms = [tuple(t) for t in terms]
+        # Linear in the indices, at C speed for plain ints (the usual case; the
+        # table may hold millions): each index checked once, not through attributes.
+        if not all(type(v) is int for t in terms for v in t):
+            terms = [
+                tuple(_integer(v, "a term's variable index", 0) for v in t)
+                for t in terms
+            ]
+        # (A term already sorted, as every one `polynomial` gives, is kept: one
+        # table in memory, not two.)
+        terms = tuple(t if t == u else u for t in terms for u in (tuple(sorted(t)),))
         if not terms:
             raise ValueError("a NARX structure needs at least one term")
+        for t in terms:
+            if t and t[0] < 0:
+                raise ValueError(
+                    f"a term's variable index must be an integer >= 0, got {t[0]}"
+                )
+            if t and t[-1] >= n_vars:
+                raise ValueError(
+                    f"NARX term {t} names a variable outside [0, {n_vars})"
+                )
         if len(set(terms)) != len(terms):
             raise ValueError("NARX terms must be distinct")
-        for t in terms:
-            if any(not 0 <= v < self.n_variables for v in t):
-                raise ValueError(
-                    f"NARX term {t} names a variable outside [0, {self.n_variables})"
-                )
         self.terms = terms
 
     @classmethod
@@ -156,25 +231,51 @@ class NARXStructure(eqx.Module):
         nonlinearity (a force on a cubic spring), the sampled map has products of
         inputs only through the nonlinearity, at higher orders of the sample time.
         On the Silverbox a limit of 2 extrapolated better on the test arrow, where
-        the limit was chosen (`benchmarks/silverbox.py`)."""
+        the limit was chosen (`benchmarks/silverbox.py`).
+
+        The number of terms is computed from the arguments first (exactly, by the
+        closed form), and a table that cannot fit in memory is refused before any
+        term is built.
+
+        **Raises:** `ValueError` for a bad argument, or for more terms than fit in
+        the memory of the default device (`jaxcmsd` has no fixed limit)."""
         degree = _integer(degree, "degree", 1)
         n_y = _integer(n_outputs, "n_outputs", 1) * _integer(
             output_lags, "output_lags", 0
         )
-        n_vars = n_y + _integer(n_inputs, "n_inputs", 1) * (
+        n_u = _integer(n_inputs, "n_inputs", 1) * (
             _integer(input_lags, "input_lags", 0) + bool(current_input)
         )
+        n_vars = n_y + n_u
         cap = (
             degree
             if max_input_degree is None
             else _integer(max_input_degree, "max_input_degree", 0)
         )
-        terms = [
-            t
-            for d in range(0 if constant else 1, degree + 1)
-            for t in itertools.combinations_with_replacement(range(n_vars), d)
-            if sum(v >= n_y for v in t) <= cap
-        ]
+        lowest = 0 if constant else 1
+        if n_vars:  # (none: the constructor's error)
+            words = _term_words(degree)
+            stop = _BEYOND_BYTES // (8 * words)
+            count = _polynomial_count(n_y, n_u, degree, lowest, cap, stop)
+            shown = f"more than {stop:,}" if count is None else f"{count:,}"
+            check_fits(
+                f"NARXStructure.polynomial: {shown} terms of degree up to {degree:,} "
+                f"in {n_vars:,} variables (a table of about {words:,} words a term)",
+                (stop + 1 if count is None else count, words),
+                np.int64,
+            )
+        if cap >= degree or n_u == 0:
+            terms = [
+                t
+                for d in range(lowest, degree + 1)
+                for t in itertools.combinations_with_replacement(range(n_vars), d)
+            ]
+        else:
+            terms = [
+                t
+                for d in range(lowest, degree + 1)
+                for t in _capped_monomials(n_y, n_vars, d, cap)
+            ]
         return cls(n_outputs, n_inputs, output_lags, input_lags, current_input, terms)
 
     @property
@@ -249,8 +350,12 @@ class NARXStructure(eqx.Module):
     def _gather_index(self):
         """`(n_terms, degree)` indices into ``[z, 1]``: each term's variables, padded
         with the index of the appended 1."""
-        d, one = self.degree, self.n_variables
-        return np.asarray([list(t) + [one] * (d - len(t)) for t in self.terms], int)
+        terms = self.terms
+        d = max(len(t) for t in terms)
+        index = np.full((len(terms), d), self.n_variables, int)
+        for i, t in enumerate(terms):
+            index[i, : len(t)] = t
+        return index
 
     def phi(self, z):
         """The terms ``phi(z)`` of regressor variables `z` `(..., n_variables)`;
@@ -288,6 +393,12 @@ class NARXStructure(eqx.Module):
                 f"{what} needs more than max_lag = {self.max_lag} samples, got "
                 f"{outputs.shape[0]}"
             )
+        rows = outputs.shape[0] - self.max_lag
+        check_fits(
+            f"{what}: the {self.n_variables:,} lagged variables of {rows:,} samples",
+            (rows, self.n_variables),
+            jnp.result_type(outputs, inputs),
+        )
         return outputs, inputs
 
     def variables(self, outputs, inputs):
@@ -303,6 +414,13 @@ class NARXStructure(eqx.Module):
         `(N - max_lag, n_outputs)`.
         """
         outputs, inputs = self._check_data(data.outputs, data.inputs, "regressors")
+        rows = outputs.shape[0] - self.max_lag
+        check_fits(
+            f"regressors: the regressor matrix of {rows:,} samples x {self.n_terms:,} "
+            "terms",
+            (rows, self.n_terms),
+            jnp.result_type(outputs, inputs),
+        )
         return _regressors(self, outputs, inputs)
 
 
@@ -416,13 +534,29 @@ class NARXModel(eqx.Module):
             u_sd[c] for c in range(s.n_inputs) for _ in range(first, s.input_lags + 1)
         ]
         theta = np.asarray(self.theta, np.float64)
+        # Each term t = prod_v z_v^m_v becomes prod_v (z_v / sd_v - mu_v / sd_v)^m_v,
+        # expanded by the binomial theorem: prod_v (m_v + 1) terms (not 2^deg t).
+        powers = [list(collections.Counter(t).items()) for t in s.terms]
+        expanded, bound = 0, "up to"
+        for p in powers:
+            expanded += math.prod(m + 1 for _, m in p)
+            if expanded * 8 > _BEYOND_BYTES:
+                bound = "more than"
+                break
+        words = _term_words(s.degree)
+        check_fits(
+            f"unstandardise: {bound} {expanded:,} terms of degree up to {s.degree:,} "
+            f"(a table of about {words:,} words a term)",
+            (expanded, words),
+            np.int64,
+        )
         coeffs: dict = {}
-        for j, t in enumerate(s.terms):
-            # prod_v (z_v / sd_v - mu_v / sd_v), expanded over which factors keep z.
-            for keep in itertools.product((True, False), repeat=len(t)):
-                term = tuple(sorted(v for v, k in zip(t, keep) if k))
-                factor = np.prod(
-                    [1 / sd[v] if k else -mu[v] / sd[v] for v, k in zip(t, keep)]
+        for j, p in enumerate(powers):
+            for ks in itertools.product(*(range(m + 1) for _, m in p)):
+                term = tuple(v for (v, _), k in zip(p, ks) for _ in range(k))
+                factor = math.prod(
+                    math.comb(m, k) * sd[v] ** -k * (-mu[v] / sd[v]) ** (m - k)
+                    for (v, m), k in zip(p, ks)
                 )
                 coeffs[term] = coeffs.get(term, 0.0) + factor * theta[j]
         coeffs = {t: c * y_sd for t, c in coeffs.items()}
@@ -476,13 +610,18 @@ class NARXModel(eqx.Module):
         - `initial_outputs`: the first ``N0`` measured outputs, shape
           `(N0, n_outputs)`, ``max_lag <= N0 < N``; the simulation predicts
           ``y[N0..N-1]``. (The first ``N0`` inputs are read as its lagged inputs.)
-        - `escape_radius`: a run with ``max |y| > escape_radius`` has diverged.
+        - `escape_radius`: a run with ``max |y| > escape_radius`` has diverged; a
+          scalar ``> 0`` (`inf`: no escape check, only the non-finite one).
         - `return_status`: if `True` return `(outputs, status)`, with the outputs
           held at the last good value after a failure (`ESCAPED` or `NONFINITE`);
           if `False` raise on failure.
 
         **Returns:** shape `(N, n_outputs)`: the `initial_outputs`, then the
         simulated ones (and the status).
+
+        **Raises:** `ValueError` for shapes that do not fit, an `escape_radius` that
+        is NaN, ``<= 0`` or not a scalar (under `jit`, a traced one: an
+        `eqx.error_if` on the outputs), or lagged inputs beyond memory.
         """
         s = self.structure
         inputs = jnp.asarray(inputs)
@@ -502,7 +641,15 @@ class NARXModel(eqx.Module):
                 f"simulate needs max(max_lag, 1) = {max(s.max_lag, 1)} <= N0 < N "
                 f"initial outputs; got N0 = {y0.shape[0]} for N = {inputs.shape[0]}"
             )
+        escape_radius = escape_radius_checked(escape_radius, "NARXModel.simulate")
         dtype = jnp.result_type(self.theta, inputs, y0, float)
+        rows = inputs.shape[0] - y0.shape[0]
+        columns = s.n_inputs * (s.input_lags + s.current_input)
+        check_fits(
+            f"NARXModel.simulate: the {columns:,} lagged inputs of {rows:,} samples",
+            (rows, columns),
+            dtype,
+        )
         outputs, code, _ = _simulate(
             self, inputs.astype(dtype), y0.astype(dtype), escape_radius
         )
@@ -551,6 +698,19 @@ class NARXModel(eqx.Module):
         theta = self.theta
         dtype = theta.dtype
         degree = max(s.degree, 1)
+        # sum_i n n^i (A_1..A_d) + sum_i n m n^i (B_0..B_{d-1}), stopped once past
+        # any memory.
+        entries = 0
+        for i in range(degree):
+            entries += n * n ** (i + 1) + n * m * n**i
+            if entries * 8 > _BEYOND_BYTES:
+                break
+        check_fits(
+            f"to_polynomial_model: the companion form's A_1..A_{degree}, "
+            f"B_0..B_{degree - 1} for n = {n} states and degree {degree}",
+            (entries,),
+            dtype,
+        )
         A = [jnp.zeros((n, n**i), dtype) for i in range(1, degree + 1)]
         B = [jnp.zeros((n, m * n**i), dtype) for i in range(degree)]
         for j, t in enumerate(s.terms):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _status as st
+from ._custom_types import escape_radius_checked
 from ._data import IODataset
 from ._metrics import fit_percent, mse, nrmse, r2, rmse, vaf
 from ._narx import NARXModel, _check_io
@@ -87,15 +88,17 @@ def evaluate_narx(
     - `init`: the measured outputs that start the free run (default `max_lag`, at
       least 1); ``max(max_lag, 1) <= init < N``.
     - `escape_radius`: a free run with ``max |y| > escape_radius`` has diverged
-      (`ESCAPED`). Default: 10 times the largest measured ``|y|`` (as
+      (`ESCAPED`); a scalar ``> 0`` (`inf`: no escape check, only the non-finite
+      one). Default: 10 times the largest measured ``|y|`` (as
       `jaxcmsd.refine_free_run`'s default `escape_factor`), or
       `jaxcmsd.ESCAPE_RADIUS` if the outputs are all zero.
 
     **Returns:** a `NARXFit`.
 
     **Raises:** `ValueError` for a model or data of the wrong type, channel counts
-    that differ, a record no longer than `max_lag`, or an `init` outside its range;
-    as `jaxcmsd.vaf` for non-finite data.
+    that differ, a record no longer than `max_lag`, an `init` outside its range, or
+    an `escape_radius` that is NaN, ``<= 0`` or not a scalar; as `jaxcmsd.vaf` for
+    non-finite data.
     """
     if not isinstance(model, NARXModel):
         raise ValueError(
@@ -115,6 +118,8 @@ def evaluate_narx(
             f"evaluate_narx: init must be an integer in [max(max_lag, 1) = {first}, "
             f"N = {n}), got {init!r}"
         )
+    if escape_radius is not None:
+        escape_radius = escape_radius_checked(escape_radius, "evaluate_narx")
     return _evaluate(model, data, int(init), escape_radius)
 
 

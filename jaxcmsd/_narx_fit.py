@@ -15,6 +15,7 @@ least-squares estimate (`refine_free_run`).
 
 import dataclasses
 import functools
+import warnings
 
 import equinox as eqx
 import jax
@@ -23,6 +24,7 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
+from ._custom_types import check_fits, is_concrete, nonnegative_finite
 from ._data import IODataset
 from ._narx import (
     NARXModel,
@@ -46,9 +48,41 @@ def _scaled(phi):
 
 @eqx.filter_jit
 def _lstsq(phi, y):
+    """Least squares on the column-scaled regressors: the coefficients and the
+    numerical rank that `jnp.linalg.lstsq` used."""
     scaled, scale = _scaled(phi)
-    theta, *_ = jnp.linalg.lstsq(scaled, y)
-    return theta / scale[:, None]
+    theta, _, rank, _ = jnp.linalg.lstsq(scaled, y)
+    return theta / scale[:, None], rank
+
+
+def _warn_if_undetermined(what, n_terms, n_equations, max_lag, rank=None):
+    """A `UserWarning` when the data cannot determine the coefficients, for which a
+    one-step fit near 100 % is no evidence: without `rank` (before the fit, from the
+    shapes), at least as many terms as equations, so that the fit interpolates
+    whatever the data; with it (after the fit, when concrete), fewer equations but
+    a numerical rank below the number of terms."""
+    if rank is None:
+        if n_terms < n_equations:
+            return
+        reason = (
+            f"{n_terms} terms but only {n_equations} equations (the samples after "
+            f"max_lag = {max_lag}): the least-squares fit interpolates the data, so "
+            "its near-perfect one-step fit says nothing about the model"
+        )
+    else:
+        if n_terms >= n_equations or not is_concrete(rank) or int(rank) >= n_terms:
+            return
+        reason = (
+            f"rank-deficient regressors, rank {int(rank)} of {n_terms} terms "
+            f"({n_equations} equations): the data do not determine every "
+            "coefficient (the minimum-norm solution is returned)"
+        )
+    warnings.warn(
+        f"{what}: {reason}; use fewer terms (a lower degree, frols or stlsq), more "
+        "data or a richer input",
+        UserWarning,
+        stacklevel=3,
+    )
 
 
 def fit_narx(
@@ -70,9 +104,13 @@ def fit_narx(
 
     **Returns:** the `NARXModel`.
 
+    **Warns:** `UserWarning` when the data cannot determine the coefficients: at
+    least as many terms as equations (samples after `max_lag`), or (`"lstsq"`, when
+    called eagerly) regressors of numerical rank below the number of terms.
+
     **Raises:** `ValueError` for data and structure that do not fit, a record no
-    longer than the structure's `max_lag`, or an unknown `method`; the `rls`
-    errors for `method="rls"`.
+    longer than the structure's `max_lag`, a regressor beyond memory, or an unknown
+    `method`; the `rls` errors for `method="rls"`.
     """
     _check_io(data, structure, "fit_narx")
     if method not in _METHODS:
@@ -81,14 +119,23 @@ def fit_narx(
         raise ValueError(
             f"fit_narx: {sorted(rls_kwargs)} are arguments of method='rls' only"
         )
+    if rls_kwargs.get("throw", True) is not True:
+        # A failed RLS has no coefficients a NARXModel could hold (they are finite).
+        raise ValueError(
+            "fit_narx: throw=False is not supported (a failed fit has no model); "
+            "call jaxcmsd.rls(*structure.regressors(data), throw=False) for a flag"
+        )
     phi, y = structure.regressors(data)
+    shape = ("fit_narx", structure.n_terms, phi.shape[0], structure.max_lag)
+    _warn_if_undetermined(*shape)
     if method == "rls":
         # RLS on the scaled columns too: its prior P0 = p0 I is then the same in
         # every direction.
         scaled, scale = _scaled(phi)
         theta = rls(scaled, y, **rls_kwargs).theta / scale[:, None]
     else:
-        theta = _lstsq(phi, y)
+        theta, rank = _lstsq(phi, y)
+        _warn_if_undetermined(*shape, rank)
     return NARXModel(structure, theta)
 
 
@@ -199,10 +246,7 @@ def _frols_gram_path(phi, y, max_terms: int):
 def _triangular_theta(order, a, gy, k):
     """Coefficients of the first `k` selected terms from the MGS factors: solve
     ``U theta = g`` with ``U[r, s] = a_r[order[s]]`` (unit upper triangular)."""
-    u = np.eye(k)
-    for r in range(k):
-        for s in range(r + 1, k):
-            u[r, s] = a[r, order[s]]
+    u = np.eye(k) + np.triu(np.asarray(a)[:k][:, list(order[:k])], 1)
     # Back substitution (NumPy: k is at most a few hundred and this runs once).
     theta = np.zeros((k, gy.shape[1]))
     for r in range(k - 1, -1, -1):
@@ -262,8 +306,12 @@ def frols(
 
     **Returns:** a `FROLSResult`.
 
-    **Raises:** `ValueError` for a bad `max_terms` or `criterion`, or
-    `criterion="validation"` without `validation` data.
+    **Warns:** `UserWarning` when the chosen model has as many terms as equations
+    (it interpolates the estimation data).
+
+    **Raises:** `ValueError` for a bad `max_terms` or `criterion`,
+    `criterion="validation"` without `validation` data, or a regressor or selection
+    path beyond memory.
     """
     _check_io(data, structure, "frols")
     max_terms = _integer(max_terms, "frols: max_terms")
@@ -293,6 +341,16 @@ def frols(
             )
     if method not in ("mgs", "gram"):
         raise ValueError(f"frols: method must be 'mgs' or 'gram', got {method!r}")
+    n_cand, dtype = structure.n_terms, data.outputs.dtype
+    if method == "gram":
+        check_fits(
+            f"frols: the Gram matrix of {n_cand:,} candidates", (n_cand, n_cand), dtype
+        )
+    check_fits(
+        f"frols: the selection path of {max_terms:,} steps over {n_cand:,} candidates",
+        (max_terms, n_cand),
+        dtype,
+    )
     phi, y = structure.regressors(data)
     n = phi.shape[0]
     if not bool(jnp.any(y != 0)):
@@ -330,6 +388,15 @@ def frols(
             "the data"
         )
     best = int(np.nanargmin(values)) + 1
+    if best >= n:
+        warnings.warn(
+            f"frols: {best} terms chosen but only {n} equations (the samples after "
+            f"max_lag = {structure.max_lag}): the model interpolates the estimation "
+            "data, so its near-perfect one-step fit says nothing about it; lower "
+            "max_terms, use criterion='validation', or more data",
+            UserWarning,
+            stacklevel=2,
+        )
     chosen = structure.select(order[:best])
     model = NARXModel(chosen, jnp.asarray(thetas[best - 1], phi.dtype))
     return FROLSResult(
@@ -399,6 +466,8 @@ def stlsq(
 
     **Returns:** the `NARXModel` on the kept terms (least-squares coefficients).
 
+    **Warns:** as `fit_narx`, for the kept terms.
+
     **Raises:** `ValueError` for a negative `threshold`, or if no term survives it.
     """
     _check_io(data, structure, "stlsq")
@@ -412,7 +481,7 @@ def stlsq(
     y_rms = np.asarray(jnp.where(y_rms > 0, y_rms, 1.0))
     keep = np.arange(structure.n_terms)
     for _ in range(int(max_iterations)):
-        theta = np.asarray(_lstsq(scaled[:, keep], y))  # coefficients of scaled columns
+        theta = np.asarray(_lstsq(scaled[:, keep], y)[0])  # of the scaled columns
         big = np.any(np.abs(theta) / y_rms >= float(threshold), axis=1)
         if not big.any():
             raise ValueError(
@@ -421,7 +490,10 @@ def stlsq(
         if big.all():
             break
         keep = keep[big]
-    theta = _lstsq(phi[:, keep], y)
+    shape = ("stlsq", len(keep), phi.shape[0], structure.max_lag)
+    _warn_if_undetermined(*shape)
+    theta, rank = _lstsq(phi[:, keep], y)
+    _warn_if_undetermined(*shape, rank)
     return NARXModel(structure.select(keep), theta)
 
 
@@ -638,7 +710,8 @@ def refine_free_run(
       stage's result; a long record's free run is met gradually instead of all at
       once. Default: the whole record, once.
     - `max_steps`: optimizer steps per stage, an int or one per stage.
-    - `rtol`, `atol`: Levenberg-Marquardt's tolerances (optimistix).
+    - `rtol`, `atol`: Levenberg-Marquardt's tolerances (optimistix), finite and
+      ``>= 0``.
     - `validation`: optional; the record by which candidates are judged (else the
       training record, one free run over its full length).
     - `escape_factor`: a free run whose output exceeds `escape_factor` times the
@@ -656,8 +729,9 @@ def refine_free_run(
 
     **Returns:** a `RefineResult`.
 
-    **Raises:** `ValueError` for a bad `optimizer`, `segments`, `windows`, `init` or
-    `max_steps`.
+    **Raises:** `ValueError` for a bad `optimizer`, `segments`, `windows`, `init`,
+    `max_steps`, `rtol` or `atol` (negative, NaN or infinite), or a
+    Levenberg-Marquardt Jacobian beyond memory.
     """
     if not isinstance(model, NARXModel):
         raise ValueError(
@@ -670,6 +744,8 @@ def refine_free_run(
             f"refine_free_run: optimizer must be one of {_OPTIMIZERS}, got "
             f"{optimizer!r}"
         )
+    rtol = nonnegative_finite(rtol, "refine_free_run: rtol")
+    atol = nonnegative_finite(atol, "refine_free_run: atol")
     n = data.n_samples
     init = (
         max(structure.max_lag, 1)
@@ -730,6 +806,18 @@ def refine_free_run(
     # Work in float64 when it is on (a float32 model comes back float32): the
     # optimizers' internal scalars are float64 then, and mixing fails in optimistix.
     work = jnp.result_type(float)
+    if optimizer == "levenberg_marquardt":
+        # Its linear solve holds the Jacobian, residuals x coefficients, per stage.
+        ny = structure.n_outputs
+        for length, w in stages:
+            runs, steps = (1, w - init) if length is None else ((w - init) // length,
+                                                                 length)  # fmt: skip
+            check_fits(
+                f"refine_free_run: the Jacobian of {runs * steps * ny:,} residuals x "
+                f"{structure.n_terms * ny:,} coefficients",
+                (runs * steps * ny, structure.n_terms * ny),
+                work,
+            )
 
     def cast(d):
         if d.outputs.dtype == work and d.inputs.dtype == work:

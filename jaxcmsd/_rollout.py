@@ -16,7 +16,7 @@ from jax import lax
 
 from . import _status as st
 from ._controllers import AbstractDynamicController, design_status
-from ._custom_types import check_fits
+from ._custom_types import check_fits, escape_radius_checked
 from ._linalg import quadratic_form
 from ._model import PolynomialModel
 from ._simulate import (
@@ -180,11 +180,13 @@ def rollout_model(
       semi-definite (so that the cost is never negative); default ``I`` and
       ``0.01 I``.
     - `tol`: a run converged if ``max |X_N| <= tol``.
-    - `escape_radius`: a run with ``max |X_k| > escape_radius`` diverged.
+    - `escape_radius`: a run with ``max |X_k| > escape_radius`` diverged; a scalar
+      ``> 0`` (`inf`: no escape check, only the non-finite one).
 
     **Returns:** a `Rollout`. Never raises for a failed run: the status says.
 
-    **Raises:** `ValueError` for arguments of the wrong shape or kind, and for
+    **Raises:** `ValueError` for arguments of the wrong shape or kind, an
+    `escape_radius` that is NaN or not ``> 0``, and for
     weights `Q`, `R` that are not finite, symmetric and positive semi-definite
     (under `jit`, traced weights get an `eqx.error_if` on the cost instead).
     """
@@ -195,6 +197,7 @@ def model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius):
     """`rollout_model` (its arguments positional), and the final state from the
     scan's carry: `(Rollout, X_N)` (a sweep's summaries need no trajectory)."""
     check_steps(n_steps)
+    escape_radius = escape_radius_checked(escape_radius, "rollout_model")
     x0 = check_state(x0, model.n)
     dtype = float_dtype(x0, model.B[0], name="rollout_model")
     x0 = check_finite(x0.astype(dtype), "x0")

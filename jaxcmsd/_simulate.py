@@ -34,7 +34,7 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._custom_types import positive_finite
+from ._custom_types import increasing_times, is_concrete, positive_finite
 from ._linalg import max_abs
 from ._system import AbstractSystem, as_parameters
 
@@ -391,10 +391,12 @@ def simulate_plant(
     at the last good sample, so they stay finite.
 
     **Raises:** `ValueError` at trace time for a system that is not an
-    `AbstractSystem`, wrong shapes, a missing or superfluous `dt`/`ts` or a
-    non-positive Python `dt`; at run time (`eqx.error_if`) for non-finite `x0`, `u`
-    or parameters, the system's own `check()` (e.g. non-positive masses),
-    non-positive `dt`, decreasing `ts`.
+    `AbstractSystem`, wrong shapes, a missing or superfluous `dt`/`ts`, a concrete
+    `dt` (a Python number, a NumPy or JAX scalar) that is not positive and finite in
+    the run's dtype, or concrete `ts` that are not finite or not strictly increasing
+    (naming the first time that is not); at run time (`eqx.error_if`) for non-finite
+    `x0`, `u` or parameters, the system's own `check()` (e.g. non-positive masses),
+    and a traced `dt` or `ts` that is not valid.
     """
     system = check_system(system)
     integrator = resolve_integrator(
@@ -407,8 +409,23 @@ def simulate_plant(
         escape_radius=escape_radius,
         adjoint=adjoint,
     )
+    check_times_now(x0, u, dt, ts)
     with forward_mode_hint(integrator, "simulate_plant", sampled=not callable(u)):
         return _simulate_plant(system, x0, u, dt, ts, integrator, bool(return_status))
+
+
+def check_times_now(x0, u, dt, ts):
+    """A concrete `dt` (sampled `u`) or `ts` (callable `u`) checked now, in the
+    run's dtype, before the run is compiled: inside the compiled run a NumPy or JAX
+    array is a tracer, whose check is an error only once the run has been compiled
+    and runs. (Traced values, and the arguments' shapes, are checked in the run.)"""
+    if callable(u):
+        if dt is None and ts is not None and is_concrete(ts) and np.ndim(ts) == 1:
+            dtype = float_dtype(jnp.asarray(x0), jnp.asarray(ts))
+            increasing_times(ts, "ts", dtype)
+    elif ts is None and dt is not None and is_concrete(dt):
+        positive_finite(check_dt(dt), "dt", float_dtype(jnp.asarray(x0),
+                                                        jnp.asarray(u)))  # fmt: skip
 
 
 @eqx.filter_jit
@@ -624,8 +641,7 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
 
 
 def _simulate_continuous(system, x0, u_fn: Callable, ts, integrator: Integrator):
-    ts = eqx.error_if(ts, ~jnp.all(jnp.isfinite(ts)), "ts must be finite")
-    ts = eqx.error_if(ts, jnp.any(jnp.diff(ts) <= 0), "ts must be strictly increasing")
+    ts = increasing_times(ts, "ts")
     n_out = ts.shape[0]
     if n_out == 1:
         return x0[None], jnp.asarray(st.SUCCESS, jnp.int32)

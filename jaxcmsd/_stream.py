@@ -35,12 +35,14 @@ import math
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
 
 from . import _status as st
-from ._checkpoint import Checkpoint, fingerprint
+from ._checkpoint import Checkpoint, checked_directory, fingerprint, mismatch
+from ._custom_types import positive_finite
 from ._progress import ProgressBar
 from ._rollout import check_steps
 from ._scenarios import Scenarios
@@ -209,6 +211,59 @@ class _Reduction:
             out.update(self.sketches[name].arrays(f"{name}_"))
         return out
 
+    def problem(self, arrays: dict, meta: dict, n_blocks: int, done) -> str | None:
+        """What is wrong with a record of this reduction after `meta["blocks"]` of
+        `n_blocks` blocks (`done(blocks)` runs), or `None`: the arrays `arrays()`
+        writes, counts that add up (runs per status, the runs summed and counted
+        in each sketch), finite sums."""
+        blocks = meta.get("blocks")
+        if set(meta) != {"blocks"} or type(blocks) is not int:
+            return f"has metadata {str(meta)[:80]}, not the int blocks"
+        if not 1 <= blocks <= n_blocks:
+            return f"has {blocks} blocks; this sweep has 1 .. {n_blocks}"
+        i, f = np.asarray(0).dtype, np.asarray(0.0).dtype  # as `arrays` makes them
+        want = {"counts": ((16,), np.int64), "blocks": ((), i), "nonfinite": ((2,), i)}
+        for name in ("cost", "value"):
+            want[f"{name}_sum"], want[f"{name}_sum_n"] = ((2,), f), ((), i)
+            want[f"{name}_zeros_n"] = ((2,), np.int64)
+            for store in ("pos", "neg"):
+                size = np.shape(arrays.get(f"{name}_{store}_keys"))[:1]
+                want[f"{name}_{store}_keys"] = (size, np.int64)
+                want[f"{name}_{store}_counts"] = (size, np.int64)
+        problem = mismatch(
+            arrays, {k: jax.ShapeDtypeStruct(*v) for k, v in want.items()}
+        )
+        if problem is not None:
+            return problem
+        counts, nonfinite = arrays["counts"], arrays["nonfinite"]
+        if int(arrays["blocks"]) != blocks or int(counts.sum()) != done(blocks):
+            return (
+                f"counts {int(counts.sum())} runs in {int(arrays['blocks'])} blocks; "
+                f"{blocks} blocks are {done(blocks)} runs"
+            )
+        ok = int(sum(counts[c] for c in range(16) if not st.run_failed(c)))
+        for j, name in enumerate(("cost", "value")):
+            n = int(arrays[f"{name}_sum_n"])
+            zeros, sketched = (int(x) for x in arrays[f"{name}_zeros_n"])
+            stored = [arrays[f"{name}_{s}_{p}"] for s in ("pos", "neg")
+                      for p in ("keys", "counts")]  # fmt: skip
+            summed = ok - int(nonfinite[j]) if name == "cost" or self.with_value else 0
+            if (
+                np.any(counts < 0)
+                or not 0 <= int(nonfinite[j]) <= ok
+                or n != summed
+                or sketched != n
+                or not 0 <= zeros <= n
+                or zeros + int(stored[1].sum() + stored[3].sum()) != n
+                or np.any(stored[1] <= 0)
+                or np.any(stored[3] <= 0)
+                or np.any(np.diff(stored[0]) <= 0)
+                or np.any(np.diff(stored[2]) <= 0)
+                or not np.all(np.isfinite(arrays[f"{name}_sum"]))
+            ):
+                return f"has {name} statistics that do not add up to its counts"
+        return None
+
     def restore(self, arrays: dict) -> None:
         self.counts = arrays["counts"].astype(np.int64)
         self.blocks = int(arrays["blocks"])
@@ -303,15 +358,20 @@ def stream_sweep(
     - `chunks_per_block`: a block is ``chunk_size * chunks_per_block * devices``
       runs; the last one is padded (its extra runs are dropped).
     - `quantiles`, `accuracy`: the quantiles reported and their relative accuracy.
-    - `runs_dir`: optional; every run's results written there as shards.
-    - `checkpoint_dir`: optional; the reduction's state written after every block
-      (a rerun with the same arguments resumes; other arguments are refused).
+    - `runs_dir`: optional folder; every run's results written there as shards.
+    - `checkpoint_dir`: optional folder; the reduction's state written after every
+      block (a rerun with the same arguments resumes; other arguments are refused,
+      and so is a record that does not fit this sweep: its checksum, its arrays, or
+      counts that do not add up).
     - `progress`: a progress bar (terminal, notebook or log).
 
     **Returns:** a `StreamSummary`.
 
     **Raises:** `ValueError` for bad sizes or accuracy, a `sample` that does not
-    return a `Scenarios` of the block's size, or a checkpoint of other arguments.
+    return a `Scenarios` of the block's size, a `runs_dir` or `checkpoint_dir` that
+    cannot be a folder written to (a file, under a file, a dangling symbolic link,
+    unwritable, an empty path), or a checkpoint of other arguments or that does not
+    fit.
     """
     check_steps(n_steps)
     for name, value in (("n_runs", n_runs), ("chunk_size", chunk_size),
@@ -336,7 +396,9 @@ def stream_sweep(
     devices = devices_list(devices)
     mesh = Mesh(np.asarray(devices), ("scenarios",)) if len(devices) > 1 else None
     integrator = resolve_integrator(integrator)
-    dt_arr = None if dt is None else jnp.asarray(dt)
+    # Checked now: the blocks are compiled with dt as an argument, where a bad one
+    # would be found only at run time.
+    dt_arr = None if dt is None else positive_finite(dt, "stream_sweep: dt")
     block = chunk_size * chunks_per_block * len(devices)
     n_blocks = -(-n_runs // block)
     reduction = _Reduction(float(accuracy), objective is not None)
@@ -348,16 +410,19 @@ def stream_sweep(
             controller, objective, sample, n_runs, n_steps, dt, Q, R, tol,
             integrator, block, len(devices), float(accuracy),
         )  # fmt: skip
+    runs = None if runs_dir is None else checked_directory(runs_dir, "runs_dir")
     if checkpoint_dir is not None:
         require_single_process("stream_sweep")
         checkpoint = Checkpoint(checkpoint_dir, "stream_sweep", key)
         saved = checkpoint.load("stream")
         if saved is not None:
+            done = lambda blocks: min(blocks * block, n_runs)  # noqa: E731
+            problem = reduction.problem(*saved, n_blocks, done)
+            if problem is not None:
+                raise checkpoint.refused("stream", problem)
             reduction.restore(saved[0])
             start_block = reduction.blocks
-    runs = None if runs_dir is None else Path(runs_dir)
     if runs is not None:
-        runs.mkdir(parents=True, exist_ok=True)
         manifest = {
             "format": "jaxcmsd stream_sweep shards: runs-NNNNNN.npz per block "
             "(index = first run; cost, status, final_states, value)",

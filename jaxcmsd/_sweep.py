@@ -21,6 +21,8 @@ sample interval, at the CMSD's ``dt = 0.01 s`` within ~1e-13 of the adaptive cos
 (tested) at a fraction of the time; check it against the default at your ``dt``.
 """
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -28,7 +30,7 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
 
 from . import _status as st
-from ._checkpoint import Checkpoint, fingerprint
+from ._checkpoint import Checkpoint, fingerprint, mismatch, nonfinite
 from ._custom_types import positive_finite
 from ._model import PolynomialModel
 from ._rollout import Rollout, check_steps, model_run, plant_run
@@ -310,9 +312,13 @@ def sweep(
       arguments after an interruption (even SIGKILL), it computes only the blocks
       that are missing and returns the result an uninterrupted checkpointed run
       gives, bitwise on the same machine (tested by killing a process); a
-      checkpoint of other arguments is refused with a `ValueError`. (Blocked runs
-      agree with an unblocked `sweep` to rounding, not necessarily bitwise: XLA may
-      vectorise a different batch size differently.)
+      checkpoint of other arguments is refused with a `ValueError`. Every record
+      is verified before it is used, and one that does not fit its block (another
+      block's, a renamed or swapped file, other runs, sizes or dtypes, costs or
+      final states that are not finite, unknown statuses, a checksum that does not
+      fit its content) is refused with a `ValueError` naming the file. (Blocked
+      runs agree with an unblocked `sweep` to rounding, not necessarily bitwise:
+      XLA may vectorise a different batch size differently.)
 
     **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
     """
@@ -365,17 +371,23 @@ def sweep(
         ),  # fmt: skip
     )
     size = scenarios.size
+
+    def block_args(start):
+        # The last block padded with its last scenario: one compiled program.
+        index = np.minimum(np.arange(start, start + block), size - 1)
+        return (controller, objective, scenarios[index], n_steps, dt, Q, R, tol,
+                integrator, chunk_size, mesh)  # fmt: skip
+
     parts = []
+    expected = None
     for b, start in enumerate(range(0, size, block)):
         name = f"block-{b:06d}"
+        runs = min(block, size - start)
         saved = checkpoint.load(name)
         if saved is None:
-            # The last block padded with its last scenario: one compiled program.
-            index = np.minimum(np.arange(start, start + block), size - 1)
-            out = _sweep(controller, objective, scenarios[index], n_steps, dt, Q, R,
-                         tol, integrator, chunk_size, mesh)  # fmt: skip
+            out = _sweep(*block_args(start))
             arrays = {
-                k: np.asarray(v)[: min(block, size - start)]
+                k: np.asarray(v)[:runs]
                 for k, v in (
                     ("cost", out.cost),
                     ("status", out.status),
@@ -384,11 +396,65 @@ def sweep(
                 )
                 if v is not None
             }
-            checkpoint.save(name, arrays, {"start": start, "runs": len(arrays["cost"])})
+            problem = _block_values_problem(arrays)
+            if problem is None:
+                checkpoint.save(name, arrays, {"start": start, "runs": runs})
+            else:
+                # A record the checks below would refuse is not written (costs that
+                # overflowed): a resumed run computes this block again.
+                warnings.warn(
+                    f"sweep: {name} is not checkpointed: it {problem}", stacklevel=2
+                )
         else:
-            arrays = saved[0]
+            if expected is None:
+                # What this run writes, from a trace (no compile, no run).
+                expected = eqx.filter_eval_shape(_sweep, *block_args(start))
+            arrays, meta = saved
+            problem = _block_problem(arrays, meta, start, runs, expected)
+            if problem is not None:
+                raise checkpoint.refused(name, problem)
         parts.append(arrays)
     return concatenated(parts)
+
+
+#: Every status a run can have.
+_STATUSES = (st.SUCCESS, st.ESCAPED, st.SOLVER_FAILED, st.NONFINITE,
+             st.NOT_CONVERGED, st.DESIGN_FAILED)  # fmt: skip
+
+
+def _block_problem(arrays, meta, start, runs, expected) -> str | None:
+    """What is wrong with a sweep block's record `(arrays, meta)` for the block at
+    `start` of `runs` runs of a sweep whose `_sweep` returns `expected` (shapes and
+    dtypes, the block padded), or `None`."""
+    if set(meta) != {"start", "runs"} or any(type(meta[k]) is not int for k in meta):
+        return f"has metadata {str(meta)[:80]}, not the ints start and runs"
+    if (meta["start"], meta["runs"]) != (start, runs):
+        return (
+            f"holds runs {meta['start']} .. {meta['start'] + meta['runs'] - 1}, this "
+            f"block is runs {start} .. {start + runs - 1}"
+        )
+    want = {
+        k: jax.ShapeDtypeStruct((runs, *v.shape[1:]), v.dtype)
+        for k, v in (
+            ("cost", expected.cost),
+            ("status", expected.status),
+            ("final_states", expected.final_states),
+            ("value", expected.value),
+        )
+        if v is not None
+    }
+    return mismatch(arrays, want) or _block_values_problem(arrays)
+
+
+def _block_values_problem(arrays) -> str | None:
+    """What a sweep block's values cannot be: final states and costs that are not
+    finite (held states are finite; costs are sums of finite stage costs unless
+    they overflow), statuses that are not codes. (An objective's values are the
+    user's: a per-run value may be anything, and only the checksum covers it.)"""
+    unknown = sorted(set(np.unique(arrays["status"]).tolist()) - set(_STATUSES))
+    if unknown:
+        return f"has statuses {unknown[:5]} that are no status codes"
+    return nonfinite(arrays, ("final_states", "cost"))
 
 
 def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:

@@ -11,7 +11,9 @@ DARE.
 """
 
 import dataclasses
+import math
 import warnings
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -21,7 +23,15 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from . import _status as st
-from ._checkpoint import Checkpoint, fingerprint, tree_arrays, tree_from
+from ._checkpoint import (
+    Checkpoint,
+    fingerprint,
+    mismatch,
+    nonfinite,
+    tree_arrays,
+    tree_from,
+    tree_spec,
+)
 from ._design import LQRDesign
 from ._progress import ProgressBar
 from ._rollout import check_steps
@@ -281,7 +291,10 @@ def tune_qr(
       machine (tested by killing a process). A finished run's checkpoint returns its
       result at once. A checkpoint of other arguments (a fingerprint of the design,
       objective, starting weights, optimizer, scenarios, `iterations` and the other
-      settings; `progress` aside) is refused with a `ValueError`.
+      settings; `progress` aside) is refused with a `ValueError`, and so is a record
+      that does not fit this run (a checksum that does not fit its content, leaves
+      or history of other shapes or dtypes, weights that are not finite, metadata
+      that the loop could not have written), naming the file.
 
     **Returns:** a `TuningResult` (best iterate, history).
 
@@ -320,6 +333,7 @@ def tune_qr(
     if test is not None:
         check_scenarios(test, dt)
     dt = check_scenarios(train, dt)
+    sizes = (train.size, 0 if test is None else test.size)
     train, n_train = _shard(train, devices)
     test, n_test = (None, None) if test is None else _shard(test, devices)
     integrator = resolve_integrator(
@@ -348,10 +362,11 @@ def tune_qr(
                 iterations, patience, float(min_delta), len(devices_list(devices)),
             ),
         )  # fmt: skip
+        run = _Run(iterations, patience, *sizes, test is not None)
         saved = checkpoint.load("tune_qr")
         if saved is not None:
             (weights, opt_state, best, since_best, stop_reason, start, rows) = _restore(
-                saved, weights, opt_state
+                checkpoint, saved, weights, opt_state, design, run
             )
 
     # For optimizers that evaluate the objective themselves (optax.lbfgs's line
@@ -409,8 +424,8 @@ def tune_qr(
             optimizer, grads, opt_state, weights, loss, value_fn
         )
         if checkpoint is not None:
-            _save(checkpoint, weights, opt_state, best, since_best, stop_reason, i + 1,
-                  rows)  # fmt: skip
+            _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason,
+                  i + 1, rows)  # fmt: skip
         fields = {"loss": row["loss"]}
         if test is not None:
             fields["test"] = row["test_loss"]
@@ -418,7 +433,7 @@ def tune_qr(
     bar.close()
     if checkpoint is not None and not finished:
         # The final state: a rerun returns this result without computing anything.
-        _save(checkpoint, weights, opt_state, best, since_best, stop_reason,
+        _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason,
               iterations + 1, rows)  # fmt: skip
 
     history = TuningHistory(
@@ -450,9 +465,24 @@ def tune_qr(
 
 _ROW_KEYS = ("ok", "n_failed", "Q", "R", "K", "accepted", "loss", "test_loss",
              "test_n_failed")  # fmt: skip
+_META_KEYS = ("next", "rows", "best_loss", "best_iteration", "since_best",
+              "stop_reason")  # fmt: skip
+_INT_KEYS = ("next", "rows", "best_iteration", "since_best")
+_STOP_REASONS = ("iterations", "patience", "rejected")
 
 
-def _save(checkpoint, weights, opt_state, best, since_best, stop_reason, next_i, rows):
+class _Run(NamedTuple):
+    """What a `tune_qr` record is checked against besides its shapes and dtypes."""
+
+    iterations: int
+    patience: int | None
+    n_train: int  # training runs (without padding)
+    n_test: int  # held-out runs (0 without a held-out set)
+    with_test: bool
+
+
+def _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason, next_i,
+          rows):  # fmt: skip
     """`tune_qr`'s state after iteration ``next_i - 1`` (rows ``0 .. len(rows)-1``)."""
     arrays = {
         **tree_arrays(eqx.filter(weights, eqx.is_array), "w"),
@@ -469,21 +499,147 @@ def _save(checkpoint, weights, opt_state, best, since_best, stop_reason, next_i,
         "since_best": int(since_best),
         "stop_reason": stop_reason,
     }
+    problem = _meta_problem(meta, run) or _values_problem(arrays, meta, run)
+    if problem is not None:
+        # A state the checks of a resumed run would refuse (an optimizer that
+        # stepped to weights that are not finite) is not written: a resumed run
+        # starts again from the record before it.
+        warnings.warn(
+            f"tune_qr: the state after iteration {next_i - 1} is not checkpointed: "
+            f"it {problem}",
+            stacklevel=3,
+        )
+        return
     checkpoint.save("tune_qr", arrays, meta)
 
 
-def _restore(saved, weights, opt_state):
+def _meta_problem(meta, run: _Run) -> str | None:
+    """What is wrong with a record's metadata for `run`, or `None`."""
+    if set(meta) != set(_META_KEYS):
+        return f"has metadata fields {sorted(meta)[:8]}, not {sorted(_META_KEYS)}"
+    if (
+        any(type(meta[k]) is not int for k in _INT_KEYS)
+        or type(meta["best_loss"]) is not float
+        or meta["stop_reason"] not in _STOP_REASONS
+    ):
+        return (
+            f"has metadata {str(meta)[:160]} (needs ints next, rows, best_iteration "
+            f"and since_best, a float best_loss, stop_reason one of {_STOP_REASONS})"
+        )
+    rows, stop, since = meta["rows"], meta["stop_reason"], meta["since_best"]
+    if not 1 <= rows <= run.iterations + 1:
+        return (
+            f"has {rows} history rows; a run of {run.iterations} iterations has "
+            f"1 .. {run.iterations + 1}"
+        )
+    # Written after iteration next - 1 with a row per iteration, or finished.
+    if meta["next"] != (rows if stop == "iterations" else run.iterations + 1):
+        return f"has next = {meta['next']} with {rows} rows and stop_reason {stop!r}"
+    if not 0 <= meta["best_iteration"] < rows:
+        return f"has best_iteration {meta['best_iteration']} of {rows} rows"
+    if math.isnan(meta["best_loss"]):
+        return "has a NaN best_loss"
+    if stop == "patience" and since != run.patience:
+        return (
+            f"stopped by patience after {since} iterates without improvement; this "
+            f"run's patience is {run.patience}"
+        )
+    if stop != "patience" and run.patience is not None and since >= run.patience:
+        return (
+            f"has {since} iterates without improvement and stop_reason {stop!r}; "
+            f"with patience {run.patience} the run stops there"
+        )
+    return None
+
+
+def _values_problem(arrays, meta, run: _Run) -> str | None:
+    """What is wrong with a record's arrays (of the shapes and dtypes the run writes)
+    for its metadata `meta` and `run`, or `None`: the history as the loop writes it
+    (only the last iterate can be rejected, and it is iff the run stopped there; an
+    accepted iterate has a successful design, finite loss, weights and gain; counts
+    within the sets; the best-so-far and the count since it as the loop keeps
+    them), and finite weights."""
+    rows, stop = meta["rows"], meta["stop_reason"]
+    accepted, ok = arrays["row_accepted"], arrays["row_ok"]
+    if not np.all(accepted[:-1]):
+        return "has a rejected iterate before the last (a run stops at the first)"
+    if (stop == "rejected") == bool(accepted[-1]):
+        was = "accepted" if accepted[-1] else "rejected"
+        return f"has stop_reason {stop!r}, but its last iterate was {was}"
+    if np.any(accepted & ~ok):
+        return "has an accepted iterate whose design failed"
+    problem = nonfinite(
+        {f"row_{k}": arrays[f"row_{k}"][accepted] for k in ("loss", "Q", "R", "K")},
+        ("row_loss", "row_Q", "row_R", "row_K"),
+    ) or nonfinite(arrays, [k for k in arrays if k[0] in "wb" and k[1:].isdigit()])
+    if problem is not None:
+        return problem
+    for k, most in (("n_failed", run.n_train), ("test_n_failed", run.n_test)):
+        counts = arrays[f"row_{k}"]
+        if np.any((counts < 0) | (counts > most)):
+            return f"has row_{k} outside 0 .. {most}: {counts.tolist()[:8]}"
+    if not run.with_test and not np.all(np.isnan(arrays["row_test_loss"])):
+        return "has held-out losses, but this run has no held-out set"
+    monitored = arrays["row_test_loss" if run.with_test else "row_loss"]
+    best, best_i = meta["best_loss"], meta["best_iteration"]
+    compared = rows - (stop == "rejected")  # the iterates compared with the best
+    if best == math.inf:  # never improved on the start
+        since = compared
+        if best_i != 0:
+            return f"has best_iteration {best_i} but no best loss"
+    else:
+        since = compared - 1 - best_i
+        if not (bool(accepted[best_i]) and monitored[best_i] == best):
+            return (
+                f"has best_loss {best!r}, but iterate {best_i}'s monitored loss is "
+                f"{float(monitored[best_i])!r}"
+            )
+    if meta["since_best"] != since:
+        return (
+            f"has since_best {meta['since_best']}; its history has {since} iterates "
+            f"after the best"
+        )
+    return None
+
+
+def _restore(checkpoint, saved, weights, opt_state, design, run: _Run):
+    """The loop's state from a record, once it is certain that it is this run's:
+    refused (`checkpoint.refused`) otherwise."""
     arrays, meta = saved
-    what = "tune_qr checkpoint"
     w_arr, w_static = eqx.partition(weights, eqx.is_array)
-    weights_now = eqx.combine(tree_from(arrays, "w", w_arr, what), w_static)
-    best_w = eqx.combine(tree_from(arrays, "b", w_arr, what), w_static)
-    opt_state = tree_from(arrays, "o", opt_state, what)
-    n = int(meta["rows"])
+    problem = _meta_problem(meta, run)
+    if problem is None:
+        n = meta["rows"]
+        q, r = weights.matrices()
+        # The dtype of K1 as the design computes it: a trace, nothing runs.
+        k = eqx.filter_eval_shape(lambda w: design.from_weights(w)[0].gains[0], weights)
+        row = jax.ShapeDtypeStruct
+        spec = {
+            **tree_spec(w_arr, "w"),
+            **tree_spec(opt_state, "o"),
+            **tree_spec(w_arr, "b"),
+            "row_ok": row((n,), np.bool_),
+            "row_accepted": row((n,), np.bool_),
+            # A count over a batch (`jnp.sum`: JAX's default int), a Python int and
+            # Python floats, as `tune_qr` stacks them.
+            "row_n_failed": row((n,), jax.dtypes.canonicalize_dtype(np.int64)),
+            "row_test_n_failed": row((n,), np.asarray(0).dtype),
+            "row_loss": row((n,), np.asarray(0.0).dtype),
+            "row_test_loss": row((n,), np.asarray(0.0).dtype),
+            "row_Q": row((n, *q.shape), q.dtype),
+            "row_R": row((n, *r.shape), r.dtype),
+            "row_K": row((n, *k.shape), k.dtype),
+        }
+        problem = mismatch(arrays, spec) or _values_problem(arrays, meta, run)
+    if problem is not None:
+        raise checkpoint.refused("tune_qr", problem)
+    weights_now = eqx.combine(tree_from(arrays, "w", w_arr), w_static)
+    best_w = eqx.combine(tree_from(arrays, "b", w_arr), w_static)
+    opt_state = tree_from(arrays, "o", opt_state)
     rows = [{k: arrays[f"row_{k}"][j] for k in _ROW_KEYS} for j in range(n)]
     for r in rows:
         r["loss"], r["test_loss"] = float(r["loss"]), float(r["test_loss"])
         r["test_n_failed"] = int(r["test_n_failed"])
-    best = (float(meta["best_loss"]), int(meta["best_iteration"]), best_w)
-    return (weights_now, opt_state, best, int(meta["since_best"]),
-            str(meta["stop_reason"]), int(meta["next"]), rows)  # fmt: skip
+    best = (meta["best_loss"], meta["best_iteration"], best_w)
+    return (weights_now, opt_state, best, meta["since_best"], meta["stop_reason"],
+            meta["next"], rows)  # fmt: skip

@@ -62,6 +62,39 @@ MAX_FILE_BYTES = 1 << 30
 #: The environment variable that replaces `MAX_FILE_BYTES` (a number of bytes).
 MAX_FILE_BYTES_ENV = "JAXCMSD_MAX_FILE_BYTES"
 
+#: A decimal number as people write it, the one rule of every reader of numbers
+#: (CSV cells, the command line's options): an optional sign, digits with an optional
+#: fraction (or a fraction alone), an optional exponent, e.g. ``1.5``, ``-2e-3``,
+#: ``.5``. Python's `float` also takes ``1_0``, ``inf``, ``nan``, `` 1 `` and non-ASCII
+#: digits; this does not. Its parts never compete for the same digits, so a match, or
+#: its failure, takes time linear in the text's length (``\d+\.?\d*`` would try every
+#: split of ``111...1x`` between its two runs of digits: quadratic).
+DECIMAL = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+
+#: A count as people write it: decimal digits only (no sign, ``_``, space or ``e``).
+DIGITS = re.compile(r"[0-9]+", re.ASCII)
+
+#: The most characters of a value that `excerpt` shows in a message.
+EXCERPT_CHARS = 80
+
+
+def excerpt(value, limit: int = EXCERPT_CHARS) -> str:
+    """`repr(value)` for an error message, at most about `limit` characters: a longer
+    one shows its start and its end, with its length between, so that a message
+    about a 50 MB cell or a header of a million names stays one readable line.
+
+    **Arguments:** `value`, usually a string from a file or the command line;
+    `limit`, the characters to keep (>= 20).
+
+    **Returns:** a string, e.g. ``'1111111111…(20,001 characters)…1111111111x'``.
+    """
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    keep = max(limit - 30, 10) // 2
+    return f"{text[:keep]}…({len(text) - 2:,} characters)…{text[-keep:]}"
+
+
 # Signals whose default action ends the process: during a write they first remove
 # the temporary file. SIGINT is Python's KeyboardInterrupt, an exception already.
 _CLEANUP_SIGNALS = tuple(
@@ -81,12 +114,15 @@ def max_file_bytes(max_bytes: int | None = None) -> int:
         if text is None:
             return MAX_FILE_BYTES
         source = MAX_FILE_BYTES_ENV
-        try:
-            max_bytes = int(text.strip())
-        except ValueError:
+        if not DIGITS.fullmatch(text):
+            # As every count of the command line: digits only (not "1_000", "1e6").
             raise ValueError(
-                f"{MAX_FILE_BYTES_ENV}={text!r}: expected a number of bytes"
-            ) from None
+                f"{MAX_FILE_BYTES_ENV}={excerpt(text)}: expected a number of bytes in "
+                "decimal digits, e.g. 1073741824"
+            )
+        # More than 18 digits is past any file (and int() refuses over 4300).
+        digits = text.lstrip("0") or "0"
+        max_bytes = int(digits) if len(digits) <= 18 else 2**63 - 1
     if isinstance(max_bytes, bool) or not isinstance(max_bytes, int) or max_bytes < 1:
         raise ValueError(f"{source} must be a positive int, got {max_bytes!r}")
     return max_bytes
@@ -151,13 +187,16 @@ class _Signalled(BaseException):
 
 
 @contextlib.contextmanager
-def _signals_raise():
-    """SIGTERM/SIGHUP, where they would end the process (their handler is the
-    default), raise `_Signalled` inside the block (main thread only), so that the
-    write can remove its temporary file; after it, the default handlers are back
-    and a caught signal is re-delivered, so the process ends as it would have. A
-    handler of the application's own is left alone (it runs as usual; if it
-    raises, the write cleans up on that exception)."""
+def cleanup_on_termination():
+    """Within the block, SIGTERM and SIGHUP, where they would end the process (their
+    handler is the default), raise an exception (a `BaseException`, as
+    ``KeyboardInterrupt`` is) in the main thread, so that the block's ``finally`` and
+    ``except BaseException`` clauses run and can remove temporary files; after the
+    block the default handlers are back and a caught signal is re-delivered, so the
+    process ends as it would have. A handler of the application's own is left alone
+    (it runs as usual; if it raises, the block cleans up on that exception). Every
+    write of this module runs in one; `jaxcmsd reproduce` runs in one too (its
+    staging folder). Outside the main thread it does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -221,7 +260,7 @@ def atomic_write(path: Path, write) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(path)
     created = []
-    with _signals_raise():
+    with cleanup_on_termination():
         try:
             tmp = _tmp_beside(path, created)
             with open(tmp, "wb") as f:
@@ -250,7 +289,7 @@ def write_together(writes) -> list[Path]:
     **Returns:** the paths. **Raises:** what a `save` raises; `OSError`."""
     writes = [(Path(p), save) for p, save in writes]
     created, staged = [], []
-    with _signals_raise():
+    with cleanup_on_termination():
         try:
             for path, save in writes:
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -270,6 +309,91 @@ def write_together(writes) -> list[Path]:
             raise
         _remove(created)
     return [p for p, _ in writes]
+
+
+@contextlib.contextmanager
+def staged_folder(folder, marker: str):
+    """Write one run's set of files into `folder` so that it holds, at every moment,
+    either the previous complete run or the new one, or is clearly unfinished.
+
+    The block writes its files into a private staging folder inside `folder` (the
+    context's value; ``.MARKER.XXXXXXXX.jaxcmsd-tmp/``, removed afterwards). Only when
+    the block ends without an exception (Ctrl-C, SIGTERM and SIGHUP included, see
+    `cleanup_on_termination`) are the files moved into `folder`: first the old
+    `marker` is removed, so that from then on the folder says it is unfinished, then
+    every other file is moved in, and `marker` last. `marker` (e.g. ``report.json``)
+    is therefore the sign of a complete run: a folder without it is unfinished. An
+    error or a signal before that leaves the previous run untouched; files of the
+    folder that the run does not write are left alone. Two runs moving their files
+    into one folder at once take turns (an exclusive `flock` on the folder, where
+    the system has it). A file moved over an existing one keeps that file's mode.
+    After a SIGKILL the staging folder is removed by a later run once it is
+    `STALE_TMP_SECONDS` old.
+
+    **Arguments:** `folder` (created if missing); `marker`, the name of a file the
+    block must write (the one that appears in `folder` last).
+
+    **Example:**
+
+    ```python
+    with staged_folder("results", "report.json") as staging:
+        save_npz(staging / "data.npz", arrays)
+        save_json(staging / "report.json", report)
+    ```
+
+    **Raises:** `ValueError` if the block wrote no `marker` or wrote a sub-folder;
+    `OSError` if the files cannot be moved (then `folder` is left unfinished).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(folder / marker)
+    with cleanup_on_termination():
+        staging = Path(
+            tempfile.mkdtemp(dir=folder, prefix=f".{marker}.", suffix=TMP_SUFFIX)
+        )
+        try:
+            yield staging
+            _move_in(staging, folder, marker)
+        finally:
+            _remove([staging])
+
+
+def _move_in(staging: Path, folder: Path, marker: str) -> None:
+    names = sorted(os.listdir(staging))
+    if marker not in names:
+        raise ValueError(f"{folder}: the run wrote no {marker}")
+    if any(os.path.isdir(staging / n) for n in names):
+        raise ValueError(f"{folder}: a staged run holds files only, not folders")
+    with _folder_lock(folder):
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(folder / marker)  # from here on: unfinished
+        for name in [n for n in names if n != marker] + [marker]:
+            with contextlib.suppress(FileNotFoundError):
+                st = os.stat(folder / name)
+                if stat.S_ISREG(st.st_mode):
+                    os.chmod(staging / name, stat.S_IMODE(st.st_mode))
+            os.replace(staging / name, folder / name)
+        with contextlib.suppress(OSError):  # the renames themselves on disk
+            fd = os.open(folder, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+
+
+@contextlib.contextmanager
+def _folder_lock(folder: Path):
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not a POSIX system
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def check_writable(path) -> Path:
@@ -299,6 +423,76 @@ def check_writable(path) -> Path:
     fd, tmp = tempfile.mkstemp(dir=parent, prefix=f".{path.name}.", suffix=TMP_SUFFIX)
     os.close(fd)
     os.unlink(tmp)
+    return path
+
+
+def check_readable(path) -> Path:
+    """Check that `path` names a regular file that can be read (following symlinks),
+    before it is opened: a FIFO would block its reader and a device could be read
+    forever.
+
+    **Returns:** `path` as a `Path`. **Raises:** `ValueError`, with a message starting
+    with `path`: no such file (a dangling symlink included), a folder, or not a
+    regular file (saying which kind: a FIFO, a character or block device, a
+    socket)."""
+    path = Path(path)
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror or e})") from None
+    if stat.S_ISDIR(mode):
+        raise ValueError(f"{path}: a folder, not a file")
+    if not stat.S_ISREG(mode):
+        kind = next(
+            (
+                name
+                for test, name in (
+                    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                    (stat.S_ISCHR, "a character device"),
+                    (stat.S_ISBLK, "a block device"),
+                    (stat.S_ISSOCK, "a socket"),
+                )
+                if test(mode)
+            ),
+            "a special file",
+        )
+        raise ValueError(f"{path}: not a regular file but {kind}; give a file")
+    return path
+
+
+def check_folder_writable(path) -> Path:
+    """Check, before any work, that `path` is a folder, or one that can be made, in
+    which new files can be written: not an empty path (which would silently mean the
+    current folder), not a file nor under one, not through a symbolic link that
+    leads nowhere, and a new file can be created in it or, if it is missing, in the
+    nearest folder above it that exists (tried, as `check_writable` does: `os.access`
+    does not see every read-only mount). Creates nothing that stays.
+
+    **Returns:** `path` as a `Path`. **Raises:** `ValueError` for an empty path;
+    `OSError` otherwise, whose `strerror` says what is wrong (e.g. ``"... is a file,
+    not a folder"``, ``"cannot write there (Read-only file system)"``)."""
+    if os.fspath(path) == "":
+        raise ValueError("an empty path; give a folder ('.' for the current one)")
+    path = Path(path)
+    above = path
+    while not above.exists():
+        if above.is_symlink():
+            link = "a symbolic link" if above == path else f"{above} is a symbolic link"
+            raise FileNotFoundError(
+                2, f"{link} to {os.readlink(above)}, which does not exist", str(path)
+            )
+        if above.parent == above:
+            break
+        above = above.parent
+    if not above.is_dir():
+        where = "is a file" if above == path else f"{above} is a file"
+        raise NotADirectoryError(20, f"{where}, not a folder", str(path))
+    try:
+        check_writable(above / ".jaxcmsd-write-test")
+    except OSError as e:
+        raise OSError(e.errno, f"cannot write there ({e.strerror or e})", str(path))
     return path
 
 
@@ -344,10 +538,7 @@ def read_npz(path, *, max_bytes: int | None = None) -> dict:
     corrupt, or holds pickled (object) data.
     """
     limit = max_file_bytes(max_bytes)
-    if Path(path).is_dir():
-        raise ValueError(f"{path}: a folder, not a file")
-    if not Path(path).is_file():
-        raise ValueError(f"{path}: no such file")
+    check_readable(path)
     if not zipfile.is_zipfile(path):
         raise ValueError(
             f"{path}: not a readable .npz file: not an .npz archive (not a zip file)"

@@ -23,8 +23,9 @@ def main(argv=None) -> int:
     import jaxcmsd
     from jaxcmsd import cli
 
-    jaxcmsd.faster_cpu_compiles()
-    jaxcmsd.enable_compilation_cache()
+    with cli.one_line_warnings("jaxcmsd"):  # e.g. a cache directory not writable
+        jaxcmsd.faster_cpu_compiles()
+        jaxcmsd.enable_compilation_cache()
 
     with jax.enable_x64(True):
         code = cli.main(argv)

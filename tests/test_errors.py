@@ -49,7 +49,8 @@ def test_continuous_form_argument_errors():
         jc.simulate_plant(P, X0, U, DT, ts=jnp.linspace(0, 1, 3))
     with pytest.raises(ValueError, match=r"u\(t\) must return shape \(2,\)"):
         jc.simulate_plant(P, X0, lambda t: jnp.zeros(3), ts=jnp.linspace(0, 1, 3))
-    with pytest.raises(eqx.EquinoxRuntimeError, match="strictly increasing"):
+    # Concrete times are checked before the run is compiled (issue 37).
+    with pytest.raises(ValueError, match=r"strictly increasing, got ts\[2\] = 0.5"):
         jc.simulate_plant(P, X0, u_fn, ts=jnp.array([0.0, 1.0, 0.5]))
 
 

@@ -206,16 +206,19 @@ def test_dlqe_failures_are_told_in_dlqe_s_own_terms():
     with pytest.raises(eqx.EquinoxRuntimeError, match=undetectable):
         jc.dlqe(a, g, c, np.eye(2), 1.0)  # the unstable mode is not measured
     c = np.array([[1.0, 1.0]])
-    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: RN must be symmetric"):
+    # Concrete noise covariances that are not are refused at once (issue 37).
+    with pytest.raises(ValueError, match="dlqe: RN must be finite, symmetric and "
+                       "positive definite, got -1.0"):  # fmt: skip
         jc.dlqe(a, g, c, np.eye(2), -1.0)
     with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: C is not finite"):
         jc.dlqe(a, g, np.array([[1.0, np.inf]]), np.eye(2), 1.0)
-    with pytest.raises(eqx.EquinoxRuntimeError,
-                       match=r"dlqe: G QN G\^T must be symmetric"):  # fmt: skip
+    with pytest.raises(ValueError, match="dlqe: QN must be finite, symmetric"):
         jc.dlqe(a, g, c, np.array([[1.0, 1.0], [0.0, 1.0]]), 1.0)
-    with pytest.raises(eqx.EquinoxRuntimeError, match=r"dlqe: G QN G\^T is not finite"):
+    with pytest.raises(ValueError, match="dlqe: QN must be finite"):
         jc.dlqe(a, g, c, np.diag([1.0, np.inf]), 1.0)
-    with pytest.raises(eqx.EquinoxRuntimeError, match="dlqe: RN is not finite"):
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"dlqe: G QN G\^T is not finite"):
+        jc.dlqe(a, np.diag([1.0, np.inf]), c, np.eye(2), 1.0)
+    with pytest.raises(ValueError, match="dlqe: RN must be finite"):
         jc.dlqe(a, g, c, np.eye(2), np.nan)
     # An unmeasured mode on the unit circle: the doubling cannot converge.
     not_converged = (r"dlqe: the doubling .* eigenvalue of A - L C .* "
@@ -437,10 +440,11 @@ def test_ekf_tracks_the_nonlinear_cmsd_from_positions_only():
     # Velocities (never measured) to a few mm/s; positions better than the sensor.
     assert np.sqrt(np.mean(err[:, [1, 3]] ** 2)) < 0.01
     assert np.sqrt(np.mean(err[:, [0, 2]] ** 2)) < 5e-3
-    # An innovation covariance that is not positive definite is flagged, not NaN.
+    # An innovation covariance that is not positive definite is flagged, not NaN
+    # (valid covariances, no noise at all: S = 0; a negative RN is refused).
     bad = jc.extended_kalman_filter(
         plant, ys, us, 0.01, measure=lambda x: x[jnp.array([0, 2])],
-        QN=1e-6 * np.eye(4), RN=-np.eye(2), x0=np.zeros(4), P0=1e-8 * np.eye(4),
+        QN=np.zeros((4, 4)), RN=np.zeros((2, 2)), x0=np.zeros(4), P0=np.zeros((4, 4)),
     )  # fmt: skip
     assert int(bad.status) == jc.NONFINITE
     assert np.all(np.isfinite(bad.states)) and np.all(np.isfinite(bad.covariances))

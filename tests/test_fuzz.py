@@ -22,7 +22,7 @@ derandomized (the same examples on every run, no example database) and small, so
 this file runs in under a minute on two cores; each property's budget below is
 scaled by the profile, so
 
-    HYPOTHESIS_PROFILE=nightly python -m pytest tests/test_fuzz.py -p no:xdist
+    HYPOTHESIS_PROFILE=nightly python -m pytest tests/test_fuzz.py -n 0
 
 tries 20 times as many examples from a fresh seed. JAX compiles are the cost: the
 shapes are drawn from small sets, so that compiled programs are reused.
@@ -37,6 +37,7 @@ import io
 import json
 import math
 import re
+import time
 from pathlib import Path
 from unittest import mock
 
@@ -1774,3 +1775,109 @@ def test_cli_options_examples(files, command, flag, text):
             assert code in (2, "work") if flag == "--dt" else code == 2, (
                 f"{flag} {text}: not refused before the work ({code}, {sorted(record)})"
             )
+
+
+# --- numbers (issue 37) --------------------------------------------------------------
+# One rule reads every number of the CSV readers and of the command line
+# (`jaxcmsd.io.DECIMAL`), in time linear in the text's length.
+
+# Texts a quadratic pattern (``\d+\.?\d*``) took seconds on: a long run of digits, or
+# digits split by one fraction point or exponent, then one character that fails.
+_ADVERSARIAL = ("1", "1.", ".1", "1e1", "1e+1", "11.11e")
+
+
+@budget(10)
+@given(
+    unit=st.sampled_from(_ADVERSARIAL),
+    bad=st.sampled_from(("x", ".", "e", "-", " ", "_", "1e")),
+)
+def test_decimal_pattern_is_linear_on_adversarial_texts(unit, bad):
+    """200,000 characters in well under a second (the old pattern needed about a
+    second for 8,000, growing with the square of the length)."""
+    text = unit * (200_000 // len(unit)) + bad
+    start = time.perf_counter()
+    jaxcmsd.io.DECIMAL.fullmatch(text)
+    assert time.perf_counter() - start < 1.0
+
+
+_NUMBERISH = st.text(alphabet="0123456789+-.eE_ inx", max_size=12)
+
+
+def _reference_is_decimal(text: str) -> bool:
+    """A decimal as people write it: what Python's float() reads, from digits, sign,
+    point and exponent only (float() also takes "1_0", " 1", "inf", "nan")."""
+    if not text or any(c not in "0123456789+-.eE" for c in text):
+        return False
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+@budget(200)
+@given(text=_NUMBERISH)
+def test_decimal_pattern_accepts_exactly_the_decimals(text):
+    assert bool(jaxcmsd.io.DECIMAL.fullmatch(text)) == _reference_is_decimal(text), text
+    # The command line's parser follows the same rule (and refuses non-finite).
+    if _reference_is_decimal(text) and np.isfinite(float(text)):
+        assert cli_args.decimal(text) == float(text)
+    else:
+        with pytest.raises(ValueError, match="number"):
+            cli_args.decimal(text)
+
+
+# --- metrics of nearly constant data (issue 37) --------------------------------------
+
+_METRICS = {
+    "nrmse": (jaxcmsd.nrmse, 0.0, 1.0),
+    "r2": (jaxcmsd.r2, 1.0, 0.0),
+    "fit": (jaxcmsd.fit_percent, 100.0, 0.0),
+}
+
+
+@budget(30)
+@given(
+    value=st.floats(-1e6, 1e6, allow_nan=False).filter(lambda v: abs(v) > 1e-6),
+    n=st.sampled_from((2, 7, 198, 3000)),  # few shapes: few compiles
+    ulps=st.integers(0, 2),
+    offset=st.sampled_from((0.0, 1e-3, 1.0)),
+    dtype=st.sampled_from((np.float64, np.float32)),
+)
+def test_metrics_of_a_column_constant_to_rounding_are_the_limits(
+    value, n, ulps, offset, dtype
+):
+    """A column whose spread is a few units of rounding is constant: a perfect
+    model scores its limits, any other no better than the mean, never a huge
+    ratio of an error to a spread of rounding."""
+    rng = np.random.default_rng(n)
+    y = np.full(n, value, dtype)
+    # A few units in the last place of jitter, as rounding leaves.
+    y = y + (rng.integers(-ulps, ulps + 1, n) * np.spacing(y)).astype(dtype)
+    y_hat = (y + dtype(offset * max(abs(value), 1.0))).astype(dtype)
+    perfect = offset == 0.0
+    for name, (fn, best, worst) in _METRICS.items():
+        got = np.asarray(fn(y, y_hat))
+        assert got.dtype == dtype
+        assert got == (best if perfect else worst), (name, got)
+    assert float(jaxcmsd.vaf(y, y_hat)) == 100.0  # the offset's variance is 0
+
+
+@budget(30)
+@given(
+    # Powers of two: the scaled records are exactly the record, in other units.
+    scale=st.sampled_from((2.0**-900, 2.0**-100, 1.0, 2.0**100, 2.0**900)),
+    spread=st.sampled_from((1e-12, 1e-3, 1.0)),
+    error=st.sampled_from((0.0, 1e-6, 1.0, 1e6)),
+)
+def test_metrics_are_finite_and_scale_free(scale, spread, error):
+    """The normalised metrics do not depend on the units: the same record in units
+    2^900 times larger or smaller scores the same, finite."""
+    k = np.linspace(0, 6, 50)
+    y = 1.0 + spread * np.sin(k)
+    y_hat = y + error * spread * np.cos(3 * k)
+    for name, (fn, _, _) in _METRICS.items():
+        ref = np.asarray(fn(y, y_hat))
+        got = np.asarray(fn(y * scale, y_hat * scale))
+        assert np.isfinite(got), (name, scale)
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9, err_msg=name)

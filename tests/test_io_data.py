@@ -166,7 +166,8 @@ def test_npz_keys_and_columns(tmp_path):
     fails("different lengths", inputs="u", outputs="y", dt=DT)
     fails("array 'b' is bool", inputs="b", outputs="u", dt=DT)
     fails(r"'n' is not finite \(sample 1: nan\)", inputs="n", outputs="n", dt=DT)
-    fails("no sample time: the file has no 'dt' key", inputs="u", outputs="u")
+    np.savez(path, u=np.ones(5), v=np.ones(5))
+    fails("no sample time: the file has no 'dt' key", inputs="u", outputs="v")
     np.savez(path, u=np.ones((20, 2)))
     with pytest.raises(ValueError, match="20 samples, more than max_samples = 5"):
         jc.load_io_data(path, inputs="u:0", outputs="u:1", dt=DT, max_samples=5)

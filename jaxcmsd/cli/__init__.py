@@ -37,6 +37,7 @@ from ._args import (
     SYSTEMS,
     decimal,
     integer,
+    one_line_warnings as one_line_warnings,
 )
 from ._commands import COMMANDS, UserError
 
@@ -52,7 +53,7 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message):
         if not self.one_line_errors:
             super().error(message)
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(2, f"{self.prog}: error: {_args.brief(message)} (see --help)\n")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -457,8 +458,9 @@ def _add_pipeline(sub) -> None:
     p.add_argument(
         "--checkpoint",
         metavar="DIR",
-        help="write progress to DIR; rerun the same command to resume after an "
-        "interruption (a checkpoint of other arguments is refused)",
+        help="write progress to DIR, a folder of its own (no output inside it); "
+        "rerun the same command to resume after an interruption (a checkpoint of "
+        "other arguments, or a record that does not fit the run, is refused)",
     )
 
     p = _command(
@@ -524,8 +526,9 @@ def _add_pipeline(sub) -> None:
     p.add_argument(
         "--checkpoint",
         metavar="DIR",
-        help="write progress to DIR; rerun the same command to resume after an "
-        "interruption (a checkpoint of other arguments is refused)",
+        help="write progress to DIR, a folder of its own (no output inside it); "
+        "rerun the same command to resume after an interruption (a checkpoint of "
+        "other arguments, or a record that does not fit the run, is refused)",
     )
     p.add_argument(
         "--gains-out",
@@ -586,10 +589,10 @@ def main(argv=None) -> int:
     the `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode."""
     args = _parser().parse_args(argv)
     try:
-        with _args.ctrl_c():
+        with _args.ctrl_c(), one_line_warnings(f"jaxcmsd {args.command}"):
             return {"reproduce": _reproduce, **COMMANDS}[args.command](args)
     except UserError as e:
-        print(f"jaxcmsd {args.command}: error: {e}", file=sys.stderr)
+        print(f"jaxcmsd {args.command}: error: {_args.brief(str(e))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"jaxcmsd {args.command}: interrupted", file=sys.stderr)
@@ -629,4 +632,4 @@ def _one_line(error: Exception) -> str:
     if marker in text:
         text = text[text.index(marker) + len(marker) :]
     lines = [line.strip() for line in text.splitlines() if line.strip()]
-    return lines[0] if lines else type(error).__name__
+    return _args.brief(lines[0]) if lines else type(error).__name__

@@ -14,6 +14,7 @@ import re
 import signal
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import equinox as eqx
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcmsd as jc
-from jaxcmsd.io import check_writable
+from jaxcmsd.io import DECIMAL, check_writable, excerpt
 from jaxcmsd.systems import CMSDParams, Duffing, MassSpringChain, Pendulum
 
 
@@ -51,8 +52,13 @@ MAX_RUNS = 100_000
 MAX_VALUES = 100_000_000
 #: ``design``/``tune --degree``: the entries of the gains K_1..K_r, sum_j m n^j (the
 #: CMSD: r <= 10); ``identify --structure unique:D:I``: the entries of A_1..A_D,
-#: B_0..B_I.
+#: B_0..B_I; ``identify --structure narx:NA:NB:DEGREE``: its table of terms, terms x
+#: DEGREE variable indices.
 MAX_ENTRIES = 10_000_000
+#: ``identify --structure narx:NA:NB:DEGREE``: the structure's terms, every monomial
+#: of degree <= DEGREE in its v lagged variables, C(v + DEGREE, DEGREE) (narx:4:4:3:
+#: 220); its regressor, samples x terms, is held to `MAX_VALUES`.
+MAX_TERMS = 10_000
 #: ``tune --iterations``, ``reproduce --tuning-iterations``: optimizer steps (each is
 #: a whole batch of closed loops, and the history keeps every one).
 MAX_ITERATIONS = 100_000
@@ -72,6 +78,7 @@ LIMITS_HELP = (
     f"{MAX_STEPS:,}, runs <= {MAX_RUNS:,}, iterations <= {MAX_ITERATIONS:,}, "
     f"runs x steps and samples x states <= "
     f"{MAX_VALUES:,}, entries of the gains or model arrays <= {MAX_ENTRIES:,}, "
+    f"NARX terms <= {MAX_TERMS:,}, "
     "0 <= seed < 2**32; input files <= 1 GiB uncompressed (JAXCMSD_MAX_FILE_BYTES)"
 )
 
@@ -104,10 +111,8 @@ def seed(value: int, flag: str = "--seed") -> int:
 
 # --- Numbers and files -------------------------------------------------------------
 
-# A decimal number as people write it: digits, an optional fraction and exponent.
 # Python's float() and int() also take "1_0", "inf", "nan", " 1 " and "١٢"; these
-# do not.
-_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+# do not (`jaxcmsd.io.DECIMAL`, the rule of the CSV readers too).
 _INTEGER = re.compile(r"[+-]?\d+", re.ASCII)
 
 
@@ -118,16 +123,43 @@ def decimal(text: str) -> float:
         finite = bool(np.isfinite(value))
     except (TypeError, ValueError):
         finite = True
-    if finite and isinstance(text, str) and _DECIMAL.fullmatch(text):
+    if finite and isinstance(text, str) and DECIMAL.fullmatch(text):
         return value
-    raise ValueError(f"not a {'decimal' if finite else 'finite'} number: {text!r}")
+    raise ValueError(
+        f"not a {'decimal' if finite else 'finite'} number: {excerpt(text)}"
+    )
 
 
 def integer(text: str) -> int:
     """An integer in decimal digits (``"12"``, ``"-3"``); `ValueError` otherwise."""
     if not isinstance(text, str) or not _INTEGER.fullmatch(text):
-        raise ValueError(f"not an integer: {text!r}")
+        raise ValueError(f"not an integer: {excerpt(text)}")
+    if len(text.lstrip("+-").lstrip("0")) > 4000:
+        # Past any limit of the command line (and int() refuses over 4300 digits).
+        raise ValueError(f"not an integer of a usable size: {excerpt(text)}")
     return int(text)
+
+
+#: The longest message line the command line prints: a longer one (a value of
+#: megabytes, a header of a million names) keeps its start and its end.
+MESSAGE_CHARS = 1000
+_LONG_WORD = re.compile(r"\S{121,}")
+
+
+def _shortened(match) -> str:
+    word = match.group()
+    return f"{word[:50]}…({len(word):,} characters)…{word[-50:]}"
+
+
+def brief(message: str) -> str:
+    """`message` for one line on stderr: every run of more than 120 characters
+    without a space shortened to its start and end (`jaxcmsd.io.excerpt`), and the
+    whole kept to about `MESSAGE_CHARS` characters."""
+    message = _LONG_WORD.sub(_shortened, message)
+    if len(message) > MESSAGE_CHARS:
+        omitted = len(message) - 800
+        message = f"{message[:600]} …({omitted:,} characters)… {message[-200:]}"
+    return message
 
 
 # argparse names the type in its message: "invalid float value: '1_0'".
@@ -258,6 +290,21 @@ def ctrl_c():
     finally:
         signal.signal(signal.SIGINT, previous)
         sys.unraisablehook = hook
+
+
+@contextlib.contextmanager
+def one_line_warnings(prog: str):
+    """Within the block, every warning is one line on stderr, ``PROG: warning: ...``,
+    as the command line's errors are (Python's own format adds a second line, the
+    source line that warned, which means nothing to a user of the command)."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message).removeprefix("jaxcmsd: ")  # the library's own prefix
+        print(f"{prog}: warning: {brief(text)}", file=file or sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
 
 
 def interrupted() -> None:

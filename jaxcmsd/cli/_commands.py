@@ -38,6 +38,8 @@ from jaxcmsd.io import (
     FORMAT_KEY,
     MAX_FILE_BYTES_ENV,
     atomic_write,
+    check_folder_writable,
+    check_readable,
     max_file_bytes,
     read_npz,
     save_json,
@@ -185,8 +187,7 @@ def _read_npz_inputs(path: Path) -> np.ndarray:
 def _read_inputs(path, plant: _args.Plant) -> np.ndarray:
     path = Path(path)
     m = plant.m
-    if not path.is_file():
-        raise UserError(f"--inputs {path}: no such file")
+    _load(check_readable, path, "--inputs")
     if path.suffix.lower() == ".csv":
         u = _read_csv_inputs(path, tuple(plant.system.input_names))
     elif path.suffix.lower() == ".npz":
@@ -355,11 +356,7 @@ def _state_names(config: dict, n: int) -> tuple[str, ...]:
 
 def _is_saved(path, flag: str = "--data") -> bool:
     """Whether `path` is a saved jaxcmsd result (else a plain CSV or .npz file)."""
-    path = Path(path)
-    if path.is_dir():
-        raise UserError(f"{flag} {path}: a folder, not a file")
-    if not path.is_file():
-        raise UserError(f"{flag} {path}: no such file")
+    path = _load(check_readable, path, flag)
     if path.suffix.lower() != ".npz" and not zipfile.is_zipfile(path):
         return False
     try:
@@ -417,6 +414,11 @@ def _load_columns(
             raise UserError(
                 f"--data {args.data}: more than {_args.MAX_SAMPLES:,} samples, the "
                 f"command line's limit; {_args.BEYOND}"
+            ) from None
+        if dt is not None and args.dt is not None and "sample times k dt" in str(e):
+            raise UserError(
+                f"--dt {args.dt}: too large for the {args.data} record's sample times "
+                "k dt to be finite numbers"
             ) from None
         hint = " (give --dt)" if "no sample time" in str(e) else ""
         raise UserError(f"--data {e}{hint}") from None
@@ -578,16 +580,41 @@ def _narx_spec(spec: str) -> tuple[int, int, int, bool]:
     return na, nb, degree, current
 
 
-def _n_terms(n_vars: int, degree: int) -> int:
-    """``C(n_vars + degree, degree)``, the monomials of degree 0..degree, computed
-    only as far as past `MAX_ENTRIES` (so a huge spec costs nothing)."""
+#: What the messages of the NARX size limits say to do.
+_NARX_BEYOND = (
+    "use a lower DEGREE, NA or NB (for more, build the structure in Python: "
+    "jaxcmsd.NARXStructure takes any size that fits in memory)"
+)
+
+
+def _n_terms(n_vars: int, degree: int) -> int | None:
+    """``C(n_vars + degree, degree)``, the monomials of degree 0..degree: exact, or
+    None where it is certainly past `MAX_TERMS` (so a huge spec costs nothing)."""
     k = min(n_vars, degree)
-    total = 1
-    for i in range(1, k + 1):
-        total = total * (n_vars + degree - k + i) // i
-        if total > _args.MAX_ENTRIES:
-            break
-    return total
+    if k <= 64:  # exact and cheap, however large the other number
+        return math.comb(n_vars + degree, k)
+    # C(n + d, k) >= C(2k, k) > 4^k / (2k + 1), far past the limit for k > 64.
+    return None
+
+
+def _check_narx_size(spec: str, n_vars: int, degree: int) -> int:
+    """The number of terms of ``--structure narx:...``, or a user error past
+    `MAX_TERMS` or (terms x degree) past `MAX_ENTRIES`, before anything is built."""
+    n_terms = _n_terms(n_vars, degree)
+    if n_terms is None or n_terms > _args.MAX_TERMS:
+        shown = f"over {_args.MAX_TERMS:,}" if n_terms is None else f"{n_terms:,}"
+        raise UserError(
+            f"--structure {spec}: {shown} terms: more than the command line's limit "
+            f"of {_args.MAX_TERMS:,} terms; {_NARX_BEYOND}"
+        )
+    table = n_terms * degree
+    if table > _args.MAX_ENTRIES:
+        raise UserError(
+            f"--structure {spec}: {n_terms:,} terms of degree up to {degree:,}, a "
+            f"table of {table:,} variable indices: more than the command line's "
+            f"limit of {_args.MAX_ENTRIES:,} entries; {_NARX_BEYOND}"
+        )
+    return n_terms
 
 
 def _select_spec(spec: str | None, n_terms: int):
@@ -651,10 +678,7 @@ def _identify_narx(args, files, outputs, inputs) -> int:
     na, nb, degree, current = _narx_spec(args.structure)
     ny, nu = len(outputs), len(inputs)
     n_vars = ny * na + nu * (nb + current)
-    n_terms = _n_terms(n_vars, degree)
-    _args.limit(
-        n_terms, _args.MAX_ENTRIES, f"--structure {args.structure}: {n_terms:,} terms"
-    )
+    n_terms = _check_narx_size(args.structure, n_vars, degree)
     selection = _select_spec(args.select, n_terms)
     data = _load_columns(args, outputs, inputs, args.dt)
     n = data.n_samples
@@ -692,7 +716,13 @@ def _identify_narx(args, files, outputs, inputs) -> int:
         else:
             model = jc.stlsq(data, structure, threshold=selection[1])
     except ValueError as e:
-        raise UserError(f"--select {args.select}: {e}") from None
+        # Name what the user gave: the selection, else the data and the structure.
+        given = (
+            f"--select {args.select}"
+            if args.select is not None
+            else f"--data {args.data} with --structure {args.structure}"
+        )
+        raise UserError(f"{given}: {e}") from None
     if not np.all(np.isfinite(np.asarray(model.theta))):
         raise UserError(
             f"--data {args.data}: the least-squares coefficients are not finite "
@@ -955,9 +985,83 @@ def _limit_steps(steps: int) -> int:
     return _args.limit(steps, _args.MAX_STEPS, f"--steps {steps}")
 
 
+def _resolved(path: Path) -> Path:
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError):  # a symlink loop (RuntimeError on Python 3.11)
+        return path.absolute()
+
+
+def _checkpoint_folder(path, inputs: dict, outputs: dict) -> Path | None:
+    """``--checkpoint DIR`` (`sweep`, `tune`) checked before any work, creating
+    nothing: not an empty path (which would mean the current folder), none of the
+    inputs (flag -> path), holding none of the outputs (flag -> Path or None: the
+    folder holds the run's records only, and an output there could overwrite one),
+    and a folder, or one that can be made, where new files can be written
+    (`jaxcmsd.io.check_folder_writable`). `None` without the option."""
+    if path is None:
+        return None
+    if path == "":
+        raise UserError(
+            "--checkpoint '': an empty path; give a folder (. for the current one)"
+        )
+    path = Path(path)
+    flag = f"--checkpoint {path}"
+    folder = _resolved(path)
+    for in_flag, source in inputs.items():
+        if source is not None and _resolved(Path(source)) == folder:
+            raise UserError(
+                f"{flag}: is the input {in_flag} {source}; give the checkpoint a "
+                "folder of its own"
+            )
+    for out_flag, out in outputs.items():
+        if out is None:
+            continue
+        if _resolved(out) == folder:
+            raise UserError(
+                f"{out_flag} {out}: is the --checkpoint folder; give the checkpoint "
+                "a folder of its own"
+            )
+        if folder in _resolved(out).parents:
+            raise UserError(
+                f"{out_flag} {out}: is inside the --checkpoint folder {path}; write "
+                "it elsewhere (that folder holds the run's records only)"
+            )
+    try:
+        check_folder_writable(path)
+    except OSError as e:
+        raise UserError(f"{flag}: {e.strerror or e}") from None
+    return path
+
+
+def _checkpointed(run, *args, checkpoint_dir, **kwargs):
+    """`run(*args, checkpoint_dir=..., **kwargs)` (`jaxcmsd.sweep`,
+    `jaxcmsd.tune_qr`), the library's refusals of its checkpoint (a record of other
+    arguments, one that does not fit the run) and a record that cannot be written
+    (a full disk) as user errors naming ``--checkpoint``."""
+    try:
+        return run(*args, checkpoint_dir=checkpoint_dir, **kwargs)
+    except ValueError as e:
+        text = str(e)
+        if text.startswith("checkpoint_dir "):
+            raise UserError(
+                f"--checkpoint {text.removeprefix('checkpoint_dir ')}"
+            ) from None
+        raise
+    except OSError as e:
+        if checkpoint_dir is None:
+            raise
+        raise UserError(
+            f"--checkpoint {checkpoint_dir}: cannot write a record there "
+            f"({e.strerror or e})"
+        ) from None
+
+
 def sweep_command(args) -> int:
     """`jaxcmsd sweep`: saved gains in closed loop with the true plant, many x0."""
     out = _args.paths({"--gains": args.gains}, {"--out": args.out})["--out"]
+    checkpoint = _checkpoint_folder(args.checkpoint, {"--gains": args.gains},
+                                    {"--out": out})  # fmt: skip
     n_steps = _limit_steps(args.steps)
     _n_runs(args, n_steps)
     extent = _positive(args.extent, "--extent")
@@ -971,13 +1075,14 @@ def sweep_command(args) -> int:
     # load_gains admits float32 and float64 only: the initial states are floats.
     x0s, where = _initial_states(args, plant, coords, extent, gains[0].dtype)
     controller = jc.PolynomialController(gains, u_max)
-    result = jc.sweep(
+    result = _checkpointed(
+        jc.sweep,
         controller,
         jc.Scenarios(x0s, plant.system),
         n_steps,
         dt=dt,
         integrator=_args.integrator(args.integrator),
-        checkpoint_dir=args.checkpoint,
+        checkpoint_dir=checkpoint,
     )
     summary = jc.summarise(result)
     config = {
@@ -1028,6 +1133,7 @@ def tune_command(args) -> int:
         {"--model": args.model}, {"--out": args.out, "--gains-out": args.gains_out}
     )
     out, gains_out = files["--out"], files["--gains-out"]
+    checkpoint = _checkpoint_folder(args.checkpoint, {"--model": args.model}, files)
     degree = _at_least(args.degree, 1, "--degree")
     n_train = _at_least(args.train, 1, "--train")
     n_test = _at_least(args.test, 1, "--test")
@@ -1077,7 +1183,8 @@ def tune_command(args) -> int:
         dt, Q=jnp.eye(n, dtype=dtype), R=0.01 * jnp.eye(m, dtype=dtype)
     )
     start = jc.DiagonalWeights.paper(n, m, dtype=dtype)
-    result = jc.tune_qr(
+    result = _checkpointed(
+        jc.tune_qr,
         design,
         objective,
         start,
@@ -1089,7 +1196,7 @@ def tune_command(args) -> int:
         iterations=iterations,
         progress=True,
         integrator=_args.integrator(args.integrator),
-        checkpoint_dir=args.checkpoint,
+        checkpoint_dir=checkpoint,
     )
     h = result.history
     config = {

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcmsd as jc
-from jaxcmsd.io import atomic_write, save_json, save_npz
+from jaxcmsd.io import atomic_write, save_json, save_npz, staged_folder
 from jaxcmsd.systems import CMSDParams
 
 from . import (
@@ -467,7 +467,10 @@ def reproduce(
     ``fig5_closed_loop.png``, ``fig_region_of_attraction.png``,
     ``fig_tuning_history.png``, ``fig_tuning_trajectories.png``,
     ``fig_output_feedback_roa.png``, ``fig_adaptive.png``, ``report.json`` and
-    ``report.md``.
+    ``report.md``. They are written into a staging folder and moved into `out_dir`
+    together at the end, ``report.json`` last (`jaxcmsd.io.staged_folder`): an
+    error, Ctrl-C or SIGTERM leaves an earlier run in `out_dir` as it was, and a
+    folder without ``report.json`` is an unfinished run.
     """
     stream = sys.stdout if stream is None else stream
     dtype = jnp.dtype(config.precision)
@@ -476,8 +479,17 @@ def reproduce(
             "precision float64 needs 64-bit JAX: enable it in your script (or set "
             "JAX_ENABLE_X64=1), as the `jaxcmsd` command does"
         )
+    # Every file goes into a staging folder inside `out_dir`, and all are moved in
+    # at the end, report.json last: the folder is always the previous complete run,
+    # this one, or (without report.json) clearly unfinished.
+    with staged_folder(Path(out_dir), "report.json") as staging:
+        result = _reproduce(staging, config, stream, dtype)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    print(f"[jaxcmsd] wrote {out / 'report.json'} and {out / 'report.md'}", file=stream)
+    return result
+
+
+def _reproduce(out: Path, config: ReproduceConfig, stream, dtype) -> Reproduction:
     start = time.perf_counter()
     n = config.n_samples
 
@@ -525,7 +537,6 @@ def reproduce(
     from ._markdown import report_markdown
 
     atomic_write(out / "report.md", lambda f: f.write(report_markdown(report).encode()))
-    print(f"[jaxcmsd] wrote {out / 'report.json'} and {out / 'report.md'}", file=stream)
     return result
 
 

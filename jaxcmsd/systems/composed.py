@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._custom_types import is_concrete, positive_finite
 from .._system import AbstractSystem
 
 
@@ -208,8 +209,13 @@ class SampledDisturbance(eqx.Module):
     samples.
     """
 
-    values: jax.Array
+    values: jax.Array = eqx.field(converter=jnp.asarray)  # NumPy too, under jit
     dt: jax.Array | float
+
+    def __check_init__(self):
+        # A concrete sample time is checked now (a traced one by `on_interval`).
+        if is_concrete(self.dt):
+            positive_finite(self.dt, "SampledDisturbance: dt")
 
     @classmethod
     def white(cls, key, n_samples: int, n_inputs: int, std, dt,
