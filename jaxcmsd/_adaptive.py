@@ -42,7 +42,7 @@ from jax import lax
 
 from . import _status as st
 from ._controllers import AbstractDynamicController, check_u_max
-from ._custom_types import checked, is_concrete
+from ._custom_types import all_finite, checked, is_concrete
 from ._dare import sym
 from ._linalg import cho_solve, cholesky, inner, matmul, matvec, solve
 from ._rls import RecursiveLeastSquares
@@ -200,8 +200,9 @@ class AdaptiveLQR(AbstractDynamicController):
     `Rollout.controller_state` the final `AdaptiveState` (the estimate, and the
     counts of frozen updates and rejected redesigns).
 
-    Concrete weights or a dither that are not valid are a `ValueError` at
-    construction, naming them and the value. Traced ones (a controller built under
+    Concrete weights, a dither or `min_excitation` that are not valid, and a prior
+    (`theta0`, `gain0`) that is not finite, are a `ValueError` at construction,
+    naming them and the value. Traced ones (a controller built under
     `jit` or `vmap`) cannot be refused: its `design_status` is then `DESIGN_FAILED`,
     so that its runs are not made and report that status (finite, held states).
 
@@ -244,9 +245,13 @@ class AdaptiveLQR(AbstractDynamicController):
                 f"AdaptiveLQR: dither must be a scalar or of shape ({m},), got "
                 f"{jnp.shape(self.dither)}"
             )
-        if is_concrete(self.dither):
-            checked(self.dither, _bad_dither, "AdaptiveLQR: dither must be finite "
-                    "and >= 0")  # fmt: skip
+        for name in ("dither", "min_excitation"):
+            if is_concrete(getattr(self, name)):
+                checked(getattr(self, name), _bad_dither,
+                        f"AdaptiveLQR: {name} must be finite and >= 0")  # fmt: skip
+        for name in ("theta0", "gain0"):  # a NaN prior: every redesign rejected
+            if is_concrete(getattr(self, name)):
+                all_finite(getattr(self, name), f"AdaptiveLQR: {name}")
         for name, definite in (("Q", False), ("R", True)):
             if is_concrete(getattr(self, name)):
                 check_weight(getattr(self, name), f"AdaptiveLQR: {name}",
@@ -283,14 +288,20 @@ class AdaptiveLQR(AbstractDynamicController):
         return self.gain0.shape[0]
 
     def design_status(self):
-        """`DESIGN_FAILED` if the weights or the dither are not valid (traced values:
-        concrete ones were refused at construction), else `SUCCESS`."""
-        if is_concrete((self.Q, self.R, self.dither)):
+        """`DESIGN_FAILED` if the weights, the dither, `min_excitation` or the prior
+        (`theta0`, `gain0`) are not valid (traced values: concrete ones were refused
+        at construction), else `SUCCESS`."""
+        values = (self.Q, self.R, self.dither, self.min_excitation, self.theta0,
+                  self.gain0)  # fmt: skip
+        if is_concrete(values):
             return jnp.asarray(st.SUCCESS, jnp.int32)
         bad = (
             weight_is_bad(jnp.asarray(self.Q))
             | weight_is_bad(jnp.asarray(self.R), definite=True)
             | _bad_dither(jnp.asarray(self.dither))
+            | _bad_dither(jnp.asarray(self.min_excitation))
+            | ~jnp.all(jnp.isfinite(jnp.asarray(self.theta0)))
+            | ~jnp.all(jnp.isfinite(jnp.asarray(self.gain0)))
         )
         return jnp.where(bad, st.DESIGN_FAILED, st.SUCCESS).astype(jnp.int32)
 

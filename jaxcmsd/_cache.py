@@ -133,6 +133,10 @@ def _default_cache_dir() -> tuple[Path, Path, str]:
     if xdg and os.path.isabs(xdg):
         base = Path(xdg)
         return base / "jaxcmsd" / "jax", base.parent, "XDG_CACHE_HOME's folder"
+    env = os.environ.get("HOME")
+    if env is not None and not os.path.isabs(env):
+        # Python would take "" for "/" and "x" for a folder under the current one.
+        raise ValueError(f"HOME={env!r} is not an absolute path")
     home = _expanded("~", "HOME")
     return home / ".cache" / "jaxcmsd" / "jax", home, "the home directory"
 

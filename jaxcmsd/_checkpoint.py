@@ -140,12 +140,14 @@ def fingerprint(*parts) -> str:
     return h.hexdigest()
 
 
-def checked_directory(directory, what: str) -> Path:
+def checked_directory(directory, what: str, *, readable_only: bool = False) -> Path:
     """`directory` as a `Path`, created if it is missing, once it is certain that it
     can hold this process's records: not an empty path (which would silently mean
     the current folder), not a file, not under a file, not through a symbolic link
     that leads nowhere, and a new file can be created in it (tried, not asked:
-    `os.access` does not see every read-only mount).
+    `os.access` does not see every read-only mount). With `readable_only`, an
+    existing folder is taken as it is: its records can be read (a finished run's,
+    on a read-only mount), and a write is refused when it comes (`Checkpoint.save`).
 
     **Raises:** `ValueError` naming `what` (e.g. ``"checkpoint_dir"``) and the path.
     """
@@ -154,6 +156,8 @@ def checked_directory(directory, what: str) -> Path:
             f"{what} must be a path (str or os.PathLike), got "
             f"{type(directory).__name__}"
         )
+    if readable_only and os.fspath(directory) != "" and Path(directory).is_dir():
+        return Path(directory)
     try:
         path = check_folder_writable(directory)
     except ValueError as e:  # an empty path
@@ -193,11 +197,19 @@ class Checkpoint:
     """
 
     def __init__(self, directory, kind: str, key: str):
-        self.directory = checked_directory(directory, "checkpoint_dir")
+        self.directory = checked_directory(
+            directory, "checkpoint_dir", readable_only=True
+        )
         self.kind, self.key = kind, key
 
     def path(self, name: str) -> Path:
         return self.directory / f"{name}.npz"
+
+    def require_writable(self) -> None:
+        """Refuse a folder that takes no new record (tried, as `checked_directory`
+        does), before the work whose record it could not keep. Reading a finished
+        run's records needs no writes (a read-only mount serves them)."""
+        checked_directory(self.directory, "checkpoint_dir")
 
     def save(self, name: str, arrays: dict, meta: dict | None = None) -> Path:
         """Write record `name` atomically, with its checksum."""
@@ -210,7 +222,14 @@ class Checkpoint:
             "meta": meta,
             "sha256": checksum(self.kind, self.key, name, meta, arrays),
         }
-        return save_npz(self.path(name), arrays, header)
+        try:
+            return save_npz(self.path(name), arrays, header)
+        except OSError as e:  # e.g. a read-only folder, a full disk
+            raise OSError(
+                e.errno,
+                f"checkpoint_dir {self.directory}: cannot write {name}.npz "
+                f"({e.strerror or e})",
+            ) from e
 
     def refused(self, name: str, problem: str) -> ValueError:
         """The error for record `name` that does not fit the run: `problem` says

@@ -100,6 +100,26 @@ def positive_finite(value, name: str, dtype=None) -> Scalar:
                    dtype)  # fmt: skip
 
 
+def sample_time(dt, n_times: int, name: str = "dt", dtype=None) -> Scalar:
+    """`dt` checked as the sample time of `n_times` sample times ``k dt``,
+    ``k = 0 .. n_times - 1``: positive and finite (as `positive_finite`), and so that
+    every sample time is finite in `dtype` (``dt = 1e308`` is finite, but ``4 dt`` is
+    not).
+
+    **Raises:** `ValueError` "`name` must be positive and finite, got ..." or
+    "`name` must keep the sample times k dt finite up to k = ... (in float64), got
+    ..."; under `jit` `eqx.error_if`s on the returned scalar.
+    """
+    dt = positive_finite(dt, name, dtype)
+    last = max(int(n_times) - 1, 0)
+    return checked(
+        dt,
+        lambda d: ~jnp.isfinite(d * last),
+        f"{name} must keep the sample times k dt finite up to k = {last} (in "
+        f"{dt.dtype})",
+    )
+
+
 def all_finite(value, name: str, dtype=None) -> Array:
     """`value` as an array, checked finite (as `checked`).
 
@@ -242,12 +262,29 @@ def _memory_bytes() -> int | None:
     return stats.get("bytes_limit")
 
 
-def _size(nbytes: float) -> str:
+def count_text(n: int, grouped: bool = True) -> str:
+    """A count for a message: ``12,345`` (``12345`` if not `grouped`), or for one
+    too large to print (Python refuses ints of over 4300 digits) its power of two,
+    ``about 2^70000``."""
+    n = int(n)
+    if abs(n) < 10**30:
+        return f"{n:,}" if grouped else str(n)
+    return f"about 2^{n.bit_length() - 1}"
+
+
+def _size(nbytes: int) -> str:
+    if nbytes >= 1024**6:  # beyond PiB: in integers (a float would overflow)
+        return f"{count_text(nbytes // 1024**5)} PiB"
     for unit in ("bytes", "KiB", "MiB", "GiB", "TiB", "PiB"):
         if nbytes < 1024 or unit == "PiB":
             return f"{nbytes:.0f} {unit}" if unit == "bytes" else f"{nbytes:.1f} {unit}"
         nbytes /= 1024
     raise AssertionError  # unreachable
+
+
+def _shape_text(shape) -> str:
+    dims = [count_text(s, grouped=False) for s in shape]
+    return f"({dims[0]},)" if len(dims) == 1 else f"({', '.join(dims)})"
 
 
 def check_fits(what: str, shape, dtype) -> None:
@@ -265,7 +302,7 @@ def check_fits(what: str, shape, dtype) -> None:
     limit = _memory_bytes()
     if limit is not None and nbytes > limit:
         raise ValueError(
-            f"{what}: an array of shape {tuple(int(s) for s in shape)} needs "
+            f"{what}: an array of shape {_shape_text(shape)} needs "
             f"{_size(nbytes)}, more than the {_size(limit)} of memory of "
             f"{jax.devices()[0]}; use smaller sizes, or chunks (e.g. sweep's "
             "chunk_size)"

@@ -6,20 +6,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._custom_types import all_finite, checked, positive_finite
+from ._custom_types import all_finite, sample_time
 from ._simulate import simulate_plant
 from ._system import AbstractSystem
-
-
-def _times_finite(dt, last: int, what: str):
-    """`dt`, checked to keep the last sample time ``last * dt`` finite in its dtype
-    (``dt = 1e308`` is finite, but the sample times it makes are not)."""
-    return checked(
-        dt,
-        lambda d: ~jnp.isfinite(d * last),
-        f"{what}: dt must keep the sample times k dt finite up to k = {last} (in "
-        f"{dt.dtype})",
-    )
 
 
 class Dataset(eqx.Module):
@@ -77,8 +66,8 @@ class Dataset(eqx.Module):
             )
         self.states = states
         self.inputs = inputs
-        dt = positive_finite(dt, "Dataset: dt", states.dtype)
-        self.dt = _times_finite(dt, inputs.shape[-2], "Dataset")
+        # (The states are sampled at k dt, k = 0..N.)
+        self.dt = sample_time(dt, inputs.shape[-2] + 1, "Dataset: dt", states.dtype)
         self.clean_states = clean_states
 
     @property
@@ -134,8 +123,7 @@ class IODataset(eqx.Module):
         # concrete array: ValueError naming it; a traced one: eqx.error_if).
         self.outputs = all_finite(outputs, "IODataset: outputs")
         self.inputs = all_finite(inputs, "IODataset: inputs")
-        dt = positive_finite(dt, "IODataset: dt", outputs.dtype)
-        self.dt = _times_finite(dt, outputs.shape[-2] - 1, "IODataset")
+        self.dt = sample_time(dt, outputs.shape[-2], "IODataset: dt", outputs.dtype)
 
     @property
     def n_samples(self) -> int:

@@ -277,7 +277,16 @@ def _solve(fn, A, B, Q, R, S, iterations, throw, return_status):
     ):
         raise ValueError(f"{fn}: iterations must be a positive int, got {iterations!r}")
     a, b, q, r, s = _care_inputs(fn, A, B, Q, R, S)
+    # Weights that are no cost: refused now if concrete (as `dlqr`'s), else flagged.
+    if is_concrete((q, r)):
+        check_weight(q, f"{fn}: Q")
+        check_weight(r, f"{fn}: R", definite=True)
+        bad = jnp.zeros((), bool)
+    else:
+        bad = weight_is_bad(q) | weight_is_bad(r, definite=True)
     x, k, ok = _care(a, b, q, r, s, iterations)
+    ok = ok & ~bad
+    x, k = jnp.where(ok, x, 0.0), jnp.where(ok, k, 0.0)
     x, k = _finish(fn, x, k, ok, throw, return_status)
     e = jnp.where(ok, _eigvals(jnp.where(ok, a - b @ k, 0.0)), jnp.nan)
     return x, e, k, ok
@@ -290,8 +299,8 @@ def _finish(fn, x, k, ok, throw, return_status):
             x,
             ~ok,
             f"{fn}: no stabilising solution of the CARE (an unstable mode that B "
-            "cannot reach, R not positive definite, or a Hamiltonian eigenvalue on "
-            "the imaginary axis)",
+            "cannot reach, Q not positive semi-definite, R not positive definite, or "
+            "a Hamiltonian eigenvalue on the imaginary axis)",
         )
     return x, k
 
@@ -307,8 +316,10 @@ def care(A, B, Q, R, S=None, *, iterations: int = 60, throw=None,
     ``G = R^-1 (B^T X + S^T)`` `(m, n)`; with `return_status=True`,
     `(X, L, G, ok)` (zeros and NaN eigenvalues where `ok` is `False`).
 
-    **Raises:** `ValueError` for shapes that do not fit or `iterations < 1`; a
-    failed solve raises (an `eqx.error_if`, so also under `jit`) unless
+    **Raises:** `ValueError` for shapes that do not fit, `iterations < 1`, or a
+    concrete `Q` that is not finite, symmetric and positive semi-definite or `R`
+    that is not positive definite (traced ones fail the solve); a failed solve
+    raises (an `eqx.error_if`, so also under `jit`) unless
     `return_status=True` (or `throw=False`).
     """
     x, e, k, ok = _solve("care", A, B, Q, R, S, iterations, throw, return_status)

@@ -31,9 +31,10 @@ from .io import (
 )
 
 # A whole column of decimals (`jaxcmsd.io.DECIMAL`), one per line, white space around
-# each: linear in the column's length too, as each line's parts are unambiguous.
+# each: one pass over the column too (possessive, and each line's parts unambiguous).
 _COLUMN = re.compile(
-    rf"(?:[ \t]*{DECIMAL.pattern}[ \t]*\n)*[ \t]*{DECIMAL.pattern}[ \t]*", re.ASCII
+    rf"(?:[ \t]*+{DECIMAL.pattern}[ \t]*+\n)*+[ \t]*+{DECIMAL.pattern}[ \t]*+",
+    re.ASCII,
 )
 
 # The characters a column of decimals may hold: a cell with any other is refused by

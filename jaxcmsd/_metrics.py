@@ -17,14 +17,18 @@ the mean (nrmse 1, R^2 0, fit 0 %); `vaf` likewise gives 100 or 0. No metric is
 ever NaN or inf; `rmse` still says how large the error is.
 
 "Constant" is judged at the precision of the data, not by an exact zero: a column
-whose spread is within rounding of its magnitude, ``std(y) <= 8 eps max|y|`` (``eps``
-of the dtype: a few units in the last place), is constant, and a model is perfect
-on it when its error is as small, ``rmse <= 8 eps max|y|``. Otherwise the rounding
-of ``mean(y)`` alone (``0.2`` repeated is not exactly its own mean) would divide an
-error by a standard deviation of ``1e-17`` (a fit of ``-9e14 %``). The standard
-deviation itself is computed about a sample of the column (``y - y[0]``), so that a
-constant column has a spread of exactly 0 whatever its length. A ratio too large
-for the dtype saturates at its largest finite value.
+whose spread is within rounding of its magnitude, ``std(y) <= 32 eps max|y|``
+(``eps`` of the dtype: 32 units in the last place, ``7e-15`` relative in float64 and
+``4e-6`` in float32, below any sensor's resolution), is constant, and a model is
+perfect on it when its error is as small, ``rmse <= 32 eps max|y|`` (for an
+all-zero column: an error of exactly 0). Otherwise the rounding of ``mean(y)``
+alone (``0.2`` repeated is not exactly its own mean) would divide an error by a
+standard deviation of ``1e-17`` (a fit of ``-9e14 %``). The standard deviation
+itself is computed about a sample of the column (``y - y[0]``), so that a constant
+column has a spread of exactly 0 whatever its length. The line is a convention,
+with a step at it: a column that varies by more than that is a signal, and an error
+far larger than its spread is reported as such (a very negative fit). A ratio too
+large for the dtype saturates at its largest finite value.
 """
 
 import jax.numpy as jnp
@@ -33,7 +37,7 @@ from ._custom_types import all_finite
 
 # A column's spread (and a model's error on a constant column) within this many
 # units of rounding of its magnitude is no spread (no error) at all.
-_ROUNDING_UNITS = 8
+_ROUNDING_UNITS = 32
 
 
 def _pair(y, y_hat):
@@ -82,9 +86,9 @@ def vaf(y, y_hat):
     **Raises:** `ValueError` for shapes that differ, no samples, or concrete data
     that are not finite (under `jit`, an `eqx.error_if` on the result).
     """
-    y, y_hat = _scaled(*_pair(y, y_hat))
+    y, y_hat, tol = _scaled(*_pair(y, y_hat))
     var_err, var_y = _variance(y - y_hat), _variance(y)
-    tol2 = _tolerance(y) ** 2
+    tol2 = tol**2
     constant = var_y <= tol2
     ratio = var_err / jnp.where(constant, 1.0, var_y)
     ratio = jnp.where(constant, jnp.where(var_err <= tol2, 0.0, jnp.inf), ratio)
@@ -92,12 +96,21 @@ def vaf(y, y_hat):
 
 
 def _scaled(y, y_hat):
-    """`y` and `y_hat` in units of each column's largest ``|y|`` (the normalised
-    metrics do not depend on the units): no square of large data overflows, and the
-    rounding tolerance is the same for every column."""
-    scale = jnp.max(jnp.abs(y), axis=0)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    return y / scale, y_hat / scale
+    """`y` and `y_hat` in units of a power of two near each column's largest
+    ``|y|`` (the normalised metrics do not depend on the units; a power of two
+    scales exactly, and no square of large data overflows), and the spread (or
+    error) per column that is rounding: `_ROUNDING_UNITS` units of the dtype's
+    precision at the column's largest magnitude (0 for an all-zero column, which
+    has no magnitude to round)."""
+    peak = jnp.max(jnp.abs(y), axis=0)
+    _, exponent = jnp.frexp(jnp.where(peak > 0, peak, 1.0))
+    # peak in [scale, 2 scale), except at the ends of the range: XLA's CPU code
+    # divides by multiplying by the reciprocal and flushes subnormals to zero, so
+    # 1 / scale must stay a normal number.
+    limit = jnp.finfo(y.dtype).maxexp - 4
+    scale = jnp.ldexp(jnp.ones_like(peak), jnp.clip(exponent - 1, -limit, limit))
+    tol = _ROUNDING_UNITS * jnp.finfo(y.dtype).eps * (peak / scale)
+    return y / scale, y_hat / scale, tol
 
 
 def _variance(y):
@@ -105,12 +118,6 @@ def _variance(y):
     0 for a constant column (``y - y[0]`` is exactly 0), of any length."""
     d = y - y[:1]
     return jnp.mean((d - jnp.mean(d, axis=0)) ** 2, axis=0)
-
-
-def _tolerance(y):
-    """The spread (or error) that is rounding, for `y` in the units of `_scaled`:
-    `_ROUNDING_UNITS` units of the dtype's precision."""
-    return _ROUNDING_UNITS * jnp.finfo(y.dtype).eps
 
 
 def _sqrt(x):
@@ -137,10 +144,10 @@ def rmse(y, y_hat):
 def _normalised(y, y_hat):
     """``rmse / std(y)`` per column, with the limits of the module's docstring for a
     constant column (0 for a perfect model, else 1)."""
-    y, y_hat = _scaled(*_pair(y, y_hat))
+    y, y_hat, tol = _scaled(*_pair(y, y_hat))
     err = jnp.mean((y - y_hat) ** 2, axis=0)
     var = _variance(y)
-    tol2 = _tolerance(y) ** 2
+    tol2 = tol**2
     constant = var <= tol2
     ratio = _sqrt(err / jnp.where(constant, 1.0, var))
     # Finite however small the spread (R^2 squares it: its own limit, below).

@@ -33,7 +33,13 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._custom_types import all_finite, check_fits, escape_radius_checked, is_concrete
+from ._custom_types import (
+    all_finite,
+    check_fits,
+    count_text,
+    escape_radius_checked,
+    is_concrete,
+)
 from ._data import IODataset
 from ._model import PolynomialModel
 
@@ -63,36 +69,66 @@ def _integer(value, name, minimum=None):
     return int(value)
 
 
-def _monomials(n_variables: int, degree: int) -> int:
+def _comb_within(n: int, k: int, stop: int) -> int | None:
+    """``C(n, k)`` exactly where that is cheap or it is at most about `stop`, else
+    None (certainly more than `stop`): a binomial of huge arguments is estimated
+    (``lgamma``), never computed."""
+    if k < 0 or k > n:
+        return 0
+    k = min(k, n - k)
+    if k == 0:
+        return 1
+    if k <= 64 and n.bit_length() <= 256:  # a few products of small ints
+        return math.comb(n, k)
+    if n > max(stop, 2**60):  # C(n, k) >= n for 0 < k < n (and lgamma overflows)
+        return None
+    log = math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+    if log > math.log(max(stop, 1)) + 1:
+        return None
+    return math.comb(n, k)
+
+
+def _monomials(n_variables: int, degree: int, stop: int) -> int | None:
     """The monomials of degree exactly `degree` in `n_variables` variables,
-    ``C(n + d - 1, d)``."""
+    ``C(n + d - 1, d)`` (None: more than `stop`)."""
     if degree < 0:
         return 0
     if n_variables == 0:
         return int(degree == 0)
-    return math.comb(n_variables + degree - 1, degree)
+    return _comb_within(n_variables + degree - 1, degree, stop)
 
 
-def _monomials_between(n_variables: int, lowest: int, highest: int) -> int:
+def _monomials_between(n_variables: int, lowest: int, highest: int, stop: int):
     """The monomials of degree `lowest..highest` in `n_variables` variables:
-    ``C(n + highest, highest) - C(n + lowest - 1, lowest - 1)``."""
+    ``C(n + highest, highest) - C(n + lowest - 1, lowest - 1)`` (None: more than
+    `stop`, give or take the few below `lowest`)."""
     lowest = max(lowest, 0)
     if highest < lowest:
         return 0
+    all_up_to = _comb_within(n_variables + highest, highest, stop + 1)
+    if all_up_to is None:
+        return None
     below = math.comb(n_variables + lowest - 1, lowest - 1) if lowest else 0
-    return math.comb(n_variables + highest, highest) - below
+    return all_up_to - below
 
 
 def _polynomial_count(n_y: int, n_u: int, degree: int, lowest: int, cap: int, stop):
     """How many terms `NARXStructure.polynomial` enumerates: the monomials of degree
     `lowest..degree` in ``n_y + n_u`` variables with at most `cap` factors among the
     last `n_u` (exact integers, from the closed forms). With a cap the count is a
-    sum over the input degree; it stops, returning None, once past `stop`."""
+    sum over the input degree. None where it is past `stop` and would be costly to
+    compute exactly (a huge count is never computed)."""
     if cap >= degree or n_u == 0:
-        return _monomials_between(n_y + n_u, lowest, degree)
+        return _monomials_between(n_y + n_u, lowest, degree, stop)
     total = 0
     for j in range(cap + 1):
-        total += _monomials(n_u, j) * _monomials_between(n_y, lowest - j, degree - j)
+        inputs = _monomials(n_u, j, stop)
+        outputs = _monomials_between(n_y, lowest - j, degree - j, stop)
+        if inputs == 0 or outputs == 0:
+            continue
+        if inputs is None or outputs is None:
+            return None
+        total += inputs * outputs
         if total > stop:
             return None
     return total
@@ -255,12 +291,13 @@ class NARXStructure(eqx.Module):
         lowest = 0 if constant else 1
         if n_vars:  # (none: the constructor's error)
             words = _term_words(degree)
-            stop = _BEYOND_BYTES // (8 * words)
+            stop = max(_BEYOND_BYTES // (8 * words), 1)
             count = _polynomial_count(n_y, n_u, degree, lowest, cap, stop)
             shown = f"more than {stop:,}" if count is None else f"{count:,}"
             check_fits(
-                f"NARXStructure.polynomial: {shown} terms of degree up to {degree:,} "
-                f"in {n_vars:,} variables (a table of about {words:,} words a term)",
+                f"NARXStructure.polynomial: {shown} terms of degree up to "
+                f"{count_text(degree)} in {count_text(n_vars)} variables (a table of "
+                f"{count_text(words)} words a term at most)",
                 (stop + 1 if count is None else count, words),
                 np.int64,
             )

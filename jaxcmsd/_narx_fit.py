@@ -119,7 +119,7 @@ def fit_narx(
         raise ValueError(
             f"fit_narx: {sorted(rls_kwargs)} are arguments of method='rls' only"
         )
-    if rls_kwargs.get("throw", True) is not True:
+    if not bool(rls_kwargs.get("throw", True)):
         # A failed RLS has no coefficients a NARXModel could hold (they are finite).
         raise ValueError(
             "fit_narx: throw=False is not supported (a failed fit has no model); "

@@ -9,7 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._custom_types import check_fits, floating_dtype, positive_finite
+from ._custom_types import (
+    check_fits,
+    checked,
+    floating_dtype,
+    positive_finite,
+    sample_time,
+)
 
 
 def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
@@ -22,12 +28,20 @@ def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
 
     **Returns:** shape `(N, 2)`, for ``k = 0..N-1``.
 
-    **Raises:** `ValueError` for ``N < 1`` or a `dt` that is not positive and finite.
+    **Raises:** `ValueError` for ``N < 1``, a `dt` that is not positive and finite,
+    or one so large that the sine's phases ``pi k dt`` overflow.
     """
     _check_samples(n_samples)
-    dt = positive_finite(dt, "dt")
+    positive_finite(dt, "dt")
     dtype = floating_dtype(dtype)
     check_fits(f"paper_input: n_samples={n_samples}", (n_samples, 2), dtype)
+    dt = sample_time(dt, n_samples, "dt", dtype)
+    last = max(int(n_samples) - 1, 0)
+    dt = checked(
+        dt,
+        lambda d: ~jnp.isfinite(jnp.pi * d * last),
+        f"dt must keep the phases pi k dt finite up to k = {last}",
+    )
     k = jnp.arange(n_samples, dtype=dtype)
     s = jnp.sin(k * jnp.pi * dt)
     return jnp.stack([s / 3.0, s / 5.0], axis=1)

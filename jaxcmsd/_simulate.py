@@ -34,7 +34,12 @@ import numpy as np
 from jax import lax
 
 from . import _status as st
-from ._custom_types import increasing_times, is_concrete, positive_finite
+from ._custom_types import (
+    increasing_times,
+    is_concrete,
+    nonnegative_finite,
+    positive_finite,
+)
 from ._linalg import max_abs
 from ._system import AbstractSystem, as_parameters
 
@@ -231,6 +236,10 @@ def resolve_integrator(integrator, **overrides) -> Integrator:
         raise ValueError(
             f"escape_radius must be positive, got {integrator.escape_radius!r}"
         )
+    for name in ("rtol", "atol"):  # (a negative one made the controller accept all)
+        value = getattr(integrator, name)
+        if value is not None and is_concrete(value):
+            nonnegative_finite(value, name)
     return integrator
 
 
@@ -424,8 +433,10 @@ def check_times_now(x0, u, dt, ts):
             dtype = float_dtype(jnp.asarray(x0), jnp.asarray(ts))
             increasing_times(ts, "ts", dtype)
     elif ts is None and dt is not None and is_concrete(dt):
-        positive_finite(check_dt(dt), "dt", float_dtype(jnp.asarray(x0),
-                                                        jnp.asarray(u)))  # fmt: skip
+        # The run's dtype from the arguments' dtypes (no device copy of a large `u`).
+        dtype = float_dtype(*(np.asarray(a) if isinstance(a, (list, tuple)) else a
+                              for a in (x0, u)))  # fmt: skip
+        positive_finite(check_dt(dt), "dt", dtype)
 
 
 @eqx.filter_jit

@@ -422,6 +422,8 @@ def stream_sweep(
                 raise checkpoint.refused("stream", problem)
             reduction.restore(saved[0])
             start_block = reduction.blocks
+        if start_block < n_blocks:
+            checkpoint.require_writable()  # before the blocks it would keep
     if runs is not None:
         manifest = {
             "format": "jaxcmsd stream_sweep shards: runs-NNNNNN.npz per block "

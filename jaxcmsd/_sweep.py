@@ -380,11 +380,15 @@ def sweep(
 
     parts = []
     expected = None
+    writing = False
     for b, start in enumerate(range(0, size, block)):
         name = f"block-{b:06d}"
         runs = min(block, size - start)
         saved = checkpoint.load(name)
         if saved is None:
+            if not writing:  # before the first block this run computes
+                checkpoint.require_writable()
+                writing = True
             out = _sweep(*block_args(start))
             arrays = {
                 k: np.asarray(v)[:runs]

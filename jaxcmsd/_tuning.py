@@ -378,6 +378,8 @@ def tune_qr(
 
     bar = ProgressBar(iterations, progress)
     finished = start > 0 and (stop_reason != "iterations" or start > iterations)
+    if checkpoint is not None and not finished:
+        checkpoint.require_writable()  # before the first iteration it would keep
     for i in range(start, iterations + 1):
         if finished:
             break

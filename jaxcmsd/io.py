@@ -30,6 +30,7 @@ anything is allocated.
 """
 
 import contextlib
+import errno
 import json
 import os
 import re
@@ -66,10 +67,11 @@ MAX_FILE_BYTES_ENV = "JAXCMSD_MAX_FILE_BYTES"
 #: (CSV cells, the command line's options): an optional sign, digits with an optional
 #: fraction (or a fraction alone), an optional exponent, e.g. ``1.5``, ``-2e-3``,
 #: ``.5``. Python's `float` also takes ``1_0``, ``inf``, ``nan``, `` 1 `` and non-ASCII
-#: digits; this does not. Its parts never compete for the same digits, so a match, or
-#: its failure, takes time linear in the text's length (``\d+\.?\d*`` would try every
+#: digits; this does not. Its parts never compete for the same digits, and they are
+#: possessive (Python 3.11: a run of digits once taken is never given back), so a
+#: match, or its failure, is one pass over the text (``\d+\.?\d*`` would try every
 #: split of ``111...1x`` between its two runs of digits: quadratic).
-DECIMAL = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+DECIMAL = re.compile(r"[+-]?+(?:\d++(?:\.\d*+)?+|\.\d++)(?:[eE][+-]?+\d++)?+", re.ASCII)
 
 #: A count as people write it: decimal digits only (no sign, ``_``, space or ``e``).
 DIGITS = re.compile(r"[0-9]+", re.ASCII)
@@ -175,9 +177,27 @@ def _remove_stale_tmp(path: Path) -> None:
             if entry.stat(follow_symlinks=False).st_mtime >= cutoff:
                 continue
             if entry.is_dir(follow_symlinks=False):
-                shutil.rmtree(entry.path)
+                if not _in_use(entry.path):
+                    shutil.rmtree(entry.path)
             elif entry.is_file(follow_symlinks=False):
                 os.unlink(entry.path)
+
+
+def _in_use(folder: str) -> bool:
+    """Whether a staging folder is held by a live run (`staged_folder` holds a
+    shared `flock` on it for as long as it runs, however long its work takes)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not a POSIX system: age alone decides
+        return False
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # (releases the probe's lock too)
+    return False
 
 
 class _Signalled(BaseException):
@@ -328,7 +348,8 @@ def staged_folder(folder, marker: str):
     into one folder at once take turns (an exclusive `flock` on the folder, where
     the system has it). A file moved over an existing one keeps that file's mode.
     After a SIGKILL the staging folder is removed by a later run once it is
-    `STALE_TMP_SECONDS` old.
+    `STALE_TMP_SECONDS` old; a live run's never is, however long its work takes
+    (it holds a shared `flock` on its staging folder).
 
     **Arguments:** `folder` (created if missing); `marker`, the name of a file the
     block must write (the one that appears in `folder` last).
@@ -348,14 +369,35 @@ def staged_folder(folder, marker: str):
     folder.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(folder / marker)
     with cleanup_on_termination():
-        staging = Path(
-            tempfile.mkdtemp(dir=folder, prefix=f".{marker}.", suffix=TMP_SUFFIX)
-        )
+        created = []
         try:
-            yield staging
-            _move_in(staging, folder, marker)
+            created.append(
+                tempfile.mkdtemp(dir=folder, prefix=f".{marker}.", suffix=TMP_SUFFIX)
+            )
+            staging = Path(created[0])
+            with _flock(staging, exclusive=False):  # never stale while this run lives
+                yield staging
+                _move_in(staging, folder, marker)
         finally:
-            _remove([staging])
+            _remove(created)
+
+
+@contextlib.contextmanager
+def _flock(folder: Path, exclusive: bool):
+    """An exclusive or shared `flock` on `folder` for the block (nothing where the
+    system has no `flock`). Exclusive: runs moving files into one folder take turns
+    (`_move_in`); shared: a live run's staging folder (see `_in_use`)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not a POSIX system
+        yield
+        return
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def _move_in(staging: Path, folder: Path, marker: str) -> None:
@@ -364,7 +406,7 @@ def _move_in(staging: Path, folder: Path, marker: str) -> None:
         raise ValueError(f"{folder}: the run wrote no {marker}")
     if any(os.path.isdir(staging / n) for n in names):
         raise ValueError(f"{folder}: a staged run holds files only, not folders")
-    with _folder_lock(folder):
+    with _flock(folder, exclusive=True):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(folder / marker)  # from here on: unfinished
         for name in [n for n in names if n != marker] + [marker]:
@@ -379,21 +421,6 @@ def _move_in(staging: Path, folder: Path, marker: str) -> None:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-
-
-@contextlib.contextmanager
-def _folder_lock(folder: Path):
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not a POSIX system
-        yield
-        return
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        yield
-    finally:
-        os.close(fd)  # releases the lock
 
 
 def check_writable(path) -> Path:
@@ -480,6 +507,13 @@ def check_folder_writable(path) -> Path:
     while not above.exists():
         if above.is_symlink():
             link = "a symbolic link" if above == path else f"{above} is a symbolic link"
+            try:
+                os.stat(above)
+            except OSError as e:
+                if e.errno == errno.ELOOP:
+                    raise OSError(
+                        e.errno, f"{link} in a loop of symbolic links", str(path)
+                    ) from None
             raise FileNotFoundError(
                 2, f"{link} to {os.readlink(above)}, which does not exist", str(path)
             )

@@ -606,7 +606,7 @@ def test_cli_sweep_with_a_record_it_cannot_write_is_one_line(
     _user_error(
         ["sweep", "--gains", files / "gains.npz", "--grid", 65, "--steps", 3,
          "--checkpoint", ck, "--out", tmp_path / "s.json"],
-        rf"error: --checkpoint {ck}: cannot write a record there \(No space left",
+        rf"error: --checkpoint {ck}: cannot write block-000000.npz \(No space left",
     )  # fmt: skip
     assert not (tmp_path / "s.json").exists()
 

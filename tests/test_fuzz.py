@@ -1836,43 +1836,52 @@ _METRICS = {
 }
 
 
-@budget(30)
+@budget(40)
 @given(
     value=st.floats(-1e6, 1e6, allow_nan=False).filter(lambda v: abs(v) > 1e-6),
     n=st.sampled_from((2, 7, 198, 3000)),  # few shapes: few compiles
-    ulps=st.integers(0, 2),
+    ulps=st.sampled_from((0, 1, 2, 8, 20, 40, 60, 100, 200)),
     offset=st.sampled_from((0.0, 1e-3, 1.0)),
     dtype=st.sampled_from((np.float64, np.float32)),
 )
-def test_metrics_of_a_column_constant_to_rounding_are_the_limits(
+def test_metrics_of_nearly_constant_columns_on_both_sides_of_the_line(
     value, n, ulps, offset, dtype
 ):
-    """A column whose spread is a few units of rounding is constant: a perfect
-    model scores its limits, any other no better than the mean, never a huge
-    ratio of an error to a spread of rounding."""
+    """A column whose spread is within 32 units of rounding of its magnitude is
+    constant: a perfect model scores the limits, any other no better than the mean
+    (never a huge ratio of an error to a spread of rounding). Past the line it is a
+    signal: the metrics are the formula's (NumPy, float64), however large. Jitters
+    of 0 to 200 units in the last place straddle the line."""
     rng = np.random.default_rng(n)
     y = np.full(n, value, dtype)
-    # A few units in the last place of jitter, as rounding leaves.
     y = y + (rng.integers(-ulps, ulps + 1, n) * np.spacing(y)).astype(dtype)
     y_hat = (y + dtype(offset * max(abs(value), 1.0))).astype(dtype)
-    perfect = offset == 0.0
+    y64, e64 = y.astype(np.float64), y.astype(np.float64) - y_hat.astype(np.float64)
+    spread = np.std(y64 - y64[0]) / np.max(np.abs(y64))
+    line = 32 * np.finfo(dtype).eps
+    nrmse = np.sqrt(np.mean(e64**2)) / (np.std(y64 - y64[0]) or 1.0)
+    formula = {"nrmse": nrmse, "r2": 1 - nrmse**2, "fit": 100 * (1 - nrmse)}
     for name, (fn, best, worst) in _METRICS.items():
         got = np.asarray(fn(y, y_hat))
-        assert got.dtype == dtype
-        assert got == (best if perfect else worst), (name, got)
-    assert float(jaxcmsd.vaf(y, y_hat)) == 100.0  # the offset's variance is 0
+        assert got.dtype == dtype and np.isfinite(got), (name, got)
+        if spread <= 0.9 * line:
+            assert got == (best if offset == 0.0 else worst), (name, got, spread)
+        elif spread >= 1.1 * line:
+            np.testing.assert_allclose(got, formula[name], rtol=1e-3, err_msg=name)
+    if spread <= 0.9 * line:
+        assert float(jaxcmsd.vaf(y, y_hat)) == 100.0  # the offset's variance is 0
 
 
 @budget(30)
 @given(
     # Powers of two: the scaled records are exactly the record, in other units.
-    scale=st.sampled_from((2.0**-900, 2.0**-100, 1.0, 2.0**100, 2.0**900)),
+    scale=st.sampled_from((2.0**-1000, 2.0**-100, 1.0, 2.0**100, 2.0**1000)),
     spread=st.sampled_from((1e-12, 1e-3, 1.0)),
     error=st.sampled_from((0.0, 1e-6, 1.0, 1e6)),
 )
 def test_metrics_are_finite_and_scale_free(scale, spread, error):
     """The normalised metrics do not depend on the units: the same record in units
-    2^900 times larger or smaller scores the same, finite."""
+    2^1000 times larger or smaller scores the same, finite."""
     k = np.linspace(0, 6, 50)
     y = 1.0 + spread * np.sin(k)
     y_hat = y + error * spread * np.cos(3 * k)

@@ -469,3 +469,161 @@ def test_check_folder_writable_creates_nothing(tmp_path):
         jio.check_folder_writable(tmp_path / "link" / "ck")
     assert jio.check_folder_writable(tmp_path / "new" / "ck") == tmp_path / "new" / "ck"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "plain"]
+
+
+def test_a_finished_checkpoint_in_a_folder_that_takes_no_writes_is_read(
+    tmp_path, monkeypatch
+):
+    """A finished sweep's records are read from a read-only folder; a sweep that
+    would write one is refused before its first block is computed."""
+    import jaxcmsd._checkpoint as ck
+
+    controller = jc.LinearController(np.zeros((1, 2)))
+    scenarios = jc.Scenarios(jnp.ones((4, 2)), _MODEL)
+
+    def run(directory):
+        return jc.sweep(controller, scenarios, 3, chunk_size=2, checkpoint_every=1,
+                        checkpoint_dir=directory)  # fmt: skip
+
+    first = run(tmp_path / "done")
+    (tmp_path / "empty").mkdir()
+
+    def read_only(path):
+        raise OSError(30, "cannot write there (Read-only file system)", str(path))
+
+    monkeypatch.setattr(ck, "check_folder_writable", read_only)
+    again = run(tmp_path / "done")
+    np.testing.assert_array_equal(again.cost, first.cost)
+    computed = []
+    monkeypatch.setattr(
+        jaxcmsd._sweep, "_sweep", lambda *a: computed.append(a) or 1 / 0
+    )
+    with pytest.raises(ValueError, match="checkpoint_dir .*Read-only file system"):
+        run(tmp_path / "empty")  # no records: it would write
+    assert computed == []
+
+
+def test_a_live_staging_folder_is_never_stale(tmp_path):
+    """A concurrent run's staging folder is kept however old it looks; one left by
+    a killed run is removed once stale."""
+    out = tmp_path / "out"
+    old = time.time() - 2 * jio.STALE_TMP_SECONDS
+    with jio.staged_folder(out, "report.json") as live:
+        (live / "report.json").write_bytes(b"live")
+        dead = out / ".report.json.abcd1234.jaxcmsd-tmp"
+        dead.mkdir()
+        for p in (live, dead):
+            os.utime(p, (old, old))
+        with jio.staged_folder(out, "report.json") as other:  # cleans up first
+            (other / "report.json").write_bytes(b"other")
+        assert live.is_dir() and not dead.exists()
+    assert (out / "report.json").read_bytes() == b"live"
+
+
+# --- From the independent review of this change ----------------------------------
+
+
+@pytest.mark.parametrize("home", ["", "relative/home"])
+def test_a_home_that_is_empty_or_relative_creates_nothing(home, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("JAXCMSD_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", home)
+    with pytest.warns(UserWarning, match="is not an absolute path"):
+        assert jc.enable_compilation_cache() is None
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "args", [(100, 100, 5000), (10**4, 10**4, 10**4), (10**6, 10**6, 10**6),
+             (2, 2, 10**5000), (10**6, 10**6, 10**6, 3)]
+)  # fmt: skip
+def test_huge_polynomial_counts_are_refused_at_once_not_computed(args):
+    *lags, degree = args[:3]
+    cap = args[3] if len(args) > 3 else None
+    start = time.perf_counter()
+    with pytest.raises(ValueError, match="NARXStructure.polynomial: more than"):
+        jc.NARXStructure.polynomial(*lags, degree, max_input_degree=cap)
+    assert time.perf_counter() - start < 2.0  # (30 s to compute C(2e6, 1e6))
+
+
+def test_continuous_lqr_refuses_weights_that_are_no_cost():
+    a, b = np.diag([-1.0, -2.0]), np.array([[0.0], [1.0]])
+    with pytest.raises(ValueError, match="lqr: Q must be finite, symmetric"):
+        jc.lqr(a, b, -np.eye(2), np.eye(1))
+    with pytest.raises(ValueError, match="care: R must be .* positive definite"):
+        jc.care(a, b, np.eye(2), -np.eye(1))
+    k, _, _, ok = jax.jit(lambda q: jc.lqr(a, b, q, np.eye(1), return_status=True))(
+        -np.eye(2)
+    )
+    assert not bool(ok) and np.all(np.asarray(k) == 0)
+
+
+@pytest.mark.parametrize(
+    "field, bad", [("theta0", np.nan), ("gain0", np.nan), ("min_excitation", -1.0),
+                   ("min_excitation", np.nan)]
+)  # fmt: skip
+def test_adaptive_lqr_refuses_a_prior_or_threshold_that_is_not(field, bad):
+    a, b = 0.9 * np.eye(2), np.array([[0.0], [0.1]])
+    theta0 = np.concatenate([a.T, b.T])
+    kw = dict(theta0=theta0, gain0=np.zeros((1, 2)), Q=np.eye(2), R=np.eye(1))
+    if field in ("theta0", "gain0"):
+        kw[field] = np.where(np.ones_like(kw[field], bool), bad, kw[field])
+    else:
+        kw[field] = bad
+    with pytest.raises(ValueError, match=f"AdaptiveLQR: {field} must be finite"):
+        jc.AdaptiveLQR(**kw)
+    # Traced: a failed design, not a success that rejects every redesign.
+    status = jax.jit(lambda v: jc.AdaptiveLQR(**{**kw, field: v}).design_status())(
+        jnp.asarray(kw[field])
+    )
+    assert int(status) == jc.DESIGN_FAILED
+
+
+def test_an_integrator_refuses_negative_tolerances():
+    from jaxcmsd.systems import Pendulum
+
+    for name in ("rtol", "atol"):
+        with pytest.raises(ValueError, match=f"{name} must be a finite number >= 0"):
+            jc.simulate_plant(Pendulum(), [0.1, 0.0], np.zeros((3, 1)), 0.1,
+                              **{name: -1.0})  # fmt: skip
+
+
+def test_sample_times_that_overflow_in_the_generators_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="sample times k dt finite up to k = 4"):
+        jc.paper_input(5, 1e308)
+    with pytest.raises(ValueError, match=r"phases pi k dt finite up to k = 1"):
+        jc.paper_input(2, 1e308)
+    with pytest.raises(ValueError, match="n_samples \\* dt must be a finite"):
+        jaxcmsd.paper.multisine_design(5, 1e308)
+    for source in ("--multisine", "--paper"):
+        _user_error(
+            ["simulate", source, "--samples", 5, "--dt", "1e308",
+             "--out", tmp_path / "s.npz"],
+            r"--dt 1e\+308: too large for --samples 5",
+        )  # fmt: skip
+
+
+def test_metrics_of_an_all_zero_column_need_an_exact_model():
+    zeros = np.zeros(10)
+    assert float(jc.fit_percent(zeros, zeros)) == 100.0
+    assert float(jc.fit_percent(zeros, np.full(10, 1e-15))) == 0.0
+    # Data at the ends of the range: scaled by powers of two, exactly.
+    for y in (np.array([1.7e308, -1.7e308, 1e308]), np.array([3e-300, 1e-300, 2e-300])):
+        z = y / np.max(np.abs(y))  # the reference in units where nothing overflows
+        np.testing.assert_allclose(
+            jc.nrmse(y, 0.99 * y), 0.01 * np.sqrt(np.mean(z**2) / np.var(z)),
+            rtol=1e-9,
+        )  # fmt: skip
+
+
+def test_a_loop_of_symbolic_links_is_named(tmp_path):
+    (tmp_path / "loop").symlink_to(tmp_path / "loop")
+    with pytest.raises(OSError, match="in a loop of symbolic links"):
+        jio.check_folder_writable(tmp_path / "loop")
+
+
+def test_fit_narx_takes_any_true_throw():
+    data = jc.IODataset(np.sin(np.arange(30.0)), np.cos(np.arange(30.0)), 0.1)
+    structure = jc.NARXStructure.polynomial(1, 1, 1)
+    jc.fit_narx(data, structure, method="rls", throw=np.True_)

@@ -216,10 +216,15 @@ def _multisine_design(n: int, dt: float, m: int) -> dict:
     return design
 
 
-def _limit_samples(n: int, plant: _args.Plant, what: str) -> None:
+def _limit_samples(n: int, plant: _args.Plant, what: str, dt: float) -> None:
     _args.limit(n, _args.MAX_SAMPLES, what)
     values = (n + 1) * plant.n
     _args.limit(values, _args.MAX_VALUES, f"{what}: {values:,} states x samples")
+    if not math.isfinite(n * dt):  # the states are sampled at k dt, k = 0..N
+        raise UserError(
+            f"--dt {dt:g}: too large for {what}: the sample times k dt, k up to {n}, "
+            "are not finite numbers"
+        )
 
 
 def simulate_command(args) -> int:
@@ -234,7 +239,7 @@ def simulate_command(args) -> int:
     x0 = _floats(x0_text, "--x0", plant.n)
     if args.paper or args.multisine:
         n = _at_least(3000 if args.samples is None else args.samples, 1, "--samples")
-        _limit_samples(n, plant, f"--samples {n}")
+        _limit_samples(n, plant, f"--samples {n}", dt)
     if args.seed is not None and not args.multisine:
         raise UserError("--seed: only with --multisine")
     if args.seed is not None:
@@ -272,7 +277,7 @@ def simulate_command(args) -> int:
             )
         u = _read_inputs(args.inputs, plant)
         _limit_samples(
-            u.shape[0], plant, f"--inputs {args.inputs}: {u.shape[0]} samples"
+            u.shape[0], plant, f"--inputs {args.inputs}: {u.shape[0]} samples", dt
         )
         source = str(args.inputs)
     states, status = jc.simulate_plant(
@@ -415,10 +420,17 @@ def _load_columns(
                 f"--data {args.data}: more than {_args.MAX_SAMPLES:,} samples, the "
                 f"command line's limit; {_args.BEYOND}"
             ) from None
-        if dt is not None and args.dt is not None and "sample times k dt" in str(e):
+        if dt is not None and "sample times k dt" in str(e):
+            # Name where the sample time came from: --dt, or the model's record.
+            where = (
+                f"--dt {args.dt}"
+                if args.dt is not None
+                else f"--model {args.model}: its sample time {dt:g} is"
+            )
             raise UserError(
-                f"--dt {args.dt}: too large for the {args.data} record's sample times "
+                f"{where}: too large for the {args.data} record's sample times "
                 "k dt to be finite numbers"
+                + ("" if args.dt is not None else " (give --dt)")
             ) from None
         hint = " (give --dt)" if "no sample time" in str(e) else ""
         raise UserError(f"--data {e}{hint}") from None
@@ -1051,9 +1063,13 @@ def _checkpointed(run, *args, checkpoint_dir, **kwargs):
     except OSError as e:
         if checkpoint_dir is None:
             raise
+        text = str(e.strerror or e)
+        if text.startswith("checkpoint_dir "):  # `Checkpoint.save`: names the record
+            raise UserError(
+                f"--checkpoint {text.removeprefix('checkpoint_dir ')}"
+            ) from None
         raise UserError(
-            f"--checkpoint {checkpoint_dir}: cannot write a record there "
-            f"({e.strerror or e})"
+            f"--checkpoint {checkpoint_dir}: cannot write a record there ({text})"
         ) from None
 
 

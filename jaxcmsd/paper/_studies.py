@@ -4,6 +4,7 @@ degree-3 structure achieves. Each returns a typed result (a frozen dataclass of 
 fields); `to_json()` gives its section of ``report.json``."""
 
 import dataclasses
+import math
 from typing import ClassVar
 
 import equinox as eqx
@@ -314,7 +315,13 @@ def multisine_design(n_samples: int, dt: float = TE) -> dict:
     """`MULTISINE`, with fewer tones when a short run has fewer frequency lines: the
     keyword arguments of [`jaxcmsd.multisine`][] (also the input of
     `jaxcmsd simulate --multisine`)."""
-    lines = int(MULTISINE["f_max"] * n_samples * dt)
+    span = n_samples * dt
+    if not (math.isfinite(span) and span > 0):
+        raise ValueError(
+            f"multisine_design: n_samples * dt must be a finite duration > 0, got "
+            f"{n_samples} * {dt}"
+        )
+    lines = int(MULTISINE["f_max"] * span)
     return MULTISINE | {"n_tones": min(MULTISINE["n_tones"], max(1, lines // 2 - 1))}
 
 
