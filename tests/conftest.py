@@ -1,3 +1,4 @@
+import gc
 import os
 
 import jax
@@ -51,6 +52,33 @@ settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 @pytest.fixture
 def key():
     return jax.random.key(1234)
+
+
+# --- compiled programs ----------------------------------------------------------------
+# Every compiled XLA CPU program keeps three memory mappings of its machine code
+# while JAX's caches hold it, and Linux allows a process 65,530 (vm.max_map_count).
+# A worker of the whole suite compiles more programs than that allows: past the
+# limit XLA's next compile crashes the worker (a segmentation fault or an abort in
+# `backend_compile_and_load`). After a test module, once the worker holds more than
+# `_MAX_MAPS` mappings, JAX's caches are cleared (programs shared between modules
+# are then compiled again; below the line nothing changes).
+_MAX_MAPS = 30_000
+
+
+def _memory_maps() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: no such limit to watch
+        return 0
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    yield
+    if _memory_maps() > _MAX_MAPS:
+        jax.clear_caches()
+        gc.collect()
 
 
 # --- slow tests --------------------------------------------------------------------
