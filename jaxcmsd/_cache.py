@@ -196,11 +196,14 @@ def enable_compilation_cache(
             cache_programs_with_callbacks()
         return Path(already)
     try:
-        directory = compilation_cache_dir() if path is None else _expanded(path, "path")
-        if directory is not None and path is None and os.environ.get(ENV) is None:
+        if path is not None:
+            directory = _expanded(path, "path")
+        elif os.environ.get(ENV) is not None:
+            directory = compilation_cache_dir()  # (None: "off")
+        else:
             # The default is made under the home directory (or XDG_CACHE_HOME's
             # folder) only where that exists: a HOME pointing nowhere is not created.
-            _, anchor, what = _default_cache_dir()
+            directory, anchor, what = _default_cache_dir()
             if not anchor.is_dir():
                 raise ValueError(f"{what} {anchor} does not exist")
     except ValueError as e:

@@ -4,8 +4,9 @@ Dimension names: ``n`` state dimension (4 for the CMSD), ``m`` input dimension (
 ``N`` number of samples, ``T`` number of output times, ``*batch`` leading batch axes.
 
 Also the checks of the values of these types (`checked`, `positive_finite`,
-`all_finite`, `increasing_times`), so that every module rejects a bad value the same
-way.
+`sample_time`, `all_finite`, `increasing_times`, `nonnegative_finite`,
+`escape_radius_checked`, and `check_fits` for sizes), so that every module rejects a
+bad value the same way.
 """
 
 import math

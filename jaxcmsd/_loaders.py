@@ -53,9 +53,7 @@ _NAMES_SHOWN = 20
 def _names(names, quoted: bool = True) -> str:
     """The column names for a message: at most `_NAMES_SHOWN` of them, each shortened
     (a header may hold a million names, or one of megabytes), quoted or not."""
-    shown = ", ".join(
-        excerpt(n) if quoted else excerpt(n)[1:-1] for n in list(names)[:_NAMES_SHOWN]
-    )
+    shown = ", ".join(excerpt(n, quoted=quoted) for n in list(names)[:_NAMES_SHOWN])
     if len(names) > _NAMES_SHOWN:
         shown += f", ... ({len(names):,} in all)"
     return shown

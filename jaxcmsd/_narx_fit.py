@@ -388,15 +388,7 @@ def frols(
             "the data"
         )
     best = int(np.nanargmin(values)) + 1
-    if best >= n:
-        warnings.warn(
-            f"frols: {best} terms chosen but only {n} equations (the samples after "
-            f"max_lag = {structure.max_lag}): the model interpolates the estimation "
-            "data, so its near-perfect one-step fit says nothing about it; lower "
-            "max_terms, use criterion='validation', or more data",
-            UserWarning,
-            stacklevel=2,
-        )
+    _warn_if_undetermined("frols", best, n, structure.max_lag)
     chosen = structure.select(order[:best])
     model = NARXModel(chosen, jnp.asarray(thetas[best - 1], phi.dtype))
     return FROLSResult(

@@ -35,6 +35,7 @@ from jax import lax
 
 from . import _status as st
 from ._custom_types import (
+    escape_radius_checked,
     increasing_times,
     is_concrete,
     nonnegative_finite,
@@ -232,15 +233,20 @@ def resolve_integrator(integrator, **overrides) -> Integrator:
         )
     if any(v is not None for v in overrides.values()):
         integrator = integrator.replace(**overrides)
-    if not integrator.escape_radius > 0:
-        raise ValueError(
-            f"escape_radius must be positive, got {integrator.escape_radius!r}"
-        )
-    for name in ("rtol", "atol"):  # (a negative one made the controller accept all)
+    # The shared checks of these settings (a NaN radius would switch the escape check
+    # off, a negative tolerance make the step-size controller accept every step); a
+    # traced one comes back with its `eqx.error_if`, and replaces the setting.
+    checks = (
+        ("escape_radius", lambda v: escape_radius_checked(v, "Integrator")),
+        ("rtol", lambda v: nonnegative_finite(v, "rtol")),
+        ("atol", lambda v: nonnegative_finite(v, "atol")),
+    )
+    checked = {}
+    for name, check in checks:
         value = getattr(integrator, name)
-        if value is not None and is_concrete(value):
-            nonnegative_finite(value, name)
-    return integrator
+        if value is not None and (new := check(value)) is not value:
+            checked[name] = new
+    return integrator.replace(**checked) if checked else integrator
 
 
 def check_system(system, name: str = "system") -> AbstractSystem:

@@ -53,6 +53,7 @@ from ._sweep import (
     concatenated,
     devices_list,
     gathered,
+    per_run,
     require_single_process,
 )
 from .io import atomic_write, load_npz, save_npz
@@ -211,11 +212,12 @@ class _Reduction:
             out.update(self.sketches[name].arrays(f"{name}_"))
         return out
 
-    def problem(self, arrays: dict, meta: dict, n_blocks: int, done) -> str | None:
-        """What is wrong with a record of this reduction after `meta["blocks"]` of
-        `n_blocks` blocks (`done(blocks)` runs), or `None`: the arrays `arrays()`
-        writes, counts that add up (runs per status, the runs summed and counted
-        in each sketch), finite sums."""
+    def problem(self, arrays: dict, meta: dict, n_runs: int, block: int) -> str | None:
+        """What is wrong with a record of this reduction after `meta["blocks"]`
+        blocks of `block` runs of a sweep of `n_runs`, or `None`: the arrays
+        `arrays()` writes, counts that add up (runs per status, the runs summed and
+        counted in each sketch), finite sums."""
+        n_blocks = -(-n_runs // block)
         blocks = meta.get("blocks")
         if set(meta) != {"blocks"} or type(blocks) is not int:
             return f"has metadata {str(meta)[:80]}, not the int blocks"
@@ -236,10 +238,11 @@ class _Reduction:
         if problem is not None:
             return problem
         counts, nonfinite = arrays["counts"], arrays["nonfinite"]
-        if int(arrays["blocks"]) != blocks or int(counts.sum()) != done(blocks):
+        done = min(blocks * block, n_runs)
+        if int(arrays["blocks"]) != blocks or int(counts.sum()) != done:
             return (
                 f"counts {int(counts.sum())} runs in {int(arrays['blocks'])} blocks; "
-                f"{blocks} blocks are {done(blocks)} runs"
+                f"{blocks} blocks are {done} runs"
             )
         ok = int(sum(counts[c] for c in range(16) if not st.run_failed(c)))
         for j, name in enumerate(("cost", "value")):
@@ -416,8 +419,7 @@ def stream_sweep(
         checkpoint = Checkpoint(checkpoint_dir, "stream_sweep", key)
         saved = checkpoint.load("stream")
         if saved is not None:
-            done = lambda blocks: min(blocks * block, n_runs)  # noqa: E731
-            problem = reduction.problem(*saved, n_blocks, done)
+            problem = reduction.problem(*saved, n_runs, block)
             if problem is not None:
                 raise checkpoint.refused("stream", problem)
             reduction.restore(saved[0])
@@ -442,13 +444,7 @@ def stream_sweep(
                               block, n_steps, dt_arr, Q, R, tol, integrator,
                               chunk_size, mesh))  # fmt: skip
         keep = min(block, n_runs - start)
-        part = {
-            "cost": np.asarray(out.cost)[:keep],
-            "status": np.asarray(out.status)[:keep],
-            "final_states": np.asarray(out.final_states)[:keep],
-        }
-        if out.value is not None:
-            part["value"] = np.asarray(out.value)[:keep]
+        part = {k: np.asarray(v)[:keep] for k, v in per_run(out).items()}
         if runs is not None:
             save_npz(runs / f"runs-{b:06d}.npz", {"index": np.array(start), **part},
                      {"fingerprint": key})  # fmt: skip

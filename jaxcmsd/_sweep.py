@@ -214,6 +214,14 @@ def _pad(x0s, p_arr, batched: bool, pad: int):
     return grow(x0s), jax.tree.map(grow, p_arr) if batched else p_arr
 
 
+def per_run(result) -> dict:
+    """The per-run arrays of a `SweepResult` (or of its shapes), by name: `cost`,
+    `status`, `final_states` and, with an objective, `value` (a block's record, a
+    streaming sweep's shard)."""
+    fields = ("cost", "status", "final_states", "value")
+    return {k: getattr(result, k) for k in fields if getattr(result, k) is not None}
+
+
 def concatenated(parts) -> SweepResult:
     """One `SweepResult` from blocks of per-run arrays (dicts with `cost`, `status`,
     `final_states` and, with an objective, `value`), in order."""
@@ -390,16 +398,7 @@ def sweep(
                 checkpoint.require_writable()
                 writing = True
             out = _sweep(*block_args(start))
-            arrays = {
-                k: np.asarray(v)[:runs]
-                for k, v in (
-                    ("cost", out.cost),
-                    ("status", out.status),
-                    ("final_states", out.final_states),
-                    ("value", out.value),
-                )
-                if v is not None
-            }
+            arrays = {k: np.asarray(v)[:runs] for k, v in per_run(out).items()}
             problem = _block_values_problem(arrays)
             if problem is None:
                 checkpoint.save(name, arrays, {"start": start, "runs": runs})
@@ -439,13 +438,7 @@ def _block_problem(arrays, meta, start, runs, expected) -> str | None:
         )
     want = {
         k: jax.ShapeDtypeStruct((runs, *v.shape[1:]), v.dtype)
-        for k, v in (
-            ("cost", expected.cost),
-            ("status", expected.status),
-            ("final_states", expected.final_states),
-            ("value", expected.value),
-        )
-        if v is not None
+        for k, v in per_run(expected).items()
     }
     return mismatch(arrays, want) or _block_values_problem(arrays)
 

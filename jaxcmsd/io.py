@@ -48,6 +48,11 @@ import numpy as np
 
 from ._version import __version__
 
+try:  # the folder locks of `staged_folder`
+    import fcntl
+except ImportError:  # pragma: no cover - not a POSIX system
+    fcntl = None
+
 FORMAT_KEY = "__jaxcmsd__"
 
 #: The suffix of the temporary files of `atomic_write` (``.NAME.XXXXXXXX`` + this).
@@ -80,21 +85,23 @@ DIGITS = re.compile(r"[0-9]+", re.ASCII)
 EXCERPT_CHARS = 80
 
 
-def excerpt(value, limit: int = EXCERPT_CHARS) -> str:
-    """`repr(value)` for an error message, at most about `limit` characters: a longer
-    one shows its start and its end, with its length between, so that a message
-    about a 50 MB cell or a header of a million names stays one readable line.
+def excerpt(value, limit: int = EXCERPT_CHARS, *, quoted: bool = True) -> str:
+    """`repr(value)` (`str(value)` if not `quoted`) for an error message, at most
+    about `limit` characters: a longer one shows its start and its end, with its
+    length between, so that a message about a 50 MB cell or a header of a million
+    names stays one readable line.
 
     **Arguments:** `value`, usually a string from a file or the command line;
-    `limit`, the characters to keep (>= 20).
+    `limit`, the characters to keep (>= 20); `quoted`, whether to quote it.
 
     **Returns:** a string, e.g. ``'1111111111…(20,001 characters)…1111111111x'``.
     """
-    text = repr(value)
+    text = repr(value) if quoted else str(value)
     if len(text) <= limit:
         return text
     keep = max(limit - 30, 10) // 2
-    return f"{text[:keep]}…({len(text) - 2:,} characters)…{text[-keep:]}"
+    length = len(value) if isinstance(value, str) else len(text)
+    return f"{text[:keep]}…({length:,} characters)…{text[-keep:]}"
 
 
 # Signals whose default action ends the process: during a write they first remove
@@ -186,9 +193,7 @@ def _remove_stale_tmp(path: Path) -> None:
 def _in_use(folder: str) -> bool:
     """Whether a staging folder is held by a live run (`staged_folder` holds a
     shared `flock` on it for as long as it runs, however long its work takes)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not a POSIX system: age alone decides
+    if fcntl is None:  # pragma: no cover - not a POSIX system: age alone decides
         return False
     fd = os.open(folder, os.O_RDONLY)
     try:
@@ -387,9 +392,7 @@ def _flock(folder: Path, exclusive: bool):
     """An exclusive or shared `flock` on `folder` for the block (nothing where the
     system has no `flock`). Exclusive: runs moving files into one folder take turns
     (`_move_in`); shared: a live run's staging folder (see `_in_use`)."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not a POSIX system
+    if fcntl is None:  # pragma: no cover - not a POSIX system
         yield
         return
     fd = os.open(folder, os.O_RDONLY)

@@ -143,19 +143,18 @@ def integer(text: str) -> int:
 #: The longest message line the command line prints: a longer one (a value of
 #: megabytes, a header of a million names) keeps its start and its end.
 MESSAGE_CHARS = 1000
-_LONG_WORD = re.compile(r"\S{121,}")
-
-
-def _shortened(match) -> str:
-    word = match.group()
-    return f"{word[:50]}…({len(word):,} characters)…{word[-50:]}"
+#: The longest run of characters without a space that a message shows whole.
+WORD_CHARS = 130
+_LONG_WORD = re.compile(rf"\S{{{WORD_CHARS + 1},}}")
 
 
 def brief(message: str) -> str:
-    """`message` for one line on stderr: every run of more than 120 characters
-    without a space shortened to its start and end (`jaxcmsd.io.excerpt`), and the
-    whole kept to about `MESSAGE_CHARS` characters."""
-    message = _LONG_WORD.sub(_shortened, message)
+    """`message` for one line on stderr: every run of more than `WORD_CHARS`
+    characters without a space shortened to its start and end
+    (`jaxcmsd.io.excerpt`), and the whole kept to about `MESSAGE_CHARS` characters."""
+    message = _LONG_WORD.sub(
+        lambda m: excerpt(m.group(), WORD_CHARS, quoted=False), message
+    )
     if len(message) > MESSAGE_CHARS:
         omitted = len(message) - 800
         message = f"{message[:600]} …({omitted:,} characters)… {message[-200:]}"
@@ -211,7 +210,9 @@ def out_path(path, flag: str = "--out") -> Path:
     return path
 
 
-def _same_file(a: Path, b: Path) -> bool:
+def same_file(a: Path, b: Path) -> bool:
+    """Whether `a` and `b` are one file or folder: the same path, resolved, or (where
+    both exist) `os.path.samefile` (symlinks, hard links, bind mounts)."""
     if os.path.abspath(a) == os.path.abspath(b):
         return True
     # A symlink loop raises (RuntimeError on Python 3.11): then try samefile.
@@ -237,13 +238,13 @@ def paths(inputs: dict, outputs: dict) -> dict:
             continue
         path = out_path(path, flag)
         for in_flag, source in inputs.items():
-            if source is not None and _same_file(path, Path(source)):
+            if source is not None and same_file(path, Path(source)):
                 raise UserError(
                     f"{flag} {path}: is the input {in_flag} {source}; give another "
                     "file name (an input is never overwritten)"
                 )
         for other_flag, other in checked.items():
-            if other is not None and _same_file(path, other):
+            if other is not None and same_file(path, other):
                 raise UserError(
                     f"{flag} {path}: is also {other_flag}; give each output its own "
                     "file name"

@@ -997,13 +997,6 @@ def _limit_steps(steps: int) -> int:
     return _args.limit(steps, _args.MAX_STEPS, f"--steps {steps}")
 
 
-def _resolved(path: Path) -> Path:
-    try:
-        return path.resolve()
-    except (OSError, RuntimeError):  # a symlink loop (RuntimeError on Python 3.11)
-        return path.absolute()
-
-
 def _checkpoint_folder(path, inputs: dict, outputs: dict) -> Path | None:
     """``--checkpoint DIR`` (`sweep`, `tune`) checked before any work, creating
     nothing: not an empty path (which would mean the current folder), none of the
@@ -1013,15 +1006,14 @@ def _checkpoint_folder(path, inputs: dict, outputs: dict) -> Path | None:
     (`jaxcmsd.io.check_folder_writable`). `None` without the option."""
     if path is None:
         return None
-    if path == "":
+    if path == "":  # (as a Path, the current folder)
         raise UserError(
             "--checkpoint '': an empty path; give a folder (. for the current one)"
         )
     path = Path(path)
     flag = f"--checkpoint {path}"
-    folder = _resolved(path)
     for in_flag, source in inputs.items():
-        if source is not None and _resolved(Path(source)) == folder:
+        if source is not None and _args.same_file(path, Path(source)):
             raise UserError(
                 f"{flag}: is the input {in_flag} {source}; give the checkpoint a "
                 "folder of its own"
@@ -1029,12 +1021,12 @@ def _checkpoint_folder(path, inputs: dict, outputs: dict) -> Path | None:
     for out_flag, out in outputs.items():
         if out is None:
             continue
-        if _resolved(out) == folder:
+        if _args.same_file(out, path):
             raise UserError(
                 f"{out_flag} {out}: is the --checkpoint folder; give the checkpoint "
                 "a folder of its own"
             )
-        if folder in _resolved(out).parents:
+        if any(_args.same_file(above, path) for above in out.absolute().parents):
             raise UserError(
                 f"{out_flag} {out}: is inside the --checkpoint folder {path}; write "
                 "it elsewhere (that folder holds the run's records only)"
