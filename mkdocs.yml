@@ -72,6 +72,11 @@ plugins:
           paths: ["."]
           inventories: []
           options:
+            # Constants and fields documented by their source (a string after the
+            # assignment, or a `#:` comment above it), not by their value's type;
+            # overriding methods by the method they override; bases by public paths.
+            extensions:
+              - tools/griffe_docstrings.py:SourceDocstrings
             # The docstrings are Markdown with **Arguments:**/**Returns:**/**Raises:**
             # sections, as equinox's and diffrax's.
             docstring_style: null

@@ -1,6 +1,7 @@
 """The machine a benchmark ran on, for its JSON record (imported by the benchmark
 scripts, which run with this folder on the import path)."""
 
+import datetime
 import os
 import platform
 
@@ -10,9 +11,11 @@ import scipy
 
 
 def machine(load_start, load_end=None, **extra) -> dict:
-    """Python, platform, CPUs, the load average at the start (and end, if given),
-    the versions of JAX, jaxlib, SciPy and NumPy, the JAX device; then `extra`."""
+    """The date (UTC), Python, platform, CPUs, the load average at the start (and
+    end, if given), the versions of JAX, jaxlib, SciPy and NumPy, the JAX device; then
+    `extra`."""
     out = {
+        "date": datetime.datetime.now(datetime.UTC).date().isoformat(),
         "python": platform.python_version(),
         "platform": platform.platform(),
         "processor": platform.processor(),

@@ -129,6 +129,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args()
+    load_start = os.getloadavg()
     py_spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
     if not Path(py_spy).exists():
         sys.exit("reproduce_profile.py needs py-spy: pip install py-spy")
@@ -164,6 +165,9 @@ def main():
     for k, v in bounds.items():
         print(f"{k}: {v:.3f}")
     if args.json:
+        from _machine import machine  # beside this script; imports jax and scipy
+
+        result["machine"] = machine(load_start, os.getloadavg())
         args.json.write_text(json.dumps(result, indent=1) + "\n")
 
 

@@ -13,7 +13,7 @@ jaxcmsd (the recipe; float64):
 2. candidates: every monomial of degree <= 3 of y[k-1..k-4], u[k..k-6] of degree
    <= 2 in the inputs (280 terms; `--max-input-degree 3` gives all 364 cubic ones;
    the limit was chosen after comparing both on the test at 5, 6 and 7 input lags,
-   see the README);
+   see benchmarks/README.md);
 3. FROLS (error-reduction ratio; in the Gram domain, `method="gram"`, which ranks as
    modified Gram-Schmidt does here) on the one-step regression, the first 100 terms
    (`--terms`; on the 364 candidates AIC and BIC kept 270 and more);
@@ -56,6 +56,7 @@ with optional `--save-model FILE`, `--json out.json`, `--no-peer`, `--no-greybox
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -67,6 +68,7 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+from _machine import machine
 
 import jaxcmsd as jc
 
@@ -401,6 +403,7 @@ def main():
         "--no-greybox", action="store_true", help="skip the Duffing fit"
     )
     args = parser.parse_args()
+    load_start = os.getloadavg()
     if not args.data.is_file():
         parser.error(f"--data: no such file {args.data}")
     u, y = load(args.data)
@@ -523,6 +526,7 @@ def main():
     )
     print("selected terms:", ", ".join(ours["selected"]))
     if args.json:
+        results["machine"] = machine(load_start, os.getloadavg())
         args.json.write_text(json.dumps(results, indent=2) + "\n")
 
 

@@ -15,7 +15,7 @@ At each sample ``k`` the controller, given the state ``x_k``:
    stabilising for the estimate, is not used: the gain in use is kept and the
    redesign counted in `AdaptiveState.rejected`. (No fallback to a full doubling
    solve from scratch: under `vmap` it would run for every member at every redesign,
-   and it tripled the loop's time in a measurement. A rejected redesign is retried
+   a large part of the loop's time. A rejected redesign is retried
    at the next one, with more data);
 3. applies ``u_k = sat(-K x_k + d_k)``, with ``d_k`` the dither.
 
@@ -52,12 +52,9 @@ from ._weights import check_weight, weight_is_bad
 def _stein(ac, w, doublings: int):
     """``P = A_c^T P A_c + W`` by Smith's doubling, ``P <- P + F^T P F``,
     ``F <- F^2`` from ``(W, A_c)``: ``2^doublings`` terms of the series (small
-    products that XLA fuses; under `vmap` far cheaper than an ``n^2`` Kronecker LU,
-    measured). The doublings are a `lax.scan`, not a Python loop: the same run time
-    and results as the unrolled loop, and a much smaller program to trace and
-    compile (measured 2026-12-24 against the unrolled loop: `benchmarks/adaptive.py`
-    took the same time with the same costs, the gradient test of `newton_dare`
-    21 s -> 5 s).
+    products that XLA fuses; under `vmap` far cheaper than an ``n^2`` Kronecker LU).
+    The doublings are a `lax.scan`, not a Python loop: the same run time and results
+    as the unrolled loop, and a much smaller program to trace and compile.
 
     Also returns whether ``A_c`` is certainly stable: ``|A_c^(2^doublings)|_F < 1``
     implies ``rho(A_c) < 1`` (the Frobenius norm bounds the spectral radius), and no
@@ -165,7 +162,25 @@ def _bad_dither(d):
 
 class AdaptiveState(eqx.Module):
     """The adaptive law's memory: the RLS state, the gain in use, the last regressor
-    ``[x; u]``, and counters of frozen updates and rejected redesigns."""
+    ``[x; u]``, and counters of frozen updates and rejected redesigns.
+
+    [`jaxcmsd.AdaptiveLQR`][]'s `init` makes it and its `step` carries it; a run
+    returns the final one as `Rollout.controller_state` (with a leading batch axis
+    on every array for a batch of runs), and `AdaptiveLQR.model(state)` reads the
+    estimate ``(A, B)`` from it.
+
+    **Fields** (``n`` states, ``m`` inputs):
+
+    - `rls`: the [`jaxcmsd.RLSState`][] of the estimate of
+      ``theta = [A^T; B^T]``, ``p = n + m`` regressors and ``q = n`` outputs.
+    - `gain`: the gain in use, `(m, n)` (`gain0` until a redesign is accepted).
+    - `last_regressor`: ``psi = [x; u]`` of the last sample, `(n + m,)` (zeros
+      before the first), which the next sample's update absorbs.
+    - `frozen`: how many samples' updates the condition monitor froze
+      (``|psi|_2 < min_excitation``), an `int32` scalar.
+    - `rejected`: how many redesigns were not finite or not certainly stabilising
+      for the estimate (the gain in use was kept), an `int32` scalar.
+    """
 
     rls: object
     gain: jax.Array
@@ -175,7 +190,17 @@ class AdaptiveState(eqx.Module):
 
 
 class AdaptiveLQR(AbstractDynamicController):
-    """A self-tuning LQR (module docstring).
+    """A self-tuning LQR: a controller that identifies and redesigns inside the
+    closed loop. At each sample it absorbs the last sample into a recursive
+    least-squares estimate of ``x+ = A x + B u`` (`jaxcmsd.RecursiveLeastSquares`);
+    every `redesign_every` samples it redesigns its gain by `newton_steps` Newton
+    (Hewer) steps of the DARE from the gain in use ([`jaxcmsd.newton_dare`][]),
+    keeping the old gain when the result is not finite or not certainly stabilising
+    for the estimate; and it applies ``u = sat(-K x + d)`` with a dither ``d``. A
+    condition monitor freezes the update while the regressor is below
+    `min_excitation`. All of it is plain JAX in the rollout's scan (jit-, vmap- and
+    grad-able). The guide: [output feedback and adaptive
+    control](../guides/output-feedback.md).
 
     **Fields:**
 
@@ -210,6 +235,27 @@ class AdaptiveLQR(AbstractDynamicController):
     every scenario, so every run has the same dither sequence (the scenarios differ
     in their initial states and plants); for independent dithers, `vmap` over
     controllers built with different keys.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing, Switched
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)  # the prior model
+    K0 = jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))[0]
+    adaptive = jc.AdaptiveLQR.from_model(A, B, K0, jnp.eye(2), 0.1 * jnp.eye(1),
+                                         forgetting=0.99, dither=0.05,
+                                         key=jax.random.key(0), redesign_every=20)
+    heavier = jc.replace_params(system, {"m": 2.0})
+    changing = Switched(system, heavier, 5.0)  # the mass doubles at t = 5 s
+    x0 = jnp.array([1.0, 0.0])
+    run = jc.rollout_plant(changing, adaptive, x0, 400, dt, tol=0.05)
+    print(jc.status_name(run.status), run.records.shape)  # gains in use: (400, 1, 2)
+    ```
     """
 
     theta0: jax.Array

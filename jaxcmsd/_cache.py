@@ -1,11 +1,11 @@
 """JAX's persistent compilation cache for jaxcmsd's applications.
 
-Tracing and compiling are a large part of a short jaxcmsd run (about half of
-``jaxcmsd reproduce``'s time on a 2-core machine): the same programs are compiled
-again in every new process. JAX can keep compiled programs on disk and reuse them
-across processes; `enable_compilation_cache` switches that on for the command line
-(the `jaxcmsd` console script calls it) or for a user's own script. The library
-itself never changes JAX's configuration: importing jaxcmsd enables nothing.
+Tracing and compiling are a large part of a short jaxcmsd run: the same programs
+are compiled again in every new process. JAX can keep compiled programs on disk and
+reuse them across processes; `enable_compilation_cache` switches that on for the
+command line (the `jaxcmsd` console script calls it) or for a user's own script.
+The library itself never changes JAX's configuration: importing jaxcmsd enables
+nothing.
 
 **Where.** ``$JAXCMSD_CACHE_DIR`` if set; else ``$XDG_CACHE_HOME/jaxcmsd/jax`` (by
 default ``~/.cache/jaxcmsd/jax``). ``JAXCMSD_CACHE_DIR=off`` (or ``0``, ``none``,
@@ -21,29 +21,26 @@ jaxlib versions, the backend and the compile options, so a stale entry is never
 reused; a cache JAX cannot read is a warning and a recompile, never a wrong result.
 
 **Programs with host callbacks are cached too.** Every `eqx.error_if` (jaxcmsd's
-run-time checks, and diffrax's and optimistix's) is a host callback, and JAX
-itself never stores a program that has one: the callbacks are Python functions,
-which it cannot serialise (``jax/_src/compiler.py::_cache_write``). Left at that,
-none of jaxcmsd's large programs was ever cached (a warm ``jaxcmsd reproduce`` took
-88 % of a cold one). A compiled program refers to its callbacks only by their index
-in the list that the lowering makes, and jaxlib's ``deserialize_executable`` takes
-that list (``host_callbacks=``), so `enable_compilation_cache` also stores such
-programs and, on a hit, loads them with the callbacks of this run's own lowering of
-the same program: the same functions, in the same order, with this run's error
-messages. These entries are stored under their JAX key with a suffix
-(``-jaxcmsd-callbacks``), so that a process using JAX's cache directly on the same
-directory never finds them (it could not supply the callbacks). This relies on
-three private JAX functions; `enable_compilation_cache` checks their signatures
-and, if JAX has changed them, leaves JAX's own behaviour (callbacks uncached) in
-place with a warning. ``JAXCMSD_CACHE_CALLBACKS=off`` turns just this part off.
+run-time checks, and diffrax's and optimistix's) is a host callback, and JAX itself
+never stores a program that has one: the callbacks are Python functions, which it cannot
+serialise (``jax/_src/compiler.py::_cache_write``). Left at that, none of jaxcmsd's
+large programs was ever cached. A compiled program refers to its callbacks only by their
+index in the list that the lowering makes, and jaxlib's ``deserialize_executable`` takes
+that list (``host_callbacks=``), so `enable_compilation_cache` also stores such programs
+and, on a hit, loads them with the callbacks of this run's own lowering of the same
+program: the same functions, in the same order, with this run's error messages. These
+entries are stored under their JAX key with a suffix (``-jaxcmsd-callbacks``), so that a
+process using JAX's cache directly on the same directory never finds them (it could not
+supply the callbacks). This relies on three private JAX functions;
+`enable_compilation_cache` checks their signatures and, if JAX has changed them, leaves
+JAX's own behaviour (callbacks uncached) in place with a warning.
+``JAXCMSD_CACHE_CALLBACKS=off`` turns just this part off.
 
 **Compiling faster on a CPU** (`faster_cpu_compiles`). Most of what is left of a
 cold run's compile time is XLA's CPU code generation. Its newer fusion emitters
-(jaxlib 0.10's default) take about 40 % longer to compile jaxcmsd's programs than
-the classic ones, and no run measured was slower with the classic ones;
-``--xla_cpu_use_fusion_emitters=false`` selects them. Measured on a
-2-core machine (README, "Faster CPU compiles"): a cold ``jaxcmsd reproduce`` 98 s
--> 82 s, the gray-box and tuning tests 246 s -> 187 s; the reports agree to 1e-8.
+(jaxlib 0.10's default) take longer to compile jaxcmsd's programs than the classic
+ones, which run them no slower; ``--xla_cpu_use_fusion_emitters=false`` selects the
+classic ones (benchmarks/README.md has the timings; the reports agree to rounding).
 The flag is CPU-only (GPU code generation is untouched) and must be in
 ``XLA_FLAGS`` before JAX starts its backends, so `faster_cpu_compiles` is an
 explicit call for the start of a program, as the `jaxcmsd` console script and the
@@ -77,10 +74,13 @@ _FAST_COMPILE_JAXLIB = {"0.10"}
 
 def faster_cpu_compiles() -> tuple[str, ...]:
     """Make XLA's CPU compiler faster for the rest of this process, by adding
-    `FAST_CPU_COMPILE_FLAGS` to ``XLA_FLAGS`` (see the module docstring: about 40 %
-    less backend compile time, no slower programs). Call it at the start of a
-    program, before JAX computes anything; `jax_enable_x64` and every other setting
-    are left alone. Child processes inherit the flags through the environment.
+    `FAST_CPU_COMPILE_FLAGS` to ``XLA_FLAGS``: XLA's classic CPU code generation,
+    which compiles jaxcmsd's programs in less time than the newer fusion emitters
+    (jaxlib 0.10's default) and runs them no slower (why, and when to use it:
+    [precision, compilation and speed](../guides/precision-and-speed.md)). Call it
+    at the start of a program, before JAX computes anything; `jax_enable_x64` and
+    every other setting are left alone. Child processes inherit the flags through
+    the environment.
 
     **Returns:** the flags added: none when ``JAXCMSD_FAST_COMPILE`` is off, when
     ``XLA_FLAGS`` already sets them (the caller's choice wins), on a jaxlib release
@@ -145,8 +145,16 @@ def compilation_cache_dir() -> Path | None:
     """The directory `enable_compilation_cache` would use (from the environment), or
     `None` when ``JAXCMSD_CACHE_DIR`` disables the cache.
 
+    **Returns:** a `Path`: ``$JAXCMSD_CACHE_DIR`` (with ``~`` expanded) if set,
+    else ``$XDG_CACHE_HOME/jaxcmsd/jax`` for an absolute ``XDG_CACHE_HOME``, else
+    ``~/.cache/jaxcmsd/jax``; or `None` for ``JAXCMSD_CACHE_DIR=off`` (or ``0``,
+    ``none``, ``false``, ``no``, empty). It only reads the environment: the
+    directory is neither created nor checked, and a cache directory already given
+    to JAX (which `enable_compilation_cache` would keep) is not consulted.
+
     **Raises:** `ValueError` when the environment names a directory that cannot be
-    spelled out (``JAXCMSD_CACHE_DIR=~nouser/x``, or no home directory)."""
+    spelled out (``JAXCMSD_CACHE_DIR=~nouser/x``, no home directory, or a ``HOME``
+    that is not an absolute path)."""
     value = os.environ.get(ENV)
     if value is not None:
         if value.strip().lower() in _OFF:
@@ -162,7 +170,21 @@ def enable_compilation_cache(
     min_compile_seconds=0.1,
     callbacks: bool | None = None,
 ) -> Path | None:
-    """Switch on JAX's persistent compilation cache (see the module docstring).
+    """Switch on JAX's persistent compilation cache, so that a new process reuses the
+    programs an earlier one compiled: in ``$JAXCMSD_CACHE_DIR`` (``off`` disables
+    it), else ``$XDG_CACHE_HOME/jaxcmsd/jax`` (by default ``~/.cache/jaxcmsd/jax``).
+    Safe to share between processes (a size limit and a file lock), and it also
+    stores programs with host callbacks (`eqx.error_if`), which JAX alone never
+    caches. The details: [precision, compilation and
+    speed](../guides/precision-and-speed.md).
+
+    The library never calls it on import; the `jaxcmsd` command does.
+
+    ```python
+    import jaxcmsd as jc
+
+    jc.enable_compilation_cache()  # at the start of a script, before compiling
+    ```
 
     **Arguments:**
 
@@ -171,9 +193,10 @@ def enable_compilation_cache(
     - `max_bytes`: the cache's size limit (least recently used entries are evicted;
       the limit also turns on the file lock that makes sharing safe).
     - `min_compile_seconds`: programs that compile faster than this are not stored
-      (JAX's default is 1 s; most of jaxcmsd's programs take 0.1-1 s).
-    - `callbacks`: also cache programs with host callbacks (see the module
-      docstring); default on, unless ``JAXCMSD_CACHE_CALLBACKS`` is off.
+      (JAX's default is 1 s, which would leave out most of jaxcmsd's programs).
+    - `callbacks`: also cache programs with host callbacks (`eqx.error_if`'s; see
+      `cache_programs_with_callbacks`); default on, unless
+      ``JAXCMSD_CACHE_CALLBACKS`` is off.
 
     **Returns:** the directory in use, or `None` if the cache is off: disabled by
     the environment, or its directory cannot be created or written (then a warning
@@ -291,7 +314,16 @@ def _as_written_for(compiler, cc) -> bool:
 
 def compilation_cache_callbacks() -> bool:
     """Whether this process's persistent cache stores programs with host callbacks
-    (`enable_compilation_cache` has turned that on)."""
+    (`enable_compilation_cache` has turned that on).
+
+    **Returns:** `True` once [`jaxcmsd.cache_programs_with_callbacks`][] has taken
+    effect in this process (`enable_compilation_cache` calls it when it switches
+    the cache on or finds it on, unless ``JAXCMSD_CACHE_CALLBACKS`` is off or
+    `callbacks=False`), else `False`: never turned on, or this JAX is not the one
+    it was written for. It says nothing of
+    whether a cache directory is in use (`jax.config.jax_compilation_cache_dir`
+    says that). Never raises.
+    """
     try:
         from jax._src import compiler
     except ImportError:  # pragma: no cover - JAX's internals moved
@@ -300,8 +332,13 @@ def compilation_cache_callbacks() -> bool:
 
 
 def cache_programs_with_callbacks() -> bool:
-    """Let JAX's persistent cache store and load programs with host callbacks (see
-    the module docstring). Idempotent; `enable_compilation_cache` calls it.
+    """Let JAX's persistent cache store and load programs with host callbacks (every
+    `eqx.error_if` is one). JAX itself never stores such a program, since it cannot
+    serialise the Python callbacks; this stores them under a key of their own
+    (suffix ``-jaxcmsd-callbacks``) and, on a hit, loads them with the callbacks of
+    this run's own lowering of the same program. It relies on private JAX functions,
+    whose signatures it checks first. Idempotent; `enable_compilation_cache` calls
+    it.
 
     **Returns:** whether it is in effect: `False`, with a warning, if JAX's private
     functions it wraps are missing or have other signatures than the ones it was

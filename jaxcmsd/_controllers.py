@@ -100,22 +100,43 @@ class PolynomialController(eqx.Module):
 class AbstractDynamicController(eqx.Module):
     """A feedback law with memory: an observer's estimate, an adaptive law's model.
 
-    The sampled-data loops (`jaxcmsd.rollout_plant`, and so `closed_loop_runs`,
-    `sweep`, `region_of_attraction`) call `init(x0.dtype)` once, then at each sample
-    `step(k, x_k, state)`, and hold the input it returns over the interval. The
-    controller is given the plant's true state ``x_k`` and decides itself what it
-    sees of it (its sensor: `jaxcmsd.OutputFeedback` measures ``C x + v``; an
-    adaptive state-feedback law sees ``x``).
+    The sampled-data loops ([`jaxcmsd.rollout_plant`][], and so
+    [`jaxcmsd.closed_loop_runs`][], [`jaxcmsd.sweep`][],
+    [`jaxcmsd.region_of_attraction`][]) call `init(dtype)` once, with the run's
+    floating dtype (that of `x0` and `dt`), then at each sample
+    `step(k, x_k, state)`, and hold the input it returns over the interval.
+    The controller is given the plant's true state ``x_k`` and decides itself what it
+    sees of it (its sensor: [`jaxcmsd.OutputFeedback`][] measures ``C x + v``; an
+    adaptive state-feedback law, [`jaxcmsd.AdaptiveLQR`][], sees ``x``). It runs on
+    true plants only: [`jaxcmsd.rollout_model`][] refuses it. How to write one:
+    [extending jaxcmsd](../guides/extending.md#a-new-controller).
 
-    Subclasses define:
+    **Fields** (abstract; a subclass gives them as class attributes, static fields
+    or properties):
 
-    - `n_inputs` (the size of ``u``) and `n_states` (of the plant's state it reads);
-    - `init(dtype) -> state`, a pytree of arrays;
+    - `n_states`: the size of the plant's state it reads, a Python int.
+    - `n_inputs`: the size of ``u``, a Python int.
+
+    **Subclasses define:**
+
+    - `init(dtype) -> state`: its state before the first sample, a pytree of arrays.
     - `step(k, x, state) -> (u, new_state, record)`: `k` the sample index (an
-      `int32` scalar), `x` `(n_states,)`; `u` `(n_inputs,)`; `record` a small pytree
-      stacked over the run into `Rollout.records` (e.g. the estimate).
+      `int32` scalar), `x` `(n_states,)`; `u` `(n_inputs,)`; `new_state` of the
+      structure, shapes and dtypes that `init` gives (it is the carry of the loop's
+      `lax.scan`); `record` a small pytree stacked over the run into
+      `Rollout.records` (e.g. the estimate), with `Rollout.controller_state` the
+      final state.
+    - optionally `design_status()`: the status its loops start from, an `int32`
+      scalar; the default is `SUCCESS`. A controller whose design can fail returns
+      `DESIGN_FAILED` there, so that its runs are not made and report that status.
 
     A failed run (escape, non-finite input) holds the controller's state from then on.
+
+    **Raises:** nothing itself; the loops that run it raise `ValueError` at trace
+    time when its `n_states` and `n_inputs` do not match the plant's, when `step`
+    cannot be evaluated on a state or gives a `u` not of shape `(n_inputs,)`, or
+    (naming the class) when `step` returns a state whose structure, shapes or
+    dtypes differ from `init`'s.
     """
 
     n_states: eqx.AbstractVar[int]

@@ -393,7 +393,8 @@ def solve_dare(
     differentiation (a Stein equation in ``A - B K``), so `jax.grad` never unrolls
     the iteration. jit-, vmap- and grad-able; float32 and float64 (the inputs' dtype
     is kept). No LAPACK call is made (see
-    `jaxcmsd._linalg`), so it is safe to `vmap` on CPU.
+    [precision, compilation and speed](../guides/precision-and-speed.md)), so it is
+    safe to `vmap` on CPU.
 
     **Arguments:**
 
@@ -443,6 +444,19 @@ def solve_dare(
 
     Symmetry is tested to ``sqrt(eps)`` relative, and only the symmetric parts of
     `Q` and `R` are used.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+
+    A = jnp.array([[1.0, 0.1], [0.0, 1.0]])  # a double integrator, dt = 0.1
+    B = jnp.array([[0.005], [0.1]])
+    X = jc.solve_dare(A, B, jnp.eye(2), jnp.eye(1))  # raises if there is no solution
+    X, ok = jc.solve_dare(A, B, jnp.eye(2), jnp.eye(1), return_status=True)  # flags it
+    print(X, ok)
+    ```
     """
     if int(max_steps) < 1:
         raise ValueError(f"solve_dare: max_steps must be >= 1, got {max_steps}")

@@ -28,7 +28,26 @@ class LQRDesign(eqx.Module):
     - `u_max`: input saturation of the controller (`None`, a scalar or `(m,)`).
 
     Call it with `Q` `(n, n)` and `R` `(m, m)` (or use `from_weights`) to get a
-    [`jaxcmsd.PolynomialController`][].
+    [`jaxcmsd.PolynomialController`][]; the call is differentiable in `Q` and `R`
+    (what [`jaxcmsd.tune_qr`][] uses).
+
+    **Raises:** `ValueError` for a `model` that is not a `PolynomialModel`, a
+    `degree` that is not an integer `>= 1`, or a `u_max` of the wrong shape or not
+    positive.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.paper import table3_matrices
+
+    A1, A2, B0 = table3_matrices()  # the paper's identified model, Table III
+    model = jc.PolynomialModel(A=(A1, A2), B=(B0,))
+    design = jc.LQRDesign(model, degree=2, u_max=5.0)
+    controller = design(jnp.eye(4), 0.01 * jnp.eye(2))  # K1 (DLQR) + K2 (eq. (20))
+    print(controller(jnp.array([0.5, 0.0, -0.5, 0.0])))
+    ```
     """
 
     model: PolynomialModel

@@ -52,6 +52,8 @@ class RegressorDiagnostics:
         return self.rank == self.n_columns
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "n_columns": self.n_columns,
             "rank": self.rank,

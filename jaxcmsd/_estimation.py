@@ -64,6 +64,18 @@ def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False,
     ``y[k] = C x[k] + v[k]``, ``cov(w) = QN``, ``cov(v) = RN``, as python-control's
     `dlqe`: the DARE's dual, ``(L^T, P) = dlqr(A^T, C^T, G QN G^T, RN)``.
 
+    **Arguments:**
+
+    - `A`: state matrix, `(n, n)`.
+    - `G`: noise input matrix, `(n, p)` (or `(n,)` for one noise input).
+    - `C`: output matrix, `(q, n)` (or `(n,)` for one output).
+    - `QN`: process noise covariance ``cov(w)``, `(p, p)` (a scalar for one noise
+      input).
+    - `RN`: measurement noise covariance ``cov(v)``, `(q, q)` (a scalar for one
+      output).
+    - `throw`, `return_status`, `max_steps`: as for [`jaxcmsd.dlqr`][] (`throw`
+      defaults to `None`, meaning `not return_status`; `max_steps` >= 1).
+
     **Returns:** `(L, P, E)`: the gain `L` `(n, q)` of the estimator
     ``xhat[k+1] = A xhat[k] + B u[k] + L (y[k] - C xhat[k])``, the steady-state
     prediction error covariance `P` `(n, n)`, and the eigenvalues `E` of ``A - L C``
@@ -149,8 +161,20 @@ def _noise_code(qn, rn):
 
 
 def ctrb(A, B):
-    """The controllability matrix ``[B, A B, ..., A^(n-1) B]`` `(n, n m)`, as
-    python-control's `ctrb`."""
+    """The controllability matrix ``[B, A B, ..., A^(n-1) B]`` `(n, n m)` of `A`
+    `(n, n)` and `B` `(n, m)`, as python-control's `ctrb`.
+
+    **Arguments:**
+
+    - `A`: `(n, n)`.
+    - `B`: `(n, m)`, or `(n,)` for one input.
+
+    **Returns:** shape `(n, n m)`, in the floating dtype of the inputs (JAX's
+    default float for integer ones). jit-, vmap- and grad-able.
+
+    **Raises:** `ValueError` for an `A` that is not square, a `B` that does not fit
+    it, or complex inputs.
+    """
     a = _square(A, "ctrb")
     b = jnp.asarray(B)
     b = b.reshape(-1, 1) if b.ndim == 1 else b
@@ -165,8 +189,21 @@ def ctrb(A, B):
 
 
 def obsv(A, C):
-    """The observability matrix ``[C; C A; ...; C A^(n-1)]`` `(n q, n)`, as
-    python-control's `obsv`."""
+    """The observability matrix ``[C; C A; ...; C A^(n-1)]`` `(n q, n)` of `A`
+    `(n, n)` and `C` `(q, n)`, as python-control's `obsv`: the transpose of
+    ``ctrb(A^T, C^T)``.
+
+    **Arguments:**
+
+    - `A`: `(n, n)`.
+    - `C`: `(q, n)`, or `(n,)` for one output.
+
+    **Returns:** shape `(n q, n)`, in the floating dtype of the inputs (JAX's
+    default float for integer ones). jit-, vmap- and grad-able.
+
+    **Raises:** `ValueError` for an `A` that is not square, a `C` that does not fit
+    it, or complex inputs.
+    """
     a = _square(A, "obsv")
     c = jnp.asarray(C)
     c = c.reshape(1, -1) if c.ndim == 1 else c
@@ -186,13 +223,42 @@ def _rank(m, tol):
 
 def is_controllable(A, B, tol=None) -> bool:
     """Whether ``rank ctrb(A, B) = n`` (singular values above `tol`, default
-    ``s_max max(shape) eps`` as `numpy.linalg.matrix_rank`). Eager."""
+    ``s_max max(shape) eps`` as `numpy.linalg.matrix_rank`). Eager.
+
+    **Arguments:**
+
+    - `A`: `(n, n)`; `B`: `(n, m)`, or `(n,)` for one input (as
+      [`jaxcmsd.ctrb`][]).
+    - `tol`: the singular-value threshold, an absolute float; `None` (default) for
+      ``s_max max(n, n m) eps``, with ``eps`` that of the inputs' dtype (so
+      float32 inputs get a larger threshold).
+
+    **Returns:** a Python `bool`. The singular values are computed by NumPy, in
+    float64, on concrete arrays: it cannot be called under `jit` or `vmap`.
+
+    **Raises:** `ValueError` as [`jaxcmsd.ctrb`][];
+    `jax.errors.TracerArrayConversionError` for traced inputs.
+    """
     m = ctrb(A, B)
     return _rank(m, tol) == m.shape[0]
 
 
 def is_observable(A, C, tol=None) -> bool:
-    """Whether ``rank obsv(A, C) = n`` (as `is_controllable`). Eager."""
+    """Whether ``rank obsv(A, C) = n`` (as `is_controllable`). Eager.
+
+    **Arguments:**
+
+    - `A`: `(n, n)`; `C`: `(q, n)`, or `(n,)` for one output (as
+      [`jaxcmsd.obsv`][]).
+    - `tol`: as for [`jaxcmsd.is_controllable`][] (default
+      ``s_max max(n q, n) eps``).
+
+    **Returns:** a Python `bool` (eager, as `is_controllable`: not under `jit` or
+    `vmap`).
+
+    **Raises:** `ValueError` as [`jaxcmsd.obsv`][];
+    `jax.errors.TracerArrayConversionError` for traced inputs.
+    """
     m = obsv(A, C)
     return _rank(m, tol) == m.shape[1]
 
@@ -309,7 +375,12 @@ def care(A, B, Q, R, S=None, *, iterations: int = 60, throw=None,
          return_status=False):  # fmt: skip
     """The stabilising solution of the continuous-time algebraic Riccati equation
     ``A^T X + X A - (X B + S) R^-1 (B^T X + S^T) + Q = 0``, as python-control's
-    `care` (see the module docstring for the method).
+    `care`. It is solved by the matrix sign function of the Hamiltonian (Roberts
+    1971; Byers 1987), a scaled Newton iteration of `iterations` steps made of matrix
+    products and LU solves only (no LAPACK: it vmaps on CPU), differentiable by
+    reverse and forward mode through the iterations. A solve whose residual is not
+    small (no stabilising solution) is an error, or a flag with
+    ``return_status=True``.
 
     **Returns:** `(X, L, G)`: the solution `X` `(n, n)`, the closed-loop
     eigenvalues `L` of ``A - B G`` (complex; no gradient) and the gain

@@ -190,7 +190,12 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
 def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanResult:
     """The time-varying Kalman filter of ``x[k+1] = A x[k] + B u[k] + w[k]``,
     ``y[k] = C x[k] + v[k]`` (``cov w = QN`` on the state, ``cov v = RN``), from the
-    prior ``x0``, ``P0`` (see the module docstring).
+    prior ``x0``, ``P0``: one `lax.scan` (jit-, vmap- and grad-able) that predicts,
+    then corrects with the measurement of the new sample (Joseph form, so ``P`` stays
+    symmetric and positive semi-definite in float32 too). A step whose innovation
+    covariance is not positive definite flags the run's `status` and holds the
+    estimate, so no NaN is returned. The guide: [output feedback and adaptive
+    control](../guides/output-feedback.md).
 
     **Arguments:** `A` `(n, n)`, `B` `(n, m)`, `C` `(q, n)`, `QN` `(n, n)`, `RN`
     `(q, q)`; `outputs` `(N, q)`: ``y[1] .. y[N]``; `inputs` `(N, m)`:
@@ -202,8 +207,26 @@ def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanRes
     **Raises:** `ValueError` at trace time for shapes that do not fit, and for a
     concrete `QN`, `RN` or `P0` that is not finite, symmetric and positive
     semi-definite or a concrete `x0`, `inputs` or `outputs` that is not finite
-    (naming it and the value; traced ones flag the status, see the module
-    docstring).
+    (naming it and the value). A traced `QN`, `RN`, `P0` or `x0` that is not valid
+    fails the whole run (status `NONFINITE`, finite placeholders); a non-finite traced
+    input or measurement fails its own step (the estimate before it is held).
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+
+    A = jnp.array([[1.0, 0.1], [0.0, 1.0]])  # position and velocity, dt = 0.1
+    B = jnp.array([[0.005], [0.1]])
+    C = jnp.array([[1.0, 0.0]])  # the position is measured
+    x = jnp.stack([jnp.arange(51) * 0.1, jnp.ones(51)], axis=1)  # a constant velocity
+    y = x[1:, :1] + 0.05 * jax.random.normal(jax.random.key(0), (50, 1))
+    result = jc.kalman_filter(A, B, C, 1e-4 * jnp.eye(2), 0.05**2 * jnp.eye(1), y,
+                              x0=jnp.zeros(2), P0=jnp.eye(2))
+    print(result.states[-1], jc.status_name(result.status))  # about (5, 1)
+    ```
     """
     a = jnp.asarray(A)
     if a.ndim != 2 or a.shape[0] != a.shape[1]:
@@ -268,8 +291,12 @@ def extended_kalman_filter(
     integrator: Integrator | None = None,
 ) -> KalmanResult:
     """The extended Kalman filter of `system` sampled every `dt` with its input held
-    (zero-order hold), measured by ``y[k] = measure(x[k]) + v[k]`` (see the module
-    docstring).
+    (zero-order hold), measured by ``y[k] = measure(x[k]) + v[k]``. Each step predicts
+    through one sample interval of the plant's integration, linearised by
+    `jax.jacfwd` (``F = df/dx``, ``H = dh/dx``), then corrects as
+    [`jaxcmsd.kalman_filter`][] does; a failed plant interval flags the run's status
+    and holds the estimate. The guide: [output feedback and adaptive
+    control](../guides/output-feedback.md).
 
     **Arguments:**
 

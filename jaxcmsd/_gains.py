@@ -95,7 +95,11 @@ def _input_pinv(b0):
 
 def kronecker_gains(model: PolynomialModel, K1, degree: int, *, throw=True) -> tuple:
     """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
-    corrected eq. (20) (see the module docstring for the derivation).
+    corrected eq. (20): with the closed loop ``X+ = sum_p C_p X^[p]``, each ``K_p``
+    is the least-squares choice ``K_p = B_0^+ (A_p - sum_{i=1}^{p-1} B_i (K_{p-i}
+    (x) I_{n^i}))``, which removes the part of ``C_p`` in the range of ``B_0``
+    (docs/ERRATA.md, note 2, for the corrections to the printed eq. (20); the
+    derivation: [control design](../guides/control-design.md)).
 
     **Arguments:**
 
@@ -117,6 +121,23 @@ def kronecker_gains(model: PolynomialModel, K1, degree: int, *, throw=True) -> t
     (with `throw`) a concrete `K1` that is not finite; with `throw`, under `jit`,
     an `eqx.error_if` on the returned gains if `K1` or the gains are not finite
     (a model whose coefficients are not finite, or too large for the precision).
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    u = jc.multisine(jax.random.key(0), 1000, 0.05, n_channels=1, amplitude=2.0)
+    data = jc.run_experiment(Duffing(), jnp.zeros(2), u, 0.05)
+    model, _ = jc.identify(data, jc.Structure.unique(2, 1, 3, 0))
+    K1, _, _ = jc.dlqr(model.A[0], model.B[0], jnp.eye(2), 0.01 * jnp.eye(1))
+    K1, K2, K3 = jc.kronecker_gains(model, K1, 3)  # shapes (1, 2), (1, 4), (1, 8)
+    controller = jc.PolynomialController((K1, K2, K3))  # u = -sum_j K_j x^[j]
+    print(K1.shape, K2.shape, K3.shape)
+    ```
     """
     if not isinstance(degree, int) or degree < 1:
         raise ValueError(f"degree must be an integer >= 1, got {degree!r}")

@@ -130,6 +130,8 @@ class Identifiability(eqx.Module):
         return out
 
     def to_json(self, rtol: float = 1e-3) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "names": list(self.names),
             "singular_values": np.asarray(self.singular_values).tolist(),
@@ -550,9 +552,8 @@ def _lm_solver(rtol, atol):
     """optimistix's Levenberg-Marquardt with a bolder trust region: its damping
     falls 100-fold after a step that achieves over 75 % of the predicted reduction
     (optimistix's default: 3.5-fold above 99 %), so that it becomes Gauss-Newton
-    within a few steps on a well-posed fit. Measured on the paper's experiment from
-    30 % off: 8 iterations instead of 21, to the same 1e-14 (a rejected step still
-    shrinks the region 4-fold)."""
+    within a few steps on a well-posed fit, in far fewer iterations to the same
+    solution (a rejected step still shrinks the region 4-fold)."""
     import optimistix as optx
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol)
@@ -571,8 +572,8 @@ def _levenberg_marquardt(residual, z0, max_steps: int, rtol, atol):
     relative or left every residual within `atol` (an exact fit). At a
     least-squares minimum the predicted reductions fall below the loss's rounding
     error, every further trial is rejected and the trust region shrinks 4-fold at a
-    time until optimistix's test passes: measured on the noisy coverage fits, 30 of
-    40 iterations changed nothing (the loss identical to the last digit)."""
+    time until optimistix's test passes, iterations that change nothing (the loss
+    identical to the last digit)."""
     import optimistix as optx
 
     solver = _lm_solver(rtol, atol)
@@ -693,8 +694,33 @@ def fit_parameters(
     integrator: Integrator | None = None,
 ) -> ParameterFit:
     """Fit the parameters `free` of `system` to measured trajectories by
-    simulation error (see the module docstring for the transforms, the shooting
-    and the statuses).
+    simulation error: Levenberg-Marquardt (optimistix; the Jacobian by forward-mode
+    differentiation through the integrator) or an optax optimizer, with the
+    covariance of the estimate from the Gauss-Newton approximation at the solution
+    and the identifiability of the parameters. How to set up a fit, multiple
+    shooting and what the statuses mean: [gray-box fitting](../guides/greybox.md).
+
+    The optimizer works on a vector ``z`` of order one, zero at the initial guess
+    ``p0``: by default ``p = p0 + |p0| z`` (``p0 + z`` for ``p0 = 0``); with
+    `positive`, ``p = p0 exp(z)`` (``p0 > 0``; ``p`` stays positive); with `bounds`
+    ``(lo, hi)``, ``p = lo + (hi - lo) sigmoid(z + logit((p0 - lo) / (hi - lo)))``
+    (``lo < p0 < hi``; ``p`` stays inside). The covariance is mapped back by the
+    transform's derivative.
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import CMSDParams
+
+    jax.config.update("jax_enable_x64", True)
+    truth = CMSDParams()
+    u = jc.multisine(jax.random.key(0), 300, 0.01, n_channels=2)
+    data = jc.run_experiment(truth, jnp.zeros(4), u, 0.01)
+    guess = jc.replace_params(truth, {"k1": 1.3 * truth.k1, "k2": 0.7 * truth.k2})
+    fit = jc.fit_parameters(guess, data, free=("k1", "k2"), positive=("k1", "k2"))
+    print(fit.names, fit.values, fit.stderr)  # the estimates, their standard errors
+    ```
 
     **Arguments:**
 
@@ -709,7 +735,8 @@ def fit_parameters(
       ``"params.k"``); floating scalars or arrays.
     - `x0`: the initial state (default: the first measured state; required when
       the data do not measure every state). `fit_x0=True` fits it too.
-    - `positive`, `bounds`: the transforms of the module docstring, by name.
+    - `positive`: names of parameters kept positive; `bounds`: name -> ``(lo,
+      hi)`` (the transforms above).
     - `weights`: `(ny,)` non-negative weights of the outputs (e.g. ``1 / noise
       std``); default ones. The covariance assumes the weighted errors share one
       variance, which `noise_std` estimates.
@@ -733,7 +760,7 @@ def fit_parameters(
     ...), in the data's dtype. `vmap` it over datasets for a batch of fits; inside
     your own `jax.jit`, pass the system and the data as arguments rather than
     closing over them (closed-over arrays become constants that XLA folds through
-    the simulation: measured 10x slower compiles).
+    the simulation, which makes the compile much slower).
 
     **Raises:** `ValueError` at trace time for an unknown or non-floating
     parameter, shapes that do not fit, a missing `x0`, a transform on a
@@ -1164,7 +1191,36 @@ def parameter_identifiability(
     """The [`jaxcmsd.Identifiability`][] of `free` at the parameters of `system`,
     without fitting: which combinations an experiment like `data` can determine
     (experiment design). Arguments as for `fit_parameters`; only the inputs,
-    times and the shape of the data matter, not their values."""
+    times and the shape of the data matter, not their values.
+
+    It is [`jaxcmsd.fit_parameters`][] with ``max_steps=0``: one simulation and its
+    Jacobian at the parameters of `system` (where `x0` is not given, it is the
+    first measured state, so that value of the data is used). How to read the
+    result: [gray-box fitting](../guides/greybox.md#identifiability).
+
+    **Arguments** (as for [`jaxcmsd.fit_parameters`][]):
+
+    - `system`: any [`jaxcmsd.AbstractSystem`][], at the parameters to assess.
+    - `data`: a [`jaxcmsd.Dataset`][] or [`jaxcmsd.IODataset`][] (with
+      `measure`), or `None` with `ts` `(T,)`, `states` `(T, n)` (or `outputs`
+      `(T, ny)` with `measure`) and `u_fn(t) -> (m,)`.
+    - `free`: the parameter names (as for [`jaxcmsd.get_param`][]); floating
+      scalars or arrays, an array contributing one entry per element.
+    - `x0`: the initial state `(n,)` (default: the first measured state; required
+      when the data do not measure every state).
+    - `weights`: `(ny,)` non-negative output weights (default ones).
+    - `measure`: `None`, state indices, or ``h(system, x) -> (ny,)``.
+    - `integrator`: a [`jaxcmsd.Integrator`][] (its adjoint becomes forward mode).
+
+    **Returns:** a [`jaxcmsd.Identifiability`][] over the ``q`` entries of `free`:
+    `names` (``"k1"``, or ``"name[i]"`` for the elements of an array parameter),
+    `singular_values` `(q,)` (descending) and `directions` `(q, q)` of the
+    relative Jacobian, in the data's dtype.
+
+    **Raises:** as [`jaxcmsd.fit_parameters`][]: `ValueError` at trace time for an
+    unknown or non-floating parameter, shapes that do not fit or a missing `x0`;
+    `eqx.error_if` for non-finite data or bad weights.
+    """
     fit = fit_parameters(
         system, data, free=free, ts=ts, states=states, outputs=outputs, u_fn=u_fn,
         x0=x0, weights=weights, measure=measure, max_steps=0, integrator=integrator,

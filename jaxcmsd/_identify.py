@@ -26,12 +26,36 @@ def identify(
     """Estimate the free coefficients of `structure` from `dataset` by RLS (eq. (7)).
 
     The targets are ``X_{k+1}`` and the regressors ``psi(X_k, U_k)``, ``k = 0..N-1``;
-    the four state equations share one covariance. Arguments after `structure` are
-    those of [`jaxcmsd.rls`][]. jit- and vmap-able (e.g. over noise realisations).
+    the state equations share one covariance. jit- and vmap-able (e.g. over noise
+    realisations). The guide: [identification from
+    states](../guides/identification.md).
+
+    **Arguments:**
+
+    - `dataset`: a [`jaxcmsd.Dataset`][], states `(N+1, n)` and inputs `(N, m)`.
+    - `structure`: a [`jaxcmsd.Structure`][] for the same `n` and `m`: which
+      coefficients of ``A_1..A_D``, ``B_0..B_I`` are free.
+    - `forgetting`, `p0`, `theta0`, `checkpoints`, `block_size`, `throw`,
+      `forgetting_mode`: those of [`jaxcmsd.rls`][] (`theta0` in the structure's
+      parameter order, `(n_params, n)`).
 
     **Returns:** `(model, result)`: the `PolynomialModel` of the final estimate and the
     `RLSResult` (checkpointed estimates as theta, shape `(c, n_params, n)`; turn one
     into a model with `structure.to_model`).
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    u = jc.multisine(jax.random.key(0), 1000, 0.05, n_channels=1, amplitude=2.0)
+    data = jc.run_experiment(Duffing(), jnp.zeros(2), u, 0.05)
+    model, result = jc.identify(data, jc.Structure.unique(2, 1, 3, 0))  # A1..A3, B0
+    print(jc.evaluate_model(model, data).free_run_vaf)  # % per state
+    ```
     """
     if (
         dataset.states.shape[-1] != structure.n
@@ -77,7 +101,19 @@ def evaluate_model(model: PolynomialModel, dataset: Dataset) -> ModelFit:
 
     One step ahead: ``X_hat_{k+1} = f(X_k, U_k)`` from the measured states, compared
     with ``X_{k+1}``, ``k = 0..N-1``. Free run: the model iterated from ``X_0`` on the
-    inputs alone, compared with ``X_1..X_N``.
+    inputs alone, compared with ``X_1..X_N``. jit- and vmap-able.
+
+    **Arguments:**
+
+    - `model`: a [`jaxcmsd.PolynomialModel`][] with `n` states and `m` inputs.
+    - `dataset`: a [`jaxcmsd.Dataset`][] of the same sizes, states `(N+1, n)` and
+      inputs `(N, m)`; judge a model on data it was not fitted to.
+
+    **Returns:** a [`jaxcmsd.ModelFit`][]: MSE and VAF (%) per state, shape `(n,)`,
+    one step ahead and in free run, and the free run's status (a model whose free run
+    diverges is flagged, never NaN).
+
+    **Raises:** `ValueError` when the model's and the dataset's sizes differ.
     """
     y = dataset.states[1:]
     one = model.predict(dataset.states, dataset.inputs)

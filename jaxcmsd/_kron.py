@@ -67,7 +67,17 @@ def kron_gain_lift(k, n: int, i: int):
 
 
 def n_monomials(n: int, i: int) -> int:
-    """``C(n+i-1, i)``: distinct monomials of degree `i` in `n` variables."""
+    """``C(n+i-1, i)``: distinct monomials of degree `i` in `n` variables.
+
+    **Arguments:** `n`, the number of variables (a Python int >= 1); `i`, the
+    degree (a Python int >= 0).
+
+    **Returns:** a Python int: the length of [`jaxcmsd.unique_monomials`][]'s
+    output, against the ``n^i`` entries of ``X^[i]``; 1 for ``i = 0``.
+
+    **Raises:** `ValueError` (from `math.comb`) for a negative `i` (or ``n = 0``
+    with ``i = 0``); `TypeError` for a non-integer `n` or `i`.
+    """
     return math.comb(n + i - 1, i)
 
 
@@ -103,7 +113,21 @@ def canonical_columns(n: int, i: int) -> np.ndarray:
 
 
 def kron_to_unique(n: int, i: int) -> np.ndarray:
-    """The selection matrix S, shape `(C, n^i)`, with ``unique(X) = S X^[i]``."""
+    """The selection matrix S, shape `(C, n^i)` with ``C = C(n+i-1, i)``
+    (`n_monomials`), such that ``unique(X) = S X^[i]`` for `X` of `n` entries.
+
+    **Arguments:** `n`, the state dimension (a Python int >= 1); `i`, the degree (a
+    Python int >= 0).
+
+    **Returns:** a float64 NumPy array of shape `(C, n^i)`, of zeros and ones: row
+    ``c`` has its one at the first column of ``X^[i]`` that holds monomial ``c``
+    (ordered as [`jaxcmsd.monomials`][]), so ``S X^[i]`` is
+    ``unique_monomials(X, i)`` ([`jaxcmsd.unique_monomials`][]); ``S E = I`` for
+    ``E = unique_to_kron(n, i)`` ([`jaxcmsd.unique_to_kron`][]).
+
+    **Raises:** as [`jaxcmsd.n_monomials`][]: `ValueError` for a negative `i`,
+    `TypeError` for a non-integer `n` or `i`.
+    """
     s = np.zeros((n_monomials(n, i), n**i))
     s[np.arange(s.shape[0]), canonical_columns(n, i)] = 1.0
     return s
@@ -111,6 +135,17 @@ def kron_to_unique(n: int, i: int) -> np.ndarray:
 
 def unique_to_kron(n: int, i: int) -> np.ndarray:
     """The expansion matrix E, shape `(n^i, C)`, with ``X^[i] = E unique(X)``.
+
+    **Arguments:** `n`, the state dimension (a Python int >= 1); `i`, the degree (a
+    Python int >= 0).
+
+    **Returns:** a float64 NumPy array of shape `(n^i, C)`, ``C = C(n+i-1, i)``
+    ([`jaxcmsd.n_monomials`][]), of zeros and ones: row ``j`` has its one at the
+    monomial that column ``j`` of ``X^[i]`` holds (ordered as
+    [`jaxcmsd.monomials`][]).
+
+    **Raises:** as [`jaxcmsd.n_monomials`][]: `ValueError` for a negative `i`,
+    `TypeError` for a non-integer `n` or `i`.
 
     A coefficient matrix on the Kronecker basis, ``A`` of shape `(r, n^i)`, acts on the
     unique monomials as ``A E``; one on unique monomials, ``A_u``, is expressed on the
@@ -123,6 +158,22 @@ def unique_to_kron(n: int, i: int) -> np.ndarray:
 
 def unique_monomials(x, i: int):
     """The distinct monomials of degree `i` of `x` (shape `(..., n)`), shape
-    `(..., C(n+i-1, i))`, ordered as `monomials(n, i)`."""
+    `(..., C(n+i-1, i))`, ordered as `monomials(n, i)`.
+
+    **Arguments:**
+
+    - `x`: shape `(..., n)`; leading axes are batch axes.
+    - `i`: the degree, a Python int >= 0.
+
+    **Returns:** shape `(..., C(n+i-1, i))` ([`jaxcmsd.n_monomials`][]), in the
+    dtype of `x`: each distinct product of `i` entries of `x` once, in the order of
+    ``monomials(n, i)`` ([`jaxcmsd.monomials`][]; for ``i = 2``: ``x_0^2,
+    x_0 x_1, ..., x_{n-1}^2``); ones of shape `(..., 1)` for ``i = 0``. It equals
+    ``kron_to_unique(n, i) @ kron_power(x, i)`` ([`jaxcmsd.kron_to_unique`][]).
+    jit-, vmap- and grad-able.
+
+    **Raises:** `ValueError` as [`jaxcmsd.kron_power`][]: for a negative or
+    non-integer `i` or a scalar `x`.
+    """
     x = jnp.asarray(x)
     return kron_power(x, i)[..., canonical_columns(x.shape[-1], i)]

@@ -29,8 +29,8 @@ _FUSED_MATMUL_UP_TO = 8
 def matmul(a, b):
     """``a @ b``; for a contraction of at most `_FUSED_MATMUL_UP_TO` terms, a sum
     of outer products, which XLA fuses into one elementwise kernel. Under `vmap`
-    XLA:CPU runs tiny batched dots poorly (measured: 60 squarings of 1024 4 x 4
-    matrices take 10.7 ms as dots, 1.9 ms as fused sums)."""
+    XLA:CPU runs tiny batched dots poorly (several times slower than the fused
+    sums)."""
     a, b = jnp.asarray(a), jnp.asarray(b)
     k = a.shape[-1]
     if k > _FUSED_MATMUL_UP_TO or k == 0 or a.ndim < 2 or b.ndim < 2:
@@ -42,8 +42,8 @@ def matvec(a, v):
     """``a @ v`` for `a` `(..., m, n)` and `v` `(..., n)`; for at most
     `_FUSED_MATMUL_UP_TO` columns, a sum of scaled columns. Under `vmap` with a batched
     `a` (an adaptive law's gain) a matrix-vector dot is a batched dot, and XLA:CPU
-    loops over such tiny dots; a reduction over the short axis is no better (README,
-    "Fast vmapped loops on CPU")."""
+    loops over such tiny dots; a reduction over the short axis is no better
+    (docs/guides/precision-and-speed.md, "Fast vmapped loops on CPU")."""
     a, v = jnp.asarray(a), jnp.asarray(v)
     n = a.shape[-1]
     if n > _FUSED_MATMUL_UP_TO or n == 0 or a.ndim < 2 or v.ndim < 1:

@@ -124,6 +124,19 @@ def dlqr(
     solve an `eqx.EquinoxRuntimeError` (`JaxRuntimeError` under `jax.jit`) only
     where `throw` is in effect (the default call, or an explicit `throw=True`),
     never for `return_status=True` alone.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+
+    A = jnp.array([[1.0, 0.1], [0.0, 1.0]])  # a double integrator, dt = 0.1
+    B = jnp.array([[0.005], [0.1]])
+    K, X, E = jc.dlqr(A, B, jnp.eye(2), jnp.eye(1))  # u = -K x; E: eig(A - B K)
+    K, X, E, ok = jc.dlqr(A, B, jnp.eye(2), jnp.eye(1), return_status=True)
+    print(K, abs(E), ok)
+    ```
     """
     if int(max_steps) < 1:
         raise ValueError(f"dlqr: max_steps must be >= 1, got {max_steps}")

@@ -100,7 +100,8 @@ def fit_narx(
       whose keyword arguments (`forgetting`, `forgetting_mode`, `p0`, ...) follow.
       With `forgetting=1` and a large `p0` the two agree to rounding. Under
       `jax.vmap` (many records at once) use `"rls"`: batched LAPACK kernels can
-      deadlock on CPU (README, "Known issue").
+      deadlock on CPU (a known issue of jaxlib 0.10: [precision, compilation and
+      speed](../guides/precision-and-speed.md)).
 
     **Returns:** the `NARXModel`.
 
@@ -111,6 +112,22 @@ def fit_narx(
     **Raises:** `ValueError` for data and structure that do not fit, a record no
     longer than the structure's `max_lag`, a regressor beyond memory, or an unknown
     `method`; the `rls` errors for `method="rls"`.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    jax.config.update("jax_enable_x64", True)
+    u = jc.multisine(jax.random.key(0), 2000, 0.05, n_channels=1, amplitude=2.0)
+    states = jc.simulate_plant(Duffing(), jax.numpy.zeros(2), u, 0.05)
+    data = jc.IODataset(outputs=states[:-1, :1], inputs=u, dt=0.05)  # position only
+    structure = jc.NARXStructure.polynomial(2, 2, 3, max_input_degree=1)  # affine in u
+    model = jc.fit_narx(data, structure)
+    print(jc.evaluate_narx(model, data).free_run.fit_percent)  # fit %, free run
+    ```
     """
     _check_io(data, structure, "fit_narx")
     if method not in _METHODS:

@@ -36,7 +36,20 @@ def mean_over_runs(values, status, failure_penalty):
 
     The building block for user objectives: `values` `(B,)` per-run values computed
     from the (finite, held) trajectories, `status` `(B,)`. NaN-free in value and
-    gradient as long as `values` is finite for every run."""
+    gradient as long as `values` is finite for every run.
+
+    **Arguments:**
+
+    - `values`: per-run values, shape `(B,)`, floating.
+    - `status`: the runs' status codes, shape `(B,)` (a batched `Rollout.status`).
+    - `failure_penalty`: the value that replaces a failed run's (escaped, solver
+      failed, non-finite, design failed: [`jaxcmsd.run_failed`][]), a scalar; runs
+      that are only not converged keep their value.
+
+    **Returns:** a scalar in the dtype of `values`. A failed run's value is
+    replaced by `jnp.where` before the mean, so its cotangent is exactly zero.
+    jit-, vmap- and grad-able.
+    """
     bad = st.run_failed(status)
     safe = jnp.where(bad, 0.0, values)  # a failed run's cotangent is exactly 0
     return jnp.mean(jnp.where(bad, jnp.asarray(failure_penalty, safe.dtype), safe))
@@ -51,7 +64,18 @@ def _non_negative(value, name):
 
 
 class ClosedLoopObjective(eqx.Module):
-    """``mean_b j_b`` of the module docstring.
+    """A closed-loop objective for [`jaxcmsd.tune_qr`][]: over a batch of runs,
+
+        J = mean_b  j_b,     j_b = sum_{k<N} t_k^p X_k^T Q X_k + U_k^T R U_k
+                                   + w sum_{k<N} sum_i max(|u_ki| - u_lim, 0)^2
+
+    with ``t_k = k dt``: ``p = 0`` is the quadratic cost of eq. (17)
+    ([`jaxcmsd.quadratic_cost`][]), ``p = 1`` a settling-time proxy that weights late
+    errors more ([`jaxcmsd.settling_cost`][]); the last term penalises inputs beyond a
+    limit. A run that failed (escaped, solver failed, non-finite) contributes
+    `failure_penalty` instead of ``j_b``, selected after ``j_b`` is computed from its
+    finite, held states, so that the value and the gradient stay finite when some runs
+    fail. How tuning uses it: [control design](../guides/control-design.md).
 
     **Fields:**
 
@@ -157,11 +181,46 @@ class ClosedLoopObjective(eqx.Module):
 def quadratic_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
     """``mean_b sum_k X_k^T Q X_k + U_k^T R U_k`` (eq. (17) without the 1/2; default
     ``Q = I``, ``R = 0.01 I`` of the runs' dimensions, as the paper's); `kwargs` as
-    `ClosedLoopObjective`."""
+    `ClosedLoopObjective`.
+
+    **Arguments:**
+
+    - `dt`: the sample time, positive and finite.
+    - `Q`: state weight `(n, n)`, symmetric positive semi-definite; `None`
+      (default) for ``I_n``.
+    - `R`: input weight `(m, m)`, symmetric positive semi-definite; `None`
+      (default) for ``0.01 I_m``.
+    - `kwargs`: `input_limit`, `input_weight`, `failure_penalty`, as the fields of
+      [`jaxcmsd.ClosedLoopObjective`][].
+
+    **Returns:** a [`jaxcmsd.ClosedLoopObjective`][] with ``time_power = 0``:
+    called on a batched [`jaxcmsd.Rollout`][], a scalar (a failed run counts as
+    `failure_penalty`).
+
+    **Raises:** `ValueError` as [`jaxcmsd.ClosedLoopObjective`][] (shapes, and
+    weights or values that do not make a cost); `TypeError` for a `time_power` in
+    `kwargs`.
+    """
     return ClosedLoopObjective(Q, R, dt, time_power=0.0, **kwargs)
 
 
 def settling_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
     """``mean_b sum_k t_k X_k^T Q X_k + U_k^T R U_k``: a settling-time proxy (errors
-    that persist cost more the later they occur)."""
+    that persist cost more the later they occur); `dt` the sample time (``t_k = k
+    dt``), `Q`, `R` and `kwargs` as `quadratic_cost`.
+
+    **Arguments:**
+
+    - `dt`: the sample time, positive and finite (``t_k = k dt``).
+    - `Q`: state weight `(n, n)`; `None` (default) for ``I_n``.
+    - `R`: input weight `(m, m)`; `None` (default) for ``0.01 I_m``.
+    - `kwargs`: `input_limit`, `input_weight`, `failure_penalty`, as the fields of
+      [`jaxcmsd.ClosedLoopObjective`][].
+
+    **Returns:** a [`jaxcmsd.ClosedLoopObjective`][] with ``time_power = 1``. Only
+    the state term is weighted by ``t_k``, not the input term; the first sample
+    (``t_0 = 0``) has no state cost.
+
+    **Raises:** as [`jaxcmsd.quadratic_cost`][].
+    """
     return ClosedLoopObjective(Q, R, dt, time_power=1.0, **kwargs)

@@ -75,6 +75,7 @@ class LinearSensor(eqx.Module):
         self.key = key
 
     def __call__(self, k, x):
+        """The measurement ``y_k = C x_k + v_k`` of state `x` at sample `k`."""
         y = self.C.astype(x.dtype) @ x
         if self.key is None:
             return y
@@ -91,7 +92,16 @@ def filter_gain(P, C, RN):
 
 
 class KalmanObserver(eqx.Module):
-    """A constant-gain observer on a polynomial model (module docstring).
+    """A constant-gain observer on a polynomial model. At each sample, in filter
+    form (the input uses the measurement of its own sample):
+
+        xf_k      = xp_k + M (y_k - C xp_k)     (measurement update)
+        xp_{k+1}  = f(xf_k, u_k)                (prediction by the model)
+
+    With a linear model and the steady-state Kalman gain `M` this is the stationary
+    Kalman filter (python-control's predictor gain is ``L = A M``); with a polynomial
+    model, the constant-gain extended filter. The guide: [output feedback and
+    adaptive control](../guides/output-feedback.md).
 
     **Fields:** `model` a [`jaxcmsd.PolynomialModel`][] (its prediction
     ``f(x, u)``); `C` `(q, n)`; `gain` the measurement-update gain `M` `(n, q)`.
@@ -142,7 +152,12 @@ class KalmanObserver(eqx.Module):
 
 
 class OutputFeedback(AbstractDynamicController):
-    """A state-feedback law applied to an observer's estimate (module docstring).
+    """A state-feedback law applied to an observer's estimate: at sample ``k`` the
+    sensor measures ``y_k = C x_k + v_k``, the observer (a `KalmanObserver`) corrects
+    its prediction into ``xf_k``, the law gives ``u_k = feedback(xf_k)``, and the
+    observer predicts ``xp_{k+1}`` through its model. With a linear model and the LQR
+    gain this is the LQG loop. The guide: [output feedback and adaptive
+    control](../guides/output-feedback.md).
 
     **Fields:** `feedback` a memoryless law ``X -> U`` (e.g. a
     `jaxcmsd.PolynomialController` with ``K_1`` or ``K_1, K_2, K_3``); `observer` a
@@ -151,6 +166,26 @@ class OutputFeedback(AbstractDynamicController):
     state is not known).
 
     Its `Rollout.records` are the filtered estimates ``xf_k`` `(N, n)`.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)
+    K = jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))[0]
+    C = jnp.array([[1.0, 0.0]])  # only the position is measured
+    observer = jc.KalmanObserver.design(jc.PolynomialModel([A], [B]), C,
+                                        1e-4 * jnp.eye(2), 1e-4 * jnp.eye(1))
+    sensor = jc.LinearSensor(C, 0.01, jax.random.key(0))  # with noise of std 0.01
+    lqg = jc.OutputFeedback(jc.LinearController(K), observer, sensor)
+    run = jc.rollout_plant(system, lqg, jnp.array([1.0, 0.0]), 200, dt, tol=0.05)
+    print(jc.status_name(run.status), run.records.shape)  # the estimates, (200, 2)
+    ```
     """
 
     feedback: eqx.Module

@@ -92,7 +92,26 @@ from ._linalg import cho_solve, cholesky, spd_inverse
 
 class RLSState(NamedTuple):
     """The evolving state of `RecursiveLeastSquares`: the information matrix and
-    vector, a sufficient statistic from which the estimate and the covariance follow."""
+    vector, a sufficient statistic from which the estimate and the covariance follow.
+
+    [`jaxcmsd.RecursiveLeastSquares`][]'s `init` makes it and its `update` returns
+    the next one; a `NamedTuple` of arrays, so it is a pytree (carried through a
+    `lax.scan`, vmapped with a leading batch axis on every field).
+
+    **Fields** (``p`` regressors, ``q`` outputs):
+
+    - `information`: ``R_k = P_k^-1`` (eq. (8) inverted), `(p, p)`, symmetric
+      positive definite while the estimate is well posed.
+    - `information_vector`: ``b_k = R_k theta_k``, `(p, q)`.
+    - `prior_information`: ``R_0 = P0^-1``, `(p, p)` (constant; the
+      ``"regularised"`` forgetting mode adds back a share of it).
+    - `theta0`: the prior estimate, `(p, q)` (constant).
+
+    **Properties:** `theta`, the estimate ``theta_k = R_k^-1 b_k`` `(p, q)`, and
+    `P`, the covariance (gain) matrix ``P_k = R_k^-1`` `(p, p)`; each a Cholesky
+    factorisation of `information`, computed when read. Where `information` is not
+    numerically positive definite they hold NaN (nothing raises).
+    """
 
     information: Float[Array, "p p"]  # R_k = P_k^-1, eq. (8) inverted
     information_vector: Float[Array, "p q"]  # b_k = R_k theta_k
@@ -146,7 +165,8 @@ class RecursiveLeastSquares(eqx.Module):
     - `theta0`: initial estimate `(p, q)`, or `None` for zeros.
     - `forgetting_mode` (static): how ``lam < 1`` forgets: ``"exponential"`` (the
       default, eq. (7)-(8)), ``"directional"`` (only along the excited directions)
-      or ``"regularised"`` (toward the prior); see the module docstring.
+      or ``"regularised"`` (toward the prior), as for [`jaxcmsd.rls`][] (when to use
+      which: [identification from states](../guides/identification.md)).
     """
 
     forgetting: Float[Array, ""] | float = 1.0
@@ -434,8 +454,8 @@ def rls(
       first non-finite sample of the data, or saying that the information matrix
       lost positive definiteness in this precision; if `False` return it flagged by
       `.ok = False` instead, so that a vmapped sweep carries on.
-    - `forgetting_mode`: what ``lam < 1`` forgets (the module docstring has the
-      formulas):
+    - `forgetting_mode`: what ``lam < 1`` forgets (when to use which:
+      [identification from states](../guides/identification.md)):
 
         - ``"exponential"`` (default): eq. (7)-(8) exactly,
           ``R_k = lam R_{k-1} + psi_k psi_k^T``; ``theta_N`` is the exponentially
@@ -466,6 +486,18 @@ def rls(
     on CPU, `lax.map(..., batch_size=16)` over the datasets is faster still: it keeps
     each chunk's data in cache between the two products that read it
     (`benchmarks/rls.py` measures both).
+
+    **Example:**
+
+    ```python
+    import jax
+    import jaxcmsd as jc
+
+    psi = jax.random.normal(jax.random.key(0), (500, 3))  # regressors
+    theta = jax.numpy.array([[1.0], [-2.0], [0.5]])
+    result = jc.rls(psi, psi @ theta, checkpoints=(100,))
+    print(result.theta[:, 0], result.theta_at[0, :, 0])  # final, and after 100 samples
+    ```
     """
     # Whether the data have values now: decided on the arguments as given, since
     # inside a jit trace even a no-op conversion of a closed-over array can trace.

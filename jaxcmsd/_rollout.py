@@ -265,6 +265,21 @@ def rollout_plant(
     **Raises:** as `rollout_model` (bad shapes, or weights `Q`, `R` that are not
     finite, symmetric and positive semi-definite), and for a `dt` that is not
     positive.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)  # the zero-order-hold linearisation at the origin
+    K, _, _ = jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))
+    x0 = jnp.array([1.0, 0.0])
+    run = jc.rollout_plant(system, jc.LinearController(K), x0, 200, dt)
+    print(run.states.shape, run.cost, jc.status_name(run.status))  # (201, 2), "success"
+    ```
     """
     system = check_system(system)
     integrator = resolve_integrator(
@@ -285,8 +300,8 @@ def plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
     """`rollout_plant` with its arguments resolved (the form vmapped by sweeps), and
     the final state from the scan's carry: `(Rollout, X_N)`.
     The cost is summed in the scan's carry too, so a sweep that keeps only costs,
-    statuses and final states never materialises the trajectories (measured on the
-    CMSD's sweeps: the stacked states and inputs were most of their run time)."""
+    statuses and final states never materialises the trajectories (which would
+    otherwise be most of a sweep's run time)."""
     check_steps(n_steps)
     n, m = system.n_states, system.n_inputs
     x0 = check_state(x0, n)

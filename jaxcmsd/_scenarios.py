@@ -265,7 +265,25 @@ def sample_initial_states(
     coordinates `coords` (any number; `None` for all), the others zero (defaults as
     `initial_state_grid`: the CMSD's displacements, the tuning study's ``+-2 m``).
 
+    **Arguments:**
+
+    - `key`: a `jax.random` key.
+    - `n`: the number of states, a Python int >= 1.
+    - `extent`: the box's half-width, positive and finite: a scalar, or one per
+      coordinate `(len(coords),)`.
+    - `dtype`: floating dtype (default: JAX's default float).
+    - `n_states`: the state dimension (default 4, the CMSD's); for a system of
+      your own pass ``n_states=system.n_states``.
+    - `coords`: the sampled coordinates, distinct indices in ``[0, n_states)``
+      (default ``(0, 2)``: ``x1``, ``x2``); `None` for all.
+
     **Returns:** shape `(n, n_states)`.
+
+    **Raises:** `ValueError` for an `n` or `n_states` that is not a positive int,
+    `coords` that are not distinct state indices, an `extent` that is not
+    positive and finite (or too large for `dtype`) or of the wrong shape, a
+    `dtype` that is not floating, or a size that does not fit in memory (a traced
+    `extent` gets an `eqx.error_if` instead).
     """
     if not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive int, got {n!r}")

@@ -85,8 +85,23 @@ def multisine_frequencies(
     to the channels in turn, so no two channels share a frequency: over the ``N``
     samples the channels are orthogonal, hence independent (persistently exciting).
 
+    **Arguments:**
+
+    - `n_samples`: ``N`` >= 1; `dt`: sample time (s), positive and finite. The
+      grid's spacing is ``1 / (N dt)``.
+    - `n_channels`: number of inputs (>= 1); `n_tones`: tones per channel (>= 1).
+    - `f_min`, `f_max`: band in Hz (default: from ``1/(N dt)`` to 0.8 Nyquist),
+      ``0 < f_min <= f_max < 1/(2 dt)``.
+
+    **Returns:** a float64 NumPy array of shape `(n_channels, n_tones)`, in Hz:
+    ``n_channels * n_tones`` of the band's grid lines, picked evenly among them,
+    channel ``c`` taking every ``n_channels``-th from the ``c``-th (0-based), so
+    each row is increasing and no frequency appears twice. Eager: the arguments
+    must be concrete (not traced).
+
     **Raises:** `ValueError` if the band holds fewer than ``n_channels * n_tones``
-    grid lines, or for a band outside ``(0, 1/(2 dt))``.
+    grid lines, for a band outside ``(0, 1/(2 dt))``, for `n_samples`,
+    `n_channels` or `n_tones` below 1, or a `dt` that is not positive and finite.
     """
     _check_common(n_samples, n_channels, 1.0)
     dt = float(positive_finite(dt, "dt"))

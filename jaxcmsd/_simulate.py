@@ -61,21 +61,20 @@ class Integrator(eqx.Module):
     `PIDController` whose tolerances depend on the dtype (``(1e-10, 1e-12)`` in
     float64, ``(1e-6, 1e-8)`` in float32), at most 512 steps per sample interval
     (sampled inputs) or ``max(4096, 64 T)`` in all (continuous forcing), and escape
-    radius 1e3. `Integrator.fixed_step()` is the explicit switch to one fixed step
-    per sample interval (Tsit5 by default): at the CMSD's ``dt = 0.01 s`` its costs
-    agree with the adaptive default to ~1e-13 relative (tested), at a fraction of
-    the time and with a cheap reverse-mode gradient, which is what Monte-Carlo
-    sweeps and tuning want; it is not error-controlled (measured CMSD cost gaps:
-    7e-8 at ``dt = 0.1``, 4e-3 at ``dt = 0.2``), so check it against the default at
-    your sample time. Such a step of an explicit Runge-Kutta solver (Tsit5,
-    Dopri5, Dopri8, Bosh3, ...) is taken by jaxcmsd from the solver's Butcher
-    tableau with its stages unrolled (`unroll_stages`, default on): the same method
-    to rounding, 1.0-2.6x faster to run (measured against diffrax's step in the same
-    runs of `benchmarks/adaptive.py` and `benchmarks/tuning.py`), differentiable in
-    forward and reverse mode alike, at the price of one traced copy of the vector
-    field per stage; `unroll_stages=False` takes diffrax's `solver.step` (its stage
-    loop: smaller programs, which compile faster for many-stage methods such as
-    Dopri8 under `jax.jacfwd`).
+    radius 1e3. `Integrator.fixed_step()` is the explicit switch to one fixed step per
+    sample interval (Tsit5 by default): at the CMSD's ``dt = 0.01 s`` its costs agree
+    with the adaptive default to ~1e-13 relative (tested), at a fraction of the time
+    and with a cheap reverse-mode gradient, which is what Monte-Carlo sweeps and
+    tuning want; it is not error-controlled (its error grows quickly with the sample
+    time), so check it against the default at your sample time. Such a step of an
+    explicit Runge-Kutta solver (Tsit5, Dopri5, Dopri8, Bosh3, ...) is taken by
+    jaxcmsd from the solver's Butcher tableau with its stages unrolled
+    (`unroll_stages`, default on): the same method to rounding, faster to run than
+    diffrax's step (`benchmarks/adaptive.py` and `benchmarks/tuning.py` measure both),
+    differentiable in forward and reverse mode alike, at the price of one traced copy
+    of the vector field per stage; `unroll_stages=False` takes diffrax's `solver.step`
+    (its stage loop: smaller programs, which compile faster for many-stage methods
+    such as Dopri8 under `jax.jacfwd`).
 
     **Fields:** `solver` (default `Dopri8()`); `stepsize_controller` (default
     `PIDController(rtol, atol)`); `rtol`, `atol` (default by dtype); `max_steps`;
@@ -193,8 +192,9 @@ def forward_mode_hint(integrator: Integrator, what: str, sampled: bool = True):
     transformation is applied to a function that calls the library (``jax.jacfwd(f)``,
     ``jax.jvp(f, ...)``). Under ``jax.jit`` around the transformation, or
     ``jax.jacfwd(jax.jit(f))``, JAX raises it later, outside the library, and its own
-    message stays (README, "Gradients"). Nor with sampled inputs (`sampled`) taken
-    as unrolled steps (`unrolled_step`): they differentiate forwards as they are, so
+    message stays (docs/guides/precision-and-speed.md). Nor with sampled inputs
+    (`sampled`) taken as unrolled steps (`unrolled_step`): they differentiate forwards
+    as they are, so
     the custom_vjp at fault is elsewhere."""
     try:
         yield
@@ -412,6 +412,21 @@ def simulate_plant(
     (naming the first time that is not); at run time (`eqx.error_if`) for non-finite
     `x0`, `u` or parameters, the system's own `check()` (e.g. non-positive masses),
     and a traced `dt` or `ts` that is not valid.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import CMSDParams
+
+    u = jnp.zeros((300, 2))  # 3 s of zero input, held over each 0.01 s sample
+    x = jc.simulate_plant(CMSDParams(), jnp.array([0.7, 0.0, 0.1, 0.0]), u, 0.01)
+    x.shape  # (301, 4): the states at t = 0, 0.01, ..., 3
+    x, status = jc.simulate_plant(CMSDParams(), jnp.array([5.0, 0, 0, 0]), u, 0.01,
+                                  return_status=True)
+    print(x.shape, jc.status_name(status))  # a run that escapes is flagged, not raised
+    ```
     """
     system = check_system(system)
     integrator = resolve_integrator(
@@ -519,8 +534,8 @@ def zoh_scan(
     With `stage_cost(x_k, u_k) -> scalar`, the sum of the stage costs over the
     intervals (``u_k`` the input applied) is carried and returned as `cost`: a caller
     that keeps only the cost and the final state (a sweep's summaries) then never
-    materialises the trajectory (XLA drops the unused stacked outputs; measured on
-    the CMSD's sweeps: most of their run time was the stacked states and inputs).
+    materialises the trajectory (XLA drops the unused stacked outputs, which would
+    otherwise be most of a sweep's run time).
 
     **Returns:** a `ZOHRun`.
     """
@@ -537,7 +552,7 @@ def zoh_scan(
     zero = jnp.zeros((), dt.dtype)
     # A fixed step as long as the interval is one step of the solver: taken directly,
     # without diffeqsolve's adaptive loop and its checkpointing (the same result,
-    # tested; ~3x cheaper forward and backward, what Monte-Carlo tuning needs).
+    # tested; much cheaper forward and backward, what Monte-Carlo tuning needs).
     one_step = direct_step(integrator)
     # An explicit Runge-Kutta step is then taken from the solver's Butcher tableau,
     # its stages a plain Python loop (`_explicit_rk_step`).
@@ -624,8 +639,8 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
     instead of 7), and the step differentiates in forward and reverse mode alike.
     Same method, the same stages ``f(t_i, y_i)``: the result equals
     diffrax's step to rounding (1e-14 absolute on the CMSD in float64, tested), and
-    is 1.0-2.6x faster to run on the CMSD's closed loops and their gradients
-    (`benchmarks/adaptive.py`, `benchmarks/tuning.py`)."""
+    is faster to run on the CMSD's closed loops and their gradients
+    (`benchmarks/adaptive.py`, `benchmarks/tuning.py` measure it)."""
     n = tableau.num_stages
     # Stage i is needed if the solution weighs it or a needed later stage uses it.
     needed = [False] * n
@@ -639,7 +654,7 @@ def _explicit_rk_step(tableau: diffrax.ButcherTableau, field, dt, y0, args):
         # scalar (Python floats: weakly typed, so the state's dtype is kept). Not
         # ``sum_j a_j (dt f_j)``: the same to rounding, but with a `dt` that is a
         # run-time value XLA:CPU then compiled the stages into much slower loops
-        # (README, "Fast vmapped loops on CPU").
+        # (docs/guides/precision-and-speed.md, "Fast vmapped loops on CPU").
         terms = [(float(a) * dt) * f for a, f in zip(coefficients, fs) if a != 0]
         return y0 + sum(terms[1:], terms[0]) if terms else y0
 

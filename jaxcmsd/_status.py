@@ -23,7 +23,30 @@ ESCAPE_RADIUS = 1e3
 
 
 class RESULTS(eqx.Enumeration):
-    """What happened to a run (the messages are what a raising call says)."""
+    """What happened to a run, as an `eqx.Enumeration`: one item per status
+    (`RESULTS.success`, `RESULTS.escaped`, `RESULTS.solver_failed`,
+    `RESULTS.nonfinite`, `RESULTS.not_converged`, `RESULTS.design_failed`), whose
+    index is the status code (`SUCCESS`, `ESCAPED`, ...) and whose message is what
+    a raising call says.
+
+    The status arrays jaxcmsd returns hold the plain `int32` codes, not items:
+    compare them with the constants (``run.status == jaxcmsd.SUCCESS``), name
+    them with [`jaxcmsd.status_name`][], and test for failure with
+    [`jaxcmsd.run_failed`][]. ``RESULTS[item]`` is an item's message. What each
+    status means and what to do about it: [bad input and
+    statuses](../guides/bad-input.md#statuses).
+
+    **Fields** (the items, in code order):
+
+    - `success` (code 0, `SUCCESS`): the run finished normally; no message.
+    - `escaped` (1, `ESCAPED`): the state left the escape box.
+    - `solver_failed` (2, `SOLVER_FAILED`): the ODE solver failed.
+    - `nonfinite` (3, `NONFINITE`): the state or the input became non-finite.
+    - `not_converged` (4, `NOT_CONVERGED`): a closed loop stayed bounded and
+      finite but did not settle within its tolerance.
+    - `design_failed` (5, `DESIGN_FAILED`): the controller's design failed; the
+      run was not made.
+    """
 
     success = ""
     escaped = (
@@ -100,7 +123,18 @@ def status_name(code) -> str | np.ndarray:
 
 def run_failed(status):
     """Whether a run failed: escaped, solver failed, non-finite or design failed (a
-    run that is merely not converged did not fail). Works on NumPy and JAX arrays."""
+    run that is merely not converged did not fail). Works on NumPy and JAX arrays.
+
+    **Arguments:**
+
+    - `status`: status codes, an integer NumPy or JAX array of any shape (e.g. a
+      sweep's `status` `(B,)`) or a Python int. A list is not an array: convert it
+      with `np.asarray` first.
+
+    **Returns:** a boolean array of the shape of `status` (NumPy for NumPy input,
+    JAX for JAX input, traceable under `jit` and `vmap`), or a Python bool for an
+    int. Unknown codes count as not failed.
+    """
     return (
         (status == ESCAPED)
         | (status == SOLVER_FAILED)

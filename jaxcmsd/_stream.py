@@ -172,6 +172,8 @@ class StreamSummary:
     blocks: int
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return dataclasses.asdict(self)
 
 
@@ -345,8 +347,13 @@ def stream_sweep(
     checkpoint_dir=None,
     progress: bool = True,
 ) -> StreamSummary:
-    """A sweep over `n_runs` generated scenarios, reduced on the fly (see the module
-    docstring); memory does not grow with `n_runs`.
+    """A sweep over `n_runs` generated scenarios, reduced on the fly: memory does not
+    grow with `n_runs`. The scenarios of a block are generated on the device by
+    `sample(indices)`, run by the program of [`jaxcmsd.sweep`][] (chunked, sharded),
+    and reduced on the host: the runs per status (exact), the mean cost over the
+    runs that did not fail (exactly summed), and quantiles within relative error
+    `accuracy` (a relative-error log histogram, DDSketch). The guide: [sweeps,
+    sharding, streaming and checkpoints](../guides/sweeps.md).
 
     **Arguments:**
 
@@ -375,6 +382,32 @@ def stream_sweep(
     cannot be a folder written to (a file, under a file, a dangling symbolic link,
     unwritable, an empty path), or a checkpoint of other arguments or that does not
     fit.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)
+    controller = jc.LinearController(jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))[0])
+    key = jax.random.key(0)
+
+
+    def draw(i):  # run i's initial state depends on i only
+        return jax.random.uniform(jax.random.fold_in(key, i), (2,), None, -1.5, 1.5)
+
+
+    def sample(indices):  # the scenarios of a block of runs
+        return jc.Scenarios(jax.vmap(draw)(indices), system)
+
+
+    summary = jc.stream_sweep(controller, sample, 1000, 200, dt=dt, progress=False)
+    print(summary.n, summary.success_rate, summary.cost_quantiles)
+    ```
     """
     check_steps(n_steps)
     for name, value in (("n_runs", n_runs), ("chunk_size", chunk_size),
@@ -458,8 +491,24 @@ def stream_sweep(
 
 
 def load_runs(runs_dir) -> SweepResult:
-    """The per-run results `stream_sweep(..., runs_dir=)` wrote, as one
-    `SweepResult` (in run order). **Raises:** `ValueError` if shards are missing."""
+    """The per-run results `stream_sweep(..., runs_dir=)` wrote into the folder
+    `runs_dir`, as one [`jaxcmsd.SweepResult`][] (in run order).
+
+    **Arguments:**
+
+    - `runs_dir`: the folder given to [`jaxcmsd.stream_sweep`][] as `runs_dir`
+      (its ``manifest.json`` and one ``runs-NNNNNN.npz`` shard per block).
+
+    **Returns:** a [`jaxcmsd.SweepResult`][] of JAX arrays over all ``N`` runs of
+    the sweep, in run order: `cost` `(N,)`, `value` `(N,)` (`None` if the sweep had
+    no objective), `status` `(N,)`, `final_states` `(N, n)`. Everything is read into
+    memory at once.
+
+    **Raises:** `ValueError` if shards are missing (an unfinished sweep), if
+    ``manifest.json`` is missing or not JSON, if a shard cannot be read (as
+    [`jaxcmsd.io.load_npz`][]), or if a shard belongs to another sweep (its
+    fingerprint or first run differs from the manifest's: a run with other
+    arguments wrote over part of the folder)."""
     runs = Path(runs_dir)
     try:
         manifest = json.loads((runs / "manifest.json").read_text())

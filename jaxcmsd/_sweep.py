@@ -12,7 +12,7 @@ into success rates and cost quantiles.
 over a one-axis `jax.sharding.Mesh` with `jax.shard_map`: each device runs its share in
 chunks, and the results are the unsharded ones (tested). Across machines the same
 code runs under `jax.distributed.initialize()`, after which `jax.devices()` lists the
-devices of every host; see the README.
+devices of every host (docs/guides/sweeps.md, "Across processes and machines").
 
 **Integrator.** True plants are integrated by an [`jaxcmsd.Integrator`][], by
 default `Integrator()` (adaptive Dopri8, as `jaxcmsd.simulate_plant`). For large
@@ -107,8 +107,9 @@ def closed_loop_runs(
     - `scenarios`: a [`jaxcmsd.Scenarios`][] of `B` runs.
     - `n_steps`: the horizon N (samples); `dt`: sample time (true plant only).
     - `Q`, `R`, `tol`: as [`jaxcmsd.rollout_plant`][].
-    - `integrator`: how a true plant is integrated (default `Integrator()`; see the
-      module docstring); its `escape_radius` applies to model plants too. `solver`,
+    - `integrator`: how a true plant is integrated, a [`jaxcmsd.Integrator`][]
+      (default `Integrator()`, adaptive; `Integrator.fixed_step()` is much cheaper
+      in large sweeps); its `escape_radius` applies to model plants too. `solver`,
       `stepsize_controller`, `max_steps` override its fields.
 
     **Returns:** a batched [`jaxcmsd.Rollout`][]: states `(B, N+1, n)`, inputs
@@ -329,6 +330,24 @@ def sweep(
       XLA may vectorise a different batch size differently.)
 
     **Returns:** a `SweepResult` of `B` runs, in the order of `scenarios`.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)
+    controller = jc.LinearController(jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))[0])
+    x0s = jc.sample_initial_states(jax.random.key(0), 64, 1.5, n_states=2,
+                                   coords=(0, 1))
+    plants = jc.sample_params(jax.random.key(1), 64, system, spread=0.2, fields=["k"])
+    result = jc.sweep(controller, jc.Scenarios(x0s, plants), 200, dt=dt)
+    print(result.status.shape, jc.summarise(result)["success_rate"])
+    ```
     """
     check_steps(n_steps)
     dt = check_scenarios(scenarios, dt)
@@ -457,10 +476,33 @@ def _block_values_problem(arrays) -> str | None:
 def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:
     """Summary statistics of a sweep, as plain Python numbers.
 
+    **Arguments:** `result`, a [`jaxcmsd.SweepResult`][]; `quantiles`, the
+    quantiles of the cost (and value) to report.
+
     **Returns:** a dict with `n`, `success_rate` (converged within `tol`),
     `failure_rate` (escaped, solver failed or non-finite), `counts` per status name,
     and for the runs that did not fail: `cost_mean` and `cost_quantiles`
-    (``{q: value}``), and the same for `value` when the sweep had an objective.
+    (``{str(q): value}``, e.g. ``summary["cost_quantiles"]["0.5"]``), and the same
+    for `value` when the sweep had an objective. When every run failed, the means
+    and quantiles are `None`.
+
+    **Raises:** `ValueError` for a result that holds no runs.
+
+    **Example:**
+
+    ```python
+    import jax
+    import jaxcmsd as jc
+    from jaxcmsd.paper import K1
+
+    plant = jc.CMSDParams.paper("table3")
+    controller = jc.LinearController(K1)
+    x0s = jc.sample_initial_states(jax.random.key(0), 32, 1.0)
+    result = jc.sweep(controller, jc.Scenarios(x0s, plant), 2000, dt=0.01,
+                      integrator=jc.Integrator.fixed_step())
+    summary = jc.summarise(result)
+    print(summary["success_rate"], summary["cost_quantiles"]["0.5"])
+    ```
     """
     status = np.asarray(result.status)
     if status.size == 0:
@@ -536,6 +578,21 @@ def region_of_attraction(
     `integrator` as `sweep`.
 
     **Returns:** a `RegionOfAttraction`.
+
+    **Example:**
+
+    ```python
+    import jax.numpy as jnp
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    A, B = system.discretise(dt)
+    controller = jc.LinearController(jc.dlqr(A, B, jnp.eye(2), 0.1 * jnp.eye(1))[0])
+    roa = jc.region_of_attraction(controller, system, 200, extent=3.0, n_grid=11,
+                                  coords=(0, 1), dt=dt)
+    print(roa.fraction)  # the share of the 11 x 11 grid of (x, v) brought to rest
+    ```
     """
     n, _ = plant_dims(plant)
     x0s = initial_state_grid(extent, n_grid, n_states=n, coords=coords)

@@ -23,9 +23,22 @@ from ._linalg import expm
 class AbstractSystem(eqx.Module):
     """A continuous-time plant ``dx/dt = f(t, x, u)``.
 
-    Subclasses define `vector_field` and the dimensions `n_states`, `n_inputs`
-    (Python ints: a class attribute, a static field or a property). The rest has
-    defaults:
+    A subclass's own fields are its physical parameters: pytree leaves, so they are
+    differentiable, and batched by giving them a leading axis
+    ([`jaxcmsd.sample_params`][]); [`jaxcmsd.get_param`][] and
+    [`jaxcmsd.replace_params`][] address them by name. How to write one:
+    [your own system](../guides/your-own-system.md) and
+    [extending jaxcmsd](../guides/extending.md#a-new-system).
+
+    **Fields** (abstract; a subclass gives them as Python ints: a class attribute, a
+    static field or a property):
+
+    - `n_states`: the size ``n`` of the state ``x``.
+    - `n_inputs`: the size ``m`` of the input ``u``.
+
+    **Subclasses define** `vector_field(t, x, u)`: ``dx/dt`` at time `t` (a
+    scalar), state `x` `(n_states,)` and input `u` `(n_inputs,)`, returning shape
+    `(n_states,)`. The rest has defaults:
 
     - `check()`: the system with run-time checks (`eqx.error_if`) on its parameters,
       attached to the returned values so that they survive `jit`; the default
@@ -34,7 +47,15 @@ class AbstractSystem(eqx.Module):
     - `linearise(x, u)`: ``(A, B)``, the Jacobians of `vector_field` at ``(x, u)``
       by `jax.jacfwd` (default: at the origin).
     - `discretise(dt, x, u)`: the exact zero-order-hold discretisation of that
-      linearisation (`jaxcmsd.zoh_discretise`).
+      linearisation ([`jaxcmsd.zoh_discretise`][]).
+    - `astype(dtype)`: the system with its floating parameters (and Python
+      numbers) as arrays of `dtype`.
+    - `on_interval(k, t0, dt)`: the system to integrate over sample interval `k`
+      (default: itself), for a system with something that changes on sample
+      instants.
+
+    **Raises:** `TypeError` (equinox's) on instantiating a subclass that lacks
+    `vector_field`, `n_states` or `n_inputs`.
 
     A new system in a few lines:
 
@@ -217,6 +238,17 @@ def _resolve(system, name: str):
 def get_param(system: AbstractSystem, name: str):
     """The parameter of `system` at `name`: a field name (``"k1"``) or a dotted
     path into nested modules and mappings (``"params.k"`` for an `ODESystem`).
+
+    **Arguments:**
+
+    - `system`: any [`jaxcmsd.AbstractSystem`][] (or a batch of them, as
+      [`jaxcmsd.sample_params`][] makes).
+    - `name`: the parameter's name, its parts separated by ``.``: attributes of
+      modules, keys of mappings.
+
+    **Returns:** the value stored there, as it is (a Python float, an array of any
+    shape, with the batch's leading axis for a batch, or a nested module or
+    mapping when `name` stops above a leaf); nothing is copied or converted.
 
     **Raises:** `ValueError` naming the parameter if there is none.
     """

@@ -302,6 +302,28 @@ def tune_qr(
     `weights` whose ``Q`` is not finite, symmetric and positive semi-definite or
     whose ``R`` is not finite, symmetric and positive definite (no design exists
     there, so there would be nothing to tune from).
+
+    **Example:**
+
+    ```python
+    import jax
+    import jax.numpy as jnp
+    import optax
+    import jaxcmsd as jc
+    from jaxcmsd.systems import Duffing
+
+    system, dt = Duffing(), 0.05
+    u = jc.multisine(jax.random.key(0), 1000, dt, n_channels=1, amplitude=2.0)
+    model, _ = jc.identify(jc.run_experiment(system, jnp.zeros(2), u, dt),
+                           jc.Structure.unique(2, 1, 3, 0))
+    x0s = jc.sample_initial_states(jax.random.key(1), 16, 1.5, n_states=2,
+                                   coords=(0, 1))
+    result = jc.tune_qr(jc.LQRDesign(model, degree=3), jc.settling_cost(dt),
+                        jc.DiagonalWeights.paper(2, 1), optax.adam(0.1),
+                        jc.Scenarios(x0s, system), n_steps=200, dt=dt, iterations=5,
+                        progress=False, integrator=jc.Integrator.fixed_step())
+    print(result.history.loss[0], result.best_loss, jnp.diag(result.Q))
+    ```
     """
     if not isinstance(design, LQRDesign):
         raise ValueError(f"design must be a jaxcmsd.LQRDesign, got {type(design)}")

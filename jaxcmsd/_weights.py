@@ -48,7 +48,7 @@ def check_weight(w, name: str, *, definite: bool = False, dtype=None):
     return checked(
         w,
         # Compiled once per shape: eagerly, the factorisation's loop would be
-        # traced and compiled anew on every call (~75 ms).
+        # traced and compiled anew on every call.
         lambda x: _weight_is_bad_jit(x, definite=definite),
         f"{name} must be finite, symmetric and {kind}",
         dtype,

@@ -53,6 +53,33 @@ try:  # the folder locks of `staged_folder`
 except ImportError:  # pragma: no cover - not a POSIX system
     fcntl = None
 
+__all__ = [
+    "DECIMAL",
+    "DIGITS",
+    "EXCERPT_CHARS",
+    "FORMAT_KEY",
+    "MAX_FILE_BYTES",
+    "MAX_FILE_BYTES_ENV",
+    "STALE_TMP_SECONDS",
+    "TMP_SUFFIX",
+    "atomic_write",
+    "check_folder_writable",
+    "check_readable",
+    "check_writable",
+    "cleanup_on_termination",
+    "excerpt",
+    "load_npz",
+    "max_file_bytes",
+    "read_npz",
+    "save_json",
+    "save_npz",
+    "staged_folder",
+    "write_together",
+]
+
+#: The name of the array that holds the JSON header (library version and metadata)
+#: of every archive `save_npz` writes; `load_npz` refuses an archive without it (not
+#: a jaxcmsd file).
 FORMAT_KEY = "__jaxcmsd__"
 
 #: The suffix of the temporary files of `atomic_write` (``.NAME.XXXXXXXX`` + this).
@@ -116,7 +143,18 @@ def max_file_bytes(max_bytes: int | None = None) -> int:
     """The size ceiling of `read_npz`: `max_bytes` if given, else the environment
     variable ``JAXCMSD_MAX_FILE_BYTES``, else `MAX_FILE_BYTES` (1 GiB).
 
-    **Raises:** `ValueError` for a ceiling that is not a positive integer."""
+    **Arguments:**
+
+    - `max_bytes`: a ceiling in bytes, a positive int; `None` (default) for the
+      environment's or the default one.
+
+    **Returns:** the ceiling in bytes, a positive int (an environment value of more
+    than 18 digits is taken as ``2**63 - 1``).
+
+    **Raises:** `ValueError` for a ceiling that is not a positive integer: a
+    `max_bytes` that is not a positive int (a `bool` included), or an environment
+    value that is not decimal digits only (``1_000``, ``1e6`` and signs are
+    refused) or is zero."""
     source = "max_bytes"
     if max_bytes is None:
         text = os.environ.get(MAX_FILE_BYTES_ENV)
@@ -221,7 +259,18 @@ def cleanup_on_termination():
     process ends as it would have. A handler of the application's own is left alone
     (it runs as usual; if it raises, the block cleans up on that exception). Every
     write of this module runs in one; `jaxcmsd reproduce` runs in one too (its
-    staging folder). Outside the main thread it does nothing."""
+    staging folder). Outside the main thread it does nothing.
+
+    **Returns:** a context manager (``with cleanup_on_termination(): ...``); its
+    value is `None`.
+
+    **Raises:** inside the block, an exception of jaxcmsd's own (a
+    `BaseException`, not an `Exception`) at a SIGTERM or SIGHUP, which the block
+    should let pass (clean up in ``finally``, re-raise from ``except
+    BaseException``): the context catches it at the block's end and re-delivers
+    the signal, so the process ends; `InterruptedError` if the process survives
+    that (the signal blocked).
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -362,9 +411,12 @@ def staged_folder(folder, marker: str):
     **Example:**
 
     ```python
+    import numpy as np
+    from jaxcmsd.io import save_json, save_npz, staged_folder
+
     with staged_folder("results", "report.json") as staging:
-        save_npz(staging / "data.npz", arrays)
-        save_json(staging / "report.json", report)
+        save_npz(staging / "data.npz", {"x": np.arange(3.0)})
+        save_json(staging / "report.json", {"n": 3})  # written last: the run is whole
     ```
 
     **Raises:** `ValueError` if the block wrote no `marker` or wrote a sub-folder;
@@ -538,6 +590,24 @@ def save_npz(path, arrays: dict, meta: dict | None = None) -> Path:
 
     `meta` (JSON-serialisable) is stored as a JSON string under ``__jaxcmsd__``
     together with the library version, so the file loads without pickle.
+
+    **Arguments:**
+
+    - `path`: the file, written as named (no ``.npz`` is appended); missing
+      folders are created.
+    - `arrays`: name -> array (NumPy, JAX or anything `np.asarray` takes, of any
+      shape); the names are those `load_npz` returns. Keep them numeric: an array
+      of Python objects would be pickled, and [`jaxcmsd.io.load_npz`][] refuses
+      such a file.
+    - `meta`: a JSON-serialisable dict, or `None` for ``{}``; it comes back as
+      ``header["meta"]`` from `load_npz`.
+
+    **Returns:** `path` as a `Path`.
+
+    **Raises:** `ValueError` for an array named ``__jaxcmsd__`` (`FORMAT_KEY`, the
+    header's name); `TypeError` (from `json`) for a `meta` that is not
+    JSON-serialisable; `OSError` if the file cannot be written (as
+    [`jaxcmsd.io.atomic_write`][]).
     """
     if FORMAT_KEY in arrays:
         raise ValueError(f"{FORMAT_KEY!r} is a reserved array name")
@@ -649,6 +719,21 @@ def load_npz(path, *, max_bytes: int | None = None) -> tuple[dict, dict]:
 
 
 def save_json(path, obj) -> Path:
-    """Write `obj` as indented JSON, atomically (NaN/inf are refused)."""
+    """Write `obj` as indented JSON, atomically (NaN/inf are refused).
+
+    **Arguments:**
+
+    - `path`: the file; missing folders are created.
+    - `obj`: JSON-serialisable data (dicts, lists, strings, numbers, bools,
+      `None`; not NumPy arrays, nor most NumPy scalars: convert them with
+      ``tolist()`` first). Dict keys keep their order.
+
+    **Returns:** `path` as a `Path`. The JSON is indented by 2, with a final
+    newline.
+
+    **Raises:** `ValueError` for a NaN or infinite float in `obj`; `TypeError` for
+    an object JSON cannot hold; `OSError` if the file cannot be written (as
+    [`jaxcmsd.io.atomic_write`][]). Nothing is written when it raises.
+    """
     text = json.dumps(obj, indent=2, allow_nan=False, sort_keys=False) + "\n"
     return atomic_write(path, lambda f: f.write(text.encode()))

@@ -1,5 +1,5 @@
 """Independent NumPy/SciPy references for the tests (no jaxcmsd code inside), and
-where the tests find the real data and the README's examples."""
+where the tests find the real data, the README's examples and the public names."""
 
 import os
 from pathlib import Path
@@ -34,6 +34,34 @@ def readme_python(start: str, end: str = "\n## ") -> str:
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     section = readme.split(start, 1)[1].split(end, 1)[0]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+#: The modules whose public names the API reference renders (tests/test_docs.py).
+PUBLIC_MODULES = (
+    "jaxcmsd",
+    "jaxcmsd.systems",
+    "jaxcmsd.io",
+    "jaxcmsd.plot",
+    "jaxcmsd.paper",
+    "jaxcmsd.cli",
+)
+
+
+def public_names(module_name: str) -> list[str]:
+    """A module's `__all__`, else its names without a leading underscore that are not
+    modules."""
+    import importlib
+    import inspect
+
+    module = importlib.import_module(module_name)
+    names = getattr(module, "__all__", None)
+    if names is None:
+        names = [
+            n
+            for n in dir(module)
+            if not n.startswith("_") and not inspect.ismodule(getattr(module, n))
+        ]
+    return sorted(names)
 
 
 def cmsd_rhs_numpy(p, y, u):

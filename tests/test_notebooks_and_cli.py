@@ -185,4 +185,21 @@ def test_notebook_matches_its_source(path):
     src = ROOT / "notebooks" / "src" / f"{path.stem}.py"
     want = [c.source for c in cells_of(src.read_text())]
     got = [c.source for c in nbformat.read(path, as_version=4).cells]
-    assert got == want, "regenerate with: python tools/make_notebooks.py"
+    assert got == want, "regenerate with: python tools/make_notebooks.py --execute"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_notebook_is_committed_with_its_outputs(path):
+    # The docs render the committed notebooks as they are (mkdocs-jupyter, execute:
+    # false): each must have been run in full, in order, without an error, and show
+    # its plots. `python tools/make_notebooks.py --execute` writes them so.
+    cells = json.loads(path.read_text())["cells"]
+    code = [c for c in cells if c["cell_type"] == "code"]
+    counts = [c.get("execution_count") for c in code]
+    assert counts == list(range(1, len(code) + 1)), (
+        "not executed in full: regenerate with python tools/make_notebooks.py --execute"
+    )
+    outputs = [o for c in code for o in c.get("outputs", [])]
+    assert not [o for o in outputs if o["output_type"] == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs), "no plot"
+    assert not any("execution" in c.get("metadata", {}) for c in code)  # timestamps

@@ -245,18 +245,6 @@ def test_bad_output_feedback_arguments(design):
         jc.rollout_plant(jc.systems.Duffing(), ctrl, np.zeros(2), 10, DT)
 
 
-def test_the_readme_example_of_control_from_measurements_runs():
-    from helpers import readme_python
-
-    code = readme_python("## Control from measurements")
-    namespace = {}
-    exec(compile(code, "README.md", "exec"), namespace)
-    run = namespace["run"]
-    assert run.records.shape == (3000, 2, 4)
-    assert np.all(np.isfinite(run.records))
-    assert int(run.status) in (jc.SUCCESS, jc.NOT_CONVERGED)
-
-
 def test_a_switch_on_a_sample_instant_is_exact_with_one_fixed_step():
     """The interval that ends on the switch is the old plant's, the one that starts
     there the new plant's, also with one fixed step per sample (whose last stage

@@ -13,7 +13,6 @@ from helpers import (
     chain_rhs_numpy,
     duffing_rhs_numpy,
     pendulum_rhs_numpy,
-    readme_python,
     scipy_closed_loop_rhs,
 )
 
@@ -164,20 +163,3 @@ def test_pendulum_kronecker_models_approximate_it_near_the_origin_only():
     assert unexplained[0] < 1e-4 and unexplained[1] < 0.05
     assert unexplained[1] > 10 * unexplained[0]
     assert statuses[:2] == [jc.SUCCESS, jc.SUCCESS] and statuses[2] == jc.ESCAPED
-
-
-def test_the_readme_example_of_a_new_system_runs():
-    code = readme_python("## Your own system")
-    namespace = {}
-    exec(compile(code, "README.md", "exec"), namespace)
-    assert 0.0 < namespace["roa"].fraction <= 1.0
-    assert namespace["tuned"].best_loss <= namespace["tuned"].history.loss[0]
-
-
-def test_the_readme_example_of_gray_box_fitting_runs():
-    code = readme_python("## Gray-box identification")
-    namespace = {}
-    exec(compile(code, "README.md", "exec"), namespace)
-    fit = namespace["fit"]
-    assert jc.status_name(fit.status) == "success"
-    assert 0 < fit.stderr["m2"] < 0.05 and fit.identifiability.weak() == []

@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import readme_python
 from hypothesis import given, strategies as hs
 from hypothesis.extra import numpy as hnp
 
@@ -125,17 +124,6 @@ def test_sketch_quantiles_are_within_the_relative_accuracy(values, accuracy):
             assert got == 0.0
         else:
             assert abs(got - want) <= accuracy * abs(want) * (1 + 1e-9), (q, got, want)
-
-
-def test_the_readme_example_of_a_streaming_sweep_runs(capsys):
-    code = readme_python("**Streaming.**", "**Resuming.**")
-    assert "n_runs = 10**7" in code
-    namespace = {}
-    exec(compile(code.replace("n_runs = 10**7", "n_runs = 2000"), "README.md",
-                 "exec"), namespace)  # fmt: skip
-    summary = namespace["summary"]
-    assert summary.n == 2000 and sum(summary.counts.values()) == 2000
-    assert summary.cost_mean > 0
 
 
 def test_foreign_shards_and_non_finite_values_are_not_passed_on(setup, tmp_path):

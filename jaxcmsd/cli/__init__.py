@@ -2,12 +2,12 @@
 public API: `jaxcmsd`, `jaxcmsd.systems`, `jaxcmsd.io`, `jaxcmsd.paper`).
 
 ``jaxcmsd reproduce`` runs the paper's study end to end (`jaxcmsd.paper.reproduce`);
-the pipeline subcommands (implemented in `jaxcmsd.cli._commands`) each do one step,
-from files to files, on the paper's CMSD or any shipped system (``--system``):
+the pipeline subcommands (`COMMANDS`) each do one step, from files to files, on the
+paper's CMSD or any shipped system (``--system``):
 
     jaxcmsd simulate --multisine --out data.npz
     jaxcmsd identify --data data.npz --out model.npz --report fit.json
-    jaxcmsd identify --data io.csv --input u --output y --dt 0.01 \
+    jaxcmsd identify --data io.csv --input u --output y --dt 0.01 \\
         --structure narx:2:2:3 --select frols:10 --out narx.npz
     jaxcmsd predict --model narx.npz --data io.csv --input u --output y --out pred.csv
     jaxcmsd design --model model.npz --out gains.npz
@@ -40,6 +40,18 @@ from ._args import (
     one_line_warnings as one_line_warnings,
 )
 from ._commands import COMMANDS, UserError
+
+__all__ = [
+    "COMMANDS",
+    "LIMITS_HELP",
+    "MAX_RUNS",
+    "MAX_SAMPLES",
+    "MAX_STEPS",
+    "SYSTEMS",
+    "UserError",
+    "main",
+    "one_line_warnings",
+]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -82,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
         type=integer,
         default=None,
         help="1 or 2 (default 2): with 2 the gray-box and adaptive studies run in a "
-        "second process beside the others (about 1.4x faster on two cores)",
+        "second process beside the others (faster where two or more cores are free)",
     )
     tune = rep.add_argument_group(
         "tuning comparison", "sizes of the Q/R tuning stage (defaults keep it short)"
@@ -586,7 +598,27 @@ def main(argv=None) -> int:
     stderr: a bad value, a missing, malformed or too large file, an output that is an
     input or cannot be written, a size past the load limits) and 130 for Ctrl-C
     (``interrupted``; no output is left half written). Precision is the caller's:
-    the `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode."""
+    the `jaxcmsd` console script (`jaxcmsd_console.main`) runs this in 64-bit mode.
+    Every command and option: [the command line](../guides/command-line.md).
+
+    **Arguments:**
+
+    - `argv`: the arguments after the program's name, a list of strings, e.g.
+      ``["design", "--model", "model.npz", "--out", "gains.npz"]``; `None`
+      (default) for ``sys.argv[1:]``.
+
+    **Returns:** the exit code, an int: 0 on success; 2 for a user error, a value
+    the library refuses (its `ValueError` or run-time check, on one line), or
+    running out of memory; 1 for an internal error (a bug: one line naming the
+    exception); 130 for Ctrl-C.
+
+    **Raises:** `SystemExit` from the argument parser, which exits rather than
+    returns: code 2 for a usage error (an unknown command or option, a missing
+    required one, a malformed value; one line on stderr) and 0 after ``--help``.
+    With the environment variable ``JAXCMSD_TRACEBACK`` set, a library or
+    internal error is raised as it is, with its traceback, instead of being
+    turned into exit code 2 or 1.
+    """
     args = _parser().parse_args(argv)
     try:
         with _args.ctrl_c(), one_line_warnings(f"jaxcmsd {args.command}"):

@@ -38,14 +38,14 @@ class UserError(Exception):
 # array larger than the device's memory): past them, call it from Python
 # (`jaxcmsd.sweep` runs large batches in chunks).
 
-#: ``simulate``: samples N (``--samples``, or the rows of ``--inputs``).
+#: The most samples N of ``simulate`` (``--samples``, or the rows of ``--inputs``).
 MAX_SAMPLES = 1_000_000
 #: ``--system chain:N``: states n = 2N.
 MAX_STATES = 1_000
-#: ``sweep``, ``tune``: ``--steps``.
+#: The most steps of a closed loop of ``sweep`` and ``tune`` (``--steps``).
 MAX_STEPS = 1_000_000
-#: ``sweep``: runs, ``--grid N`` (N * N runs) or ``--random N``; ``tune``:
-#: ``--train`` + ``--test``.
+#: The most runs of ``sweep`` (``--grid N``: N * N runs, or ``--random N``) and of
+#: ``tune`` (``--train`` + ``--test``).
 MAX_RUNS = 100_000
 #: Numbers one command computes at once: ``simulate`` (N + 1) n states; ``sweep``
 #: runs x steps; ``tune`` (train + test) x (steps + 1) x n.
@@ -73,6 +73,7 @@ BEYOND = (
     "chunks)"
 )
 
+#: The load limits in one line, as ``--help`` prints them.
 LIMITS_HELP = (
     f"load limits: samples <= {MAX_SAMPLES:,}, states <= {MAX_STATES:,}, steps <= "
     f"{MAX_STEPS:,}, runs <= {MAX_RUNS:,}, iterations <= {MAX_ITERATIONS:,}, "
@@ -335,9 +336,10 @@ def save(saver, path, flag: str, *args, **kwargs) -> None:
 
 # --- The true plant: --system, --convention, --param --------------------------------
 
+#: The systems ``--system`` accepts, as the help and the messages list them: the
+#: paper's CMSD (the default), `jaxcmsd.systems.Duffing`, `jaxcmsd.systems.Pendulum`
+#: and a `jaxcmsd.systems.MassSpringChain` of N masses.
 SYSTEMS = "cmsd, duffing, pendulum or chain:N"
-
-#: The CMSD's state names in ASCII (what the command line has always printed).
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1268,6 +1268,8 @@ def tune_command(args) -> int:
     return 0
 
 
+#: The pipeline subcommands: name -> function of the parsed arguments, returning the
+#: exit code (``reproduce`` is `main`'s own).
 COMMANDS = {
     "simulate": simulate_command,
     "identify": identify_command,

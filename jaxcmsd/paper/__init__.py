@@ -9,13 +9,15 @@ its experiment (`paper_experiment`), the studies (identification: `identify_pape
 `region_of_attraction`; tuning: `tuning_comparison`), each returning a typed result
 whose `to_json()` is its section of ``report.json``, and the pipeline that runs them
 all and writes the data, figures and reports (`reproduce`, behind
-``jaxcmsd reproduce``). docs/ERRATA.md lists what the paper gets wrong.
+``jaxcmsd reproduce``). [The errata](../ERRATA.md) list what the paper gets wrong.
 
-    import jax
-    from jaxcmsd.paper import ReproduceConfig, reproduce
+```python
+import jax
+from jaxcmsd.paper import ReproduceConfig, reproduce
 
-    with jax.enable_x64(True):  # the reproduction runs in float64
-        result = reproduce("results", ReproduceConfig(quick=True))
+with jax.enable_x64(True):  # the reproduction runs in float64
+    result = reproduce("results", ReproduceConfig(quick=True))
+```
 """
 
 from ._constants import (

@@ -451,8 +451,8 @@ def _tuning_objective(p, sc):
 
 def _value_and_jacfwd(p, sc):
     """The objective and its gradient by forward mode: 8 parameters, so one
-    forward pass with 8 tangents is cheaper to compile (8 s against 16 s) and to
-    run (0.3 s against 0.8 s for 8 scenarios, measured) than reverse mode."""
+    forward pass with 8 tangents is cheaper to compile and to run than reverse
+    mode."""
 
     def both(p):
         value = _tuning_objective(p, sc)

@@ -1,14 +1,12 @@
 """Stages of the reproduction, and a chain of them run in a second Python process.
 
-`jaxcmsd reproduce` is two independent chains of stages: the identification and
-control studies, and the gray-box and adaptive studies (neither uses the other's
-results). On a 2-core machine most of a stage's time is one core's work: tracing
-(Python, under the interpreter's lock), XLA's compile, and scans whose steps are
-too small to split over threads. So the second chain runs in a second process
-(`RemoteChain`), at the same time as the first: a thread in the same process would
-not do, tracing holds the lock (measured on `--quick`: a two-thread variant, not
-kept, saved 10-20 % of the one-process time, a second process 25 %; 29 % on the
-default run).
+`jaxcmsd reproduce` is two independent chains of stages: the identification and control
+studies, and the gray-box and adaptive studies (neither uses the other's results). On a
+machine with few cores most of a stage's time is one core's work: tracing (Python, under
+the interpreter's lock), XLA's compile, and scans whose steps are too small to split
+over threads. So the second chain runs in a second process (`RemoteChain`), at the same
+time as the first: a thread in the same process would not do, tracing holds the lock (a
+two-thread variant saved less time than a second process does, and was not kept).
 
 The second process runs exactly the computation the first would (the same
 programs, arguments and keys; XLA on CPU is deterministic), so ``report.json`` is
@@ -26,26 +24,24 @@ process is killed, it stops itself within a second. Pickle is used only on that
 private pipe between the two processes of one run, never for a file: saved results
 stay pickle-free (`jaxcmsd.io`).
 
-**CPUs.** While both chains run, each process is held on its own half of this
-process's CPUs (Linux: every thread's affinity; `CpuSplit`). Unheld, each process
-had thread pools for every core (XLA's, OpenBLAS's), the two took turns on the
-cores and spent the difference waiting and spinning: measured on the 2-core
-machine, cold default runs, 64-70 s held against 67-84 s unheld, and 118-127 s
-of CPU against 126-156 s (README, "Time"). This process gets the lower half of
-its CPUs (``floor(n / 2)``), the second process the rest; the split was measured
-on two CPUs only. The second process is started from a thread held on its half,
-so it is held from its first instruction and its pools are made for its half (one
-thread here). A product split over one thread rounds differently from one split
-over two, so the gray-box coverage's standard errors (the noisy fit's and the
-spread over them) differ from a one-process run's in their last bits (2e-15
-relative, measured); every other value is the same, and a default run gives the
-same bits each time. When one chain ends, the other gets all the CPUs back (the
-second process from this one, which changes its threads' affinities, when this
-chain is done; this one when the second's outcome arrives, with the caller's
-threads given their own affinities back, and again when `result()` or `stop()`
-returns, failed or not). ``JAXCMSD_SPLIT_CPUS=off`` leaves affinities alone (the
-report is then a one-process run's, bit for bit); so does a process with one CPU
-or a system without per-thread affinity.
+**CPUs.** While both chains run, each process is held on its own half of this process's
+CPUs (Linux: every thread's affinity; `CpuSplit`). Unheld, each process had thread pools
+for every core (XLA's, OpenBLAS's), the two took turns on the cores and spent the
+difference waiting and spinning (benchmarks/README.md has the timings). This process
+gets the lower half of its CPUs (``floor(n / 2)``), the second process the rest; the
+split was measured on two CPUs only. The second process is started from a thread held on
+its half, so it is held from its first instruction and its pools are made for its half
+(one thread here). A product split over one thread rounds differently from one split
+over two, so the gray-box coverage's standard errors (the noisy fit's and the spread
+over them) differ from a one-process run's in their last bits (2e-15 relative,
+measured); every other value is the same, and a default run gives the same bits each
+time. When one chain ends, the other gets all the CPUs back (the second process from
+this one, which changes its threads' affinities, when this chain is done; this one when
+the second's outcome arrives, with the caller's threads given their own affinities back,
+and again when `result()` or `stop()` returns, failed or not).
+``JAXCMSD_SPLIT_CPUS=off`` leaves affinities alone (the report is then a one-process
+run's, bit for bit); so does a process with one CPU or a system without per-thread
+affinity.
 """
 
 import contextlib

@@ -50,10 +50,14 @@ __all__ = [
 
 # --- Printed in the paper -------------------------------------------------------
 
-#: Sample time Te (s), number of samples and initial state of Section IV-A-2/3.
+#: The sample time Te (s) of Section IV-A-2/3.
 TE = 0.01
+#: The number of samples of the identification experiment (Section IV-A-2/3).
 N_SAMPLES = 3000
+#: The initial state X0 = (x1, Ω1, x2, Ω2) of Section IV-A-2/3.
 X0 = (0.7, 0.0, 0.1, 0.0)
+#: The names of the four states, in order: positions x1, x2 (m) and velocities Ω1,
+#: Ω2 (m/s) of the two masses.
 STATE_NAMES = ("x1", "Ω1", "x2", "Ω2")
 
 #: The RLS prior of the paper's identification: ``P0 = 1e6 I``, ``theta0 = 0``.
@@ -188,9 +192,11 @@ def table3_matrices(k: int = 3000):
 
 # --- The reproduction's settings (not printed) -------------------------------------
 
-#: The LQR weights that reproduce the printed K1, ``Q = I4``, ``R = 0.01 I2``: the
-#: paper does not give them, only ``Q/R = 100`` matters (docs/ERRATA.md, note 5).
+#: The state weight ``Q = I4`` of the LQR design that reproduces the printed K1: the
+#: paper does not give its weights, and only ``Q/R = 100`` matters (docs/ERRATA.md,
+#: note 5).
 Q_PAPER = np.eye(4)
+#: The input weight ``R = 0.01 I2`` that goes with `Q_PAPER`.
 R_PAPER = 0.01 * np.eye(2)
 
 #: The plant convention of every closed loop (control and tuning studies): the one
@@ -209,9 +215,16 @@ MULTISINE = dict(n_tones=39, f_max=3.0, amplitude=0.5)
 #: `PERTURBED_FIELDS` (both masses, both linear stiffnesses) within
 #: ``+-TUNING_SPREAD`` of nominal.
 TUNING_U_MAX = 5.0
+#: The tuning study's initial displacements: uniform in ``+-TUNING_EXTENT`` (m), at
+#: rest.
 TUNING_EXTENT = 2.0
+#: The tuning study's horizon (s).
 TUNING_HORIZON_S = 10.0
+#: The tuning study's robust objective: the `PERTURBED_FIELDS` drawn within
+#: ``+-TUNING_SPREAD`` (relative) of nominal.
 TUNING_SPREAD = 0.2
+#: The plant parameters the tuning study's robust objective perturbs: both masses
+#: and both linear stiffnesses.
 PERTURBED_FIELDS = ("m1", "m2", "k1", "k2")
 
 #: Output feedback (LQG): the sensor measures the displacements x1, x2 with Gaussian
@@ -244,14 +257,11 @@ ADAPTIVE_LAW = dict(
 
 #: One fixed Bosh3 (third-order, 4 vector-field evaluations) step per sample: the
 #: integrator of the gray-box coverage replicates, the tuning study and the region of
-#: attraction, in place of one Tsit5 step (fifth-order, 7 evaluations; ~1e-13 from
-#: the adaptive default at Te). Its effects on those studies, between back-to-back
-#: ``JAXCMSD_CACHE_DIR=off jaxcmsd reproduce`` runs with each step: the coverage
-#: replicates take the same steps for data and fits, so the estimates stay consistent
-#: (the coverage is unchanged, the spreads moved by 3e-8); the region of attraction's
-#: fractions are unchanged (tests/test_control.py pins two at the report's sizes);
-#: the tuning study's costs moved by ~1e-7 relative, far below the improvements it
+#: attraction, in place of one Tsit5 step (fifth-order, 7 evaluations), because it
+#: takes less time and changes none of their findings: the coverage replicates take
+#: the same steps for data and fits, so the estimates stay consistent; the region of
+#: attraction's fractions are unchanged (tests/test_control.py pins two at the
+#: report's sizes); the tuning study's costs move far less than the improvements it
 #: compares (a Bosh3 step is within 1e-6 of the adaptive default on the runs of
-#: tests/test_tuning.py). Less time: ``greybox.coverage.seconds`` 37.4 s -> 26.5 s, the
-#: tuning stage 33.5 s -> 28.4 s, the region of attraction 14.1 s -> 10.2 s.
+#: tests/test_tuning.py).
 THIRD_ORDER_STEP = jc.Integrator.fixed_step(diffrax.Bosh3())

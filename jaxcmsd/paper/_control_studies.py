@@ -97,10 +97,13 @@ class B0Summary:
 
     @classmethod
     def of(cls, model: jc.PolynomialModel) -> "B0Summary":
+        """The summary of `model`'s input matrix ``B_0``."""
         b0 = np.asarray(model.B[0])
         return cls(b0, float(np.linalg.cond(b0)), b0[:, 1] / b0[:, 0])
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "B0": self.b0.tolist(),
             "B0_condition_number": self.condition_number,
@@ -138,6 +141,8 @@ class K1Comparison:
     )
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "Q": self.q.tolist(),
             "R": self.r.tolist(),
@@ -194,6 +199,8 @@ class K2Comparison:
     )
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         experiment = self.paper_experiment_model
         return {
             "paper": self.paper.tolist(),
@@ -339,6 +346,7 @@ class LoopRun:
 
     @classmethod
     def of(cls, out: jc.Rollout) -> "LoopRun":
+        """The summary of a closed-loop run."""
         inputs = np.asarray(out.inputs)
         return cls(
             status=str(jc.status_name(int(out.status))),
@@ -348,6 +356,8 @@ class LoopRun:
         )
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "status": self.status,
             "cost": self.cost,
@@ -376,6 +386,8 @@ class PaperLoop:
     independent_max_abs_u: ClassVar[tuple[float, ...]] = (5.83, 1.51)
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "x0": list(self.x0),
@@ -419,6 +431,8 @@ class RegionOfAttractionRow:
     counts: dict[str, int]
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "design": self.design,
             "fraction": self.fraction,
@@ -461,6 +475,8 @@ class RegionOfAttractionStudy:
         return roa_finding(self)
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "grid": {

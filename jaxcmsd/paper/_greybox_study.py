@@ -30,12 +30,9 @@ _Z95 = 1.959964
 #: The integrator of the recovery and Table III fits: one Dopri8 step per sample
 #: interval. The data come from the default adaptive integrator; at Te = 0.01 s one
 #: eighth-order step reproduces them to rounding (the recovery errors, ~1e-14, show
-#: it) and compiles about 3x faster than the adaptive loop (13 s against 4 s here).
-#: diffrax's step (its stage loop), not the unrolled stages: 13 unrolled copies of
-#: the plant under the fits' forward-mode Jacobians and the coverage vmap compile
-#: for longer than they save (the study alone, `greybox_study(3000, 200,
-#: jnp.float64, 0)` in a fresh process with `JAXCMSD_CACHE_DIR=off`: 22.5-25.8 s with
-#: the loop, 30.2-30.8 s unrolled, 2026-12-24).
+#: it) and compiles much faster than the adaptive loop. diffrax's step (its stage
+#: loop), not the unrolled stages: 13 unrolled copies of the plant under the fits'
+#: forward-mode Jacobians and the coverage vmap compile for longer than they save.
 _STEP = jc.Integrator.fixed_step(diffrax.Dopri8(), unroll_stages=False)
 
 

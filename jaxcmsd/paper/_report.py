@@ -35,10 +35,36 @@ __all__ = ["ReproduceConfig", "Reproduction", "experiment_file", "reproduce"]
 class ReproduceConfig:
     """What `jaxcmsd reproduce` runs. `quick` shrinks every stage for smoke tests.
 
+    **Fields** (a frozen dataclass; the defaults are the full reproduction):
+
+    - `quick`: cap every size below at a small value (e.g. `n_samples` at 500,
+      `roa_grid` at 7, `control_steps` at 1000, `tuning_iterations` at 2), applied
+      when the config is made, so the config holds the sizes that run.
+    - `precision`: ``"float64"``, the only value accepted (below).
+    - `n_samples`: samples of the paper's experiment and of the other
+      identification and gray-box studies (the paper's 3000).
+    - `n_realisations`: noise realisations of the noise study.
+    - `seed`: the seed of every random stage's PRNG keys.
+    - `roa_grid`, `roa_extent`: the region of attraction's grid, `roa_grid` x
+      `roa_grid` initial displacements ``(x1, 0, x2, 0)`` over
+      ``[-roa_extent, roa_extent]^2`` (the output-feedback study uses the same
+      extent).
+    - `control_steps`: samples of every closed-loop run of the control studies.
+    - `tuning_train`, `tuning_test`, `tuning_iterations`, `tuning_seeds`,
+      `tuning_learning_rate`: the tuning of Q, R by Adam: training initial states,
+      validation and test states (each), Adam steps, seeds, and Adam's learning
+      rate.
+    - `greybox_replicates`: noisy replicates of the gray-box coverage study.
+    - `output_feedback_grid`: grid points per coordinate of the output-feedback
+      study.
+    - `adaptive_scenarios`: scenarios per plant change of the adaptive study;
+      `adaptive_tuning_iterations`, `adaptive_tuning_train`,
+      `adaptive_tuning_test`, `adaptive_tuning_seeds`: the tuning of the adaptive
+      law (0 iterations: none).
+    - `processes`: 1 or 2 (below).
+
     Every field is checked when the config is made (so `reproduce` fails before its
-    first stage, not after it): sizes are ints, `tuning_train`, `tuning_test` and
-    `tuning_seeds` >= 1, `tuning_iterations` >= 0, `roa_extent` and
-    `tuning_learning_rate` finite and > 0; otherwise `ValueError` naming the field.
+    first stage, not after it).
 
     `precision` must be float64. In float32 the paper's own identification cannot
     run: its regressor has rank 13 of 19, so the information matrix
@@ -51,9 +77,17 @@ class ReproduceConfig:
     `processes` (1 or 2, default 2): the pipeline is two independent chains of
     stages (the identification and control studies; the gray-box and adaptive
     studies). With 2 the second runs in a second Python process at the same time
-    as the first (`jaxcmsd.paper._chains`), so that on a machine with two cores the
-    run takes about the longer chain's time instead of the sum; with 1 one after
-    the other, in this process. The results do not depend on it.
+    as the first, so that on a machine with two cores or more the run takes about
+    the longer chain's time instead of the sum; with 1 one after the other, in this
+    process. The results do not depend on it.
+
+    **Raises:** `ValueError` naming the field: a `precision` other than
+    ``"float64"``; a size that is not an int (a `bool` included); `tuning_train`,
+    `tuning_test`, `tuning_seeds`, `greybox_replicates`, `output_feedback_grid`,
+    `adaptive_scenarios`, `adaptive_tuning_train`, `adaptive_tuning_test` or
+    `adaptive_tuning_seeds` below 1; `tuning_iterations` or
+    `adaptive_tuning_iterations` below 0; a `roa_extent` or `tuning_learning_rate`
+    that is not a finite number > 0; `processes` other than 1 or 2.
     """
 
     quick: bool = False
@@ -471,6 +505,38 @@ def reproduce(
     together at the end, ``report.json`` last (`jaxcmsd.io.staged_folder`): an
     error, Ctrl-C or SIGTERM leaves an earlier run in `out_dir` as it was, and a
     folder without ``report.json`` is an unfinished run.
+
+    **Arguments:**
+
+    - `out_dir`: the folder to write into (created if missing); files of it that
+      the run does not write are left alone.
+    - `config`: a [`jaxcmsd.paper.ReproduceConfig`][] (default: the full
+      reproduction).
+    - `stream`: where the stage messages (``[jaxcmsd] ...`` lines) go, a text file;
+      default `sys.stdout`.
+
+    **Returns:** a [`jaxcmsd.paper.Reproduction`][], the studies' typed results;
+    `to_json()` gives the dict written to ``report.json``.
+
+    **Raises:** `ValueError` before any stage if JAX is not in 64-bit mode
+    (``jax_enable_x64``; the `jaxcmsd` command enables it); whatever a stage
+    raises, also from the second process with `processes=2` (its traceback added
+    as a note), or `RuntimeError` if that process dies (killed, out of memory);
+    `ValueError` or `OSError` if the files cannot be moved into `out_dir` (as
+    [`jaxcmsd.io.staged_folder`][]). An error before the move (Ctrl-C included)
+    leaves the previous run in `out_dir` as it was; a failed move leaves it
+    unfinished (without ``report.json``).
+
+    **Example:**
+
+    ```python
+    import jax
+    from jaxcmsd.paper import ReproduceConfig, reproduce
+
+    with jax.enable_x64(True):  # the reproduction runs in float64
+        result = reproduce("results", ReproduceConfig(quick=True))  # small sizes
+    report = result.to_json()  # what results/report.json holds
+    ```
     """
     stream = sys.stdout if stream is None else stream
     dtype = jnp.dtype(config.precision)

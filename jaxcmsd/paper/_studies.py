@@ -66,6 +66,8 @@ class Indicators:
     vaf: float
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return dataclasses.asdict(self)
 
 
@@ -77,6 +79,8 @@ class StateFit:
     free_run: Indicators
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "one_step": self.one_step.to_json(),
             "free_run": self.free_run.to_json(),
@@ -105,6 +109,8 @@ class FitSummary:
         return cls(states, int(fit.free_run_status))
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {s: f.to_json() for s, f in self.states.items()} | {
             "free_run_status": self.free_run_status
         }
@@ -170,6 +176,8 @@ class Table2Row:
     free_run: Indicators
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "paper": self.paper.to_json(),
             "one_step": self.one_step.to_json(),
@@ -189,6 +197,8 @@ class Table2:
     state_variance: dict[str, float]
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "rows": {s: r.to_json() for s, r in self.rows.items()},
@@ -242,6 +252,8 @@ class Table3Row:
     paper: tuple[float, ...] | None
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         out = {"name": self.name, "ours": list(self.ours)}
         if self.paper is not None:
             out["paper"] = list(self.paper)
@@ -256,6 +268,8 @@ class PrintedEntry:
     paper: tuple[float, ...]
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {"printed_label": self.label, "paper": list(self.paper)}
 
 
@@ -282,6 +296,8 @@ class Table3:
         raise KeyError(name)
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "iterations": list(self.iterations),
@@ -335,6 +351,8 @@ class Excitation:
     n_samples: int
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return dataclasses.asdict(self)
 
 
@@ -358,6 +376,8 @@ class StructureComparison:
     model: jc.PolynomialModel = dataclasses.field(repr=False)
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "n_params": self.n_params,
             "rank": self.rank,
@@ -382,6 +402,8 @@ class BeyondPaper:
     dataset: jc.Dataset = dataclasses.field(repr=False)
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "excitation": self.excitation.to_json(),
@@ -448,6 +470,8 @@ class Estimate:
     std: float
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return dataclasses.asdict(self)
 
 
@@ -467,6 +491,8 @@ class NoiseRow:
     b0_42: Estimate
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "noise_std": self.noise_std,
             "forgetting": self.forgetting,
@@ -498,6 +524,8 @@ class NoiseStudy:
     )
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "structure": self.structure,

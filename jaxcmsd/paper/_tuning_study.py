@@ -107,6 +107,8 @@ class SeedResult:
     r_diag: tuple[float, ...]
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "seed": self.seed,
             "baseline_k1": self.baseline_k1,
@@ -140,6 +142,7 @@ class ObjectiveComparison:
 
     @classmethod
     def of(cls, objective: str, per_seed: list[SeedResult]) -> "ObjectiveComparison":
+        """The comparison of `objective` over its seeds' results."""
         imp = np.array([r.improvement_pct for r in per_seed])
         return cls(
             objective=objective,
@@ -153,6 +156,8 @@ class ObjectiveComparison:
         )
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "objective": self.objective,
             "baseline": self.baseline,
@@ -182,6 +187,8 @@ class TuningSetup:
     extent: ClassVar[float] = TUNING_EXTENT
 
     def to_json(self) -> dict:
+        """This result as plain Python values (dicts, lists, numbers), ready for
+        `json.dump`."""
         return {
             "convention": self.convention,
             "design": "K1 + K2 (eq. (18), (20)) on the paper structure identified "

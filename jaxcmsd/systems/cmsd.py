@@ -123,7 +123,7 @@ def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
     # (v1, a1/m1, v2, a2/m2) as pairs (velocity, acceleration) interleaved, not as
     # a stack of four scalars: the same values, but under `vmap` XLA:CPU stored a
     # stack of scalars batch-minor and transposed it back at every solver stage
-    # (README, "Fast vmapped loops on CPU").
+    # (docs/guides/precision-and-speed.md, "Fast vmapped loops on CPU").
     accelerations = jnp.stack([a1 / p.m1, a2 / p.m2])
     return jnp.stack([x[1::2], accelerations], axis=-1).reshape(4)
 

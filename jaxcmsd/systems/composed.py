@@ -101,8 +101,8 @@ class Switched(_Composed):
         early = jnp.asarray(t) < self.t_switch
         # Two systems of one kind that differ only in array values (one system with
         # parameters replaced, the usual case): the parameters are selected and the
-        # vector field evaluated once, half the work (measured on the CMSD's
-        # sampled loops, where the selection is one per interval). The same values
+        # vector field evaluated once, half the work (the selection is one per
+        # interval of the sampled loops). The same values
         # and the same derivatives as selecting between the two vector fields,
         # which is what systems of different kinds get.
         one = _select(early, self.before, self.after)
@@ -186,6 +186,7 @@ class SinusoidalDisturbance(eqx.Module):
         return cls(amps, freqs, phases)
 
     def __call__(self, t):
+        """The disturbance ``d(t)``, shape `(n_inputs,)`."""
         arg = 2 * jnp.pi * self.frequencies * t + self.phases
         return jnp.sum(self.amplitudes * jnp.sin(arg), axis=-1)
 
@@ -232,6 +233,7 @@ class SampledDisturbance(eqx.Module):
         return jnp.where(inside, self.values[jnp.clip(k, 0, n - 1)], 0)
 
     def __call__(self, t):
+        """The disturbance at time `t`: ``w_k`` for ``k = floor(t / dt)``."""
         return self.held(jnp.floor(jnp.asarray(t) / self.dt).astype(jnp.int32))
 
     def on_interval(self, k, t0, dt):

@@ -14,12 +14,11 @@ class Pendulum(AbstractSystem):
 
     Not polynomial: a Kronecker model can only approximate ``sin(theta)``, so
     identified models and the gains designed on them are accurate near the origin
-    only. Measured with the default parameters, ``dt = 0.05 s``, 2000-sample
-    multisine torques and a degree-3 model with ``B_1`` (`Structure.unique(2, 1, 3,
-    1)`), judged in free run on a second multisine: the unexplained variance of
-    the free run is about 2e-6 % for swings up to 0.5 rad, 0.017 % up to 1.2 rad,
-    and at 2.5 rad the model's free run escapes (`tests/test_pipeline.py`, torque
-    amplitudes 10, 20 and 30 N m, checks this trend).
+    only: a degree-3 model with ``B_1`` (`Structure.unique(2, 1, 3, 1)`) fitted to
+    multisine torques is nearly exact for small swings, worse for large ones, and
+    for swings near the inverted position its free run escapes
+    (`tests/test_pipeline.py` checks this trend; `benchmarks/README.md` has the
+    figures).
 
     **Fields** (scalars): `m` mass (> 0), `l` length (> 0), `g` gravity, `b`
     viscous damping.

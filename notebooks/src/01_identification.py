@@ -88,6 +88,7 @@ ax[0].legend()
 ax[1].plot(valid.ts, free[:, 0] - valid.states[:, 0])
 ax[1].set_ylabel("error x1")
 ax[1].set_xlabel("t (s)")
+plt.show()
 
 # %% [markdown]
 # ## Measurement noise, vmapped over realisations

@@ -132,3 +132,4 @@ plt.imshow(np.asarray(res.status).reshape(9, 9).T, origin="lower",
 plt.xlabel("x1(0)")
 plt.ylabel("x2(0)")
 plt.title("status (0 = converged within 10 s)")
+plt.show()
