@@ -17,7 +17,7 @@ import pytest
 import jaxcmsd
 import jaxcmsd.paper
 from jaxcmsd import cli
-from jaxcmsd.cli._commands import COMMANDS
+from jaxcmsd.cli import COMMANDS
 from jaxcmsd.io import FORMAT_KEY
 from jaxcmsd.systems import Duffing, MassSpringChain
 

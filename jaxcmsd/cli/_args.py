@@ -110,6 +110,19 @@ def seed(value: int, flag: str = "--seed") -> int:
     return value
 
 
+def limit_steps(steps: int) -> int:
+    """``--steps`` of ``sweep`` and ``tune``: at least 1, at most `MAX_STEPS`."""
+    steps = at_least(steps, 1, "--steps")
+    return limit(steps, MAX_STEPS, f"--steps {steps}")
+
+
+def limit_degree(degree: int, n: int, m: int) -> None:
+    """``--degree`` of ``design`` and ``tune``: the entries of the gains K_1..K_r of
+    `m` inputs and `n` states held to `MAX_ENTRIES`."""
+    size = entries(n, m, degree)
+    limit(size, MAX_ENTRIES, f"--degree {degree}: gains of {size:,}+ entries")
+
+
 # --- Numbers and files -------------------------------------------------------------
 
 # Python's float() and int() also take "1_0", "inf", "nan", " 1 " and "١٢"; these
@@ -494,6 +507,16 @@ def plant(args) -> Plant:
     if overrides:
         _eager_check(system)
     return Plant(system, spec, overrides)
+
+
+def plant_config(args, plant: Plant) -> dict:
+    """What the header records of the true plant (``sweep``, ``tune``)."""
+    return {
+        "system": plant.spec,
+        **({"convention": args.convention or "printed"} if plant.is_cmsd else {}),
+        "params": plant.params_json(),
+        "param_overrides": plant.overrides,
+    }
 
 
 def state_names(system) -> tuple[str, ...]:
