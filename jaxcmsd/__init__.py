@@ -94,15 +94,14 @@ from ._metrics import (
     vaf as vaf,
 )
 from ._model import PolynomialModel as PolynomialModel
-from ._narx import NARXModel as NARXModel, NARXStructure as NARXStructure
-from ._narx_eval import (
+from ._narx import (
     FitMetrics as FitMetrics,
-    NARXFit as NARXFit,
-    evaluate_narx as evaluate_narx,
-)
-from ._narx_fit import (
     FROLSResult as FROLSResult,
+    NARXFit as NARXFit,
+    NARXModel as NARXModel,
+    NARXStructure as NARXStructure,
     RefineResult as RefineResult,
+    evaluate_narx as evaluate_narx,
     fit_narx as fit_narx,
     frols as frols,
     refine_free_run as refine_free_run,

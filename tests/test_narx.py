@@ -435,7 +435,7 @@ def test_sensitivity_recursion_equals_forward_mode_through_the_scan():
     # against jax.jacfwd through NARXModel.simulate: two outputs, output lags 0 and
     # 2, and a run that escapes (held outputs: their derivative is the last good
     # output's).
-    from jaxcmsd._narx_fit import _free_run_in_theta
+    from jaxcmsd._narx.refine import _free_run_in_theta
 
     rng = np.random.default_rng(7)
     for na in (0, 2):

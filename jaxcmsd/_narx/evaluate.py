@@ -6,11 +6,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _status as st
-from ._custom_types import escape_radius_checked
-from ._data import IODataset
-from ._metrics import fit_percent, mse, nrmse, r2, rmse, vaf
-from ._narx import NARXModel, _check_io
+from .. import _status as st
+from .._custom_types import escape_radius_checked
+from .._data import IODataset
+from .._metrics import fit_percent, mse, nrmse, r2, rmse, vaf
+from .model import NARXModel
+from .structure import _check_io
 
 
 class FitMetrics(eqx.Module):
