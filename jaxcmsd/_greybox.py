@@ -713,7 +713,6 @@ def fit_parameters(
     import jaxcmsd as jc
     from jaxcmsd.systems import CMSDParams
 
-    jax.config.update("jax_enable_x64", True)
     truth = CMSDParams()
     u = jc.multisine(jax.random.key(0), 300, 0.01, n_channels=2)
     data = jc.run_experiment(truth, jnp.zeros(4), u, 0.01)

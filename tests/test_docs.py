@@ -71,20 +71,28 @@ def test_the_readme_quick_example_runs_in_float32_and_every_run_settles(tmp_path
     assert got["summary"]["success_rate"] == 1.0, got
 
 
-def test_the_readme_is_one_screen_with_no_lab_notebook():
-    text = README.read_text()
-    lines = text.splitlines()
-    assert len(lines) <= 150, f"README.md has {len(lines)} lines (at most 150)"
-    dates = re.findall(r"\b20\d\d-\d\d-\d\d\b", text)
-    assert not dates, f"dated entries in README.md: {dates}"
-    # A commit hash: 7 to 40 hex digits with at least one digit and one letter.
-    hashes = [
+def lab_notebook_marks(text: str) -> list[str]:
+    """What belongs in benchmarks/ or CHANGELOG.md, not in a user's page: dates,
+    commit hashes (7 to 40 hex digits with a digit and a letter) and issue numbers."""
+    marks = re.findall(r"\b20\d\d-\d\d-\d\d\b|\(#\d+\)|\bissue[ -]\d+", text)
+    marks += [
         h
         for h in re.findall(r"\b[0-9a-f]{7,40}\b", text)
         if re.search(r"\d", h) and re.search(r"[a-f]", h)
     ]
-    assert not hashes, f"commit hashes in README.md: {hashes}"
-    assert not re.search(r"\(#\d+\)|issue[ -]\d+", text), "per-change notes in README"
+    return marks
+
+
+def test_lab_notebook_marks_are_found():
+    text = "measured 2026-12-24 at 9e8154d (#37), see issue 12; dt = 0.0016384"
+    assert lab_notebook_marks(text) == ["2026-12-24", "(#37)", "issue 12", "9e8154d"]
+
+
+def test_the_readme_is_one_screen_with_no_lab_notebook():
+    text = README.read_text()
+    lines = text.splitlines()
+    assert len(lines) <= 150, f"README.md has {len(lines)} lines (at most 150)"
+    assert not lab_notebook_marks(text), lab_notebook_marks(text)
 
 
 def test_the_readme_links_point_at_files_and_headings_that_exist():
@@ -177,9 +185,8 @@ def test_the_guides_and_reference_hold_no_dated_measurements():
     pages = [ROOT / "docs" / "index.md", ROOT / "docs" / "getting-started.md"]
     pages += sorted((ROOT / "docs" / "guides").glob("*.md"))
     pages += sorted((ROOT / "docs" / "api").glob("*.md"))
-    found = []
-    for page in pages:
-        for line in page.read_text().splitlines():
-            if re.search(r"\b20\d\d-\d\d-\d\d\b|\(#\d+\)", line):
-                found.append(f"{page.relative_to(ROOT)}: {line.strip()}")
-    assert not found, found
+    found = {
+        str(page.relative_to(ROOT)): lab_notebook_marks(page.read_text())
+        for page in pages
+    }
+    assert not any(found.values()), {k: v for k, v in found.items() if v}

@@ -99,13 +99,13 @@ def fit_narx(
     import jaxcmsd as jc
     from jaxcmsd.systems import Duffing
 
-    jax.config.update("jax_enable_x64", True)
-    u = jc.multisine(jax.random.key(0), 2000, 0.05, n_channels=1, amplitude=2.0)
-    states = jc.simulate_plant(Duffing(), jax.numpy.zeros(2), u, 0.05)
-    data = jc.IODataset(outputs=states[:-1, :1], inputs=u, dt=0.05)  # position only
-    structure = jc.NARXStructure.polynomial(2, 2, 3, max_input_degree=1)  # affine in u
-    model = jc.fit_narx(data, structure)
-    print(jc.evaluate_narx(model, data).free_run.fit_percent)  # fit %, free run
+    with jax.enable_x64(True):  # in float32 these regressors are rank deficient
+        u = jc.multisine(jax.random.key(0), 2000, 0.05, n_channels=1, amplitude=2.0)
+        states = jc.simulate_plant(Duffing(), jax.numpy.zeros(2), u, 0.05)
+        data = jc.IODataset(outputs=states[:-1, :1], inputs=u, dt=0.05)  # position
+        structure = jc.NARXStructure.polynomial(2, 2, 3, max_input_degree=1)
+        model = jc.fit_narx(data, structure)
+        print(jc.evaluate_narx(model, data).free_run.fit_percent)  # fit %, free run
     ```
     """
     _check_io(data, structure, "fit_narx")
