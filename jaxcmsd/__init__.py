@@ -64,7 +64,9 @@ from ._gains import (
 )
 from ._greybox import (
     Identifiability as Identifiability,
+    MultipleShooting as MultipleShooting,
     ParameterFit as ParameterFit,
+    SingleShooting as SingleShooting,
     fit_parameters as fit_parameters,
     parameter_identifiability as parameter_identifiability,
 )

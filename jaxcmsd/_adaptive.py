@@ -34,18 +34,22 @@ the Newton steps and the plant, so the
 forgetting factor and the weights can be tuned by gradient descent.
 """
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray, Real
 
 from . import _status as st
 from ._controllers import AbstractDynamicController, check_u_max
-from ._custom_types import all_finite, checked, is_concrete
+from ._custom_types import ScalarLike, all_finite, checked, is_concrete
 from ._dare import sym
 from ._linalg import cho_solve, cholesky, inner, matmul, matvec, solve
-from ._rls import RecursiveLeastSquares
+from ._rls import RecursiveLeastSquares, RLSState
 from ._weights import check_weight, weight_is_bad
 
 
@@ -77,7 +81,15 @@ def _stein(ac, w, doublings: int):
     return sym(p), stable
 
 
-def newton_dare(A, B, Q, R, K, steps: int = 1, doublings: int = 12):
+def newton_dare(
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"],
+    K: Float[ArrayLike, "m n"],
+    steps: int | np.integer = 1,
+    doublings: int | np.integer = 12,
+) -> tuple[Float[Array, "m n"], Float[Array, "n n"], Bool[Array, ""], Bool[Array, ""]]:
     """Newton (Hewer) steps of the DARE ``X = A^T X A - A^T X B (R + B^T X B)^-1
     B^T X A + Q`` from the gain `K` `(m, n)`.
 
@@ -182,11 +194,11 @@ class AdaptiveState(eqx.Module):
       for the estimate (the gain in use was kept), an `int32` scalar.
     """
 
-    rls: object
-    gain: jax.Array
-    last_regressor: jax.Array
-    frozen: jax.Array
-    rejected: jax.Array
+    rls: RLSState
+    gain: Float[Array, "m n"]
+    last_regressor: Float[Array, " n+m"]
+    frozen: Int[Array, ""]
+    rejected: Int[Array, ""]
 
 
 class AdaptiveLQR(AbstractDynamicController):
@@ -258,16 +270,17 @@ class AdaptiveLQR(AbstractDynamicController):
     ```
     """
 
-    theta0: jax.Array
-    gain0: jax.Array
-    Q: jax.Array
-    R: jax.Array
-    forgetting: jax.Array | float = 1.0
-    p0: jax.Array | float = 1.0
-    dither: jax.Array | float = 0.0
-    key: jax.Array | None = None
-    min_excitation: jax.Array | float = 0.0
-    u_max: jax.Array | None = None
+    # p = n + m regressors: a symbolic "n+m" cannot come first, before n, m are bound.
+    theta0: Float[ArrayLike, "p n"]
+    gain0: Float[ArrayLike, "m n"]
+    Q: Float[ArrayLike, "n n"]
+    R: Float[ArrayLike, "m m"]
+    forgetting: ScalarLike = 1.0
+    p0: ScalarLike | Float[ArrayLike, "p p"] = 1.0
+    dither: ScalarLike | Real[ArrayLike, " m"] = 0.0
+    key: PRNGKeyArray | None = None
+    min_excitation: ScalarLike = 0.0
+    u_max: ScalarLike | Real[ArrayLike, " m"] | None = None
     forgetting_mode: str = eqx.field(default="exponential", static=True)
     redesign_every: int = eqx.field(default=50, static=True)
     newton_steps: int = eqx.field(default=1, static=True)
@@ -319,7 +332,15 @@ class AdaptiveLQR(AbstractDynamicController):
         check_u_max(self.u_max, m)
 
     @classmethod
-    def from_model(cls, A, B, gain0, Q, R, **kwargs) -> "AdaptiveLQR":
+    def from_model(
+        cls,
+        A: Float[ArrayLike, "n n"],
+        B: Float[ArrayLike, "n m"],
+        gain0: Float[ArrayLike, "m n"],
+        Q: Float[ArrayLike, "n n"],
+        R: Float[ArrayLike, "m m"],
+        **kwargs: Any,
+    ) -> "AdaptiveLQR":
         """From a prior linear model ``x+ = A x + B u``."""
         theta0 = jnp.concatenate([jnp.asarray(A).T, jnp.asarray(B).T], axis=0)
         return cls(theta0, jnp.asarray(gain0), jnp.asarray(Q), jnp.asarray(R),
@@ -333,7 +354,7 @@ class AdaptiveLQR(AbstractDynamicController):
     def n_inputs(self) -> int:
         return self.gain0.shape[0]
 
-    def design_status(self):
+    def design_status(self) -> Int[Array, ""]:
         """`DESIGN_FAILED` if the weights, the dither, `min_excitation` or the prior
         (`theta0`, `gain0`) are not valid (traced values: concrete ones were refused
         at construction), else `SUCCESS`."""
@@ -357,7 +378,7 @@ class AdaptiveLQR(AbstractDynamicController):
             forgetting_mode=self.forgetting_mode,
         )  # fmt: skip
 
-    def init(self, dtype):
+    def init(self, dtype: DTypeLike) -> AdaptiveState:
         n, m = self.n_states, self.n_inputs
         rls = self._rls().init(n + m, n, dtype)
         zero = jnp.zeros((), jnp.int32)
@@ -365,7 +386,9 @@ class AdaptiveLQR(AbstractDynamicController):
             rls, self.gain0.astype(dtype), jnp.zeros(n + m, dtype), zero, zero
         )
 
-    def model(self, state: AdaptiveState):
+    def model(
+        self, state: AdaptiveState
+    ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
         """The current estimate ``(A, B)`` from an `AdaptiveState`."""
         a, b, _ = self._estimate(state)
         return a, b
@@ -396,7 +419,9 @@ class AdaptiveLQR(AbstractDynamicController):
             ),
         )
 
-    def step(self, k, x, state: AdaptiveState):
+    def step(
+        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: AdaptiveState
+    ) -> tuple[Float[Array, " m"], AdaptiveState, Float[Array, "m n"]]:
         dtype = x.dtype
         # 1. The sample (psi_{k-1}, x_k), unless it is the first or the monitor
         # freezes the update.

@@ -164,10 +164,10 @@ def compilation_cache_dir() -> Path | None:
 
 
 def enable_compilation_cache(
-    path=None,
+    path: str | os.PathLike[str] | None = None,
     *,
     max_bytes: int = _DEFAULT_MAX_BYTES,
-    min_compile_seconds=0.1,
+    min_compile_seconds: float = 0.1,
     callbacks: bool | None = None,
 ) -> Path | None:
     """Switch on JAX's persistent compilation cache, so that a new process reuses the

@@ -35,10 +35,13 @@ import json
 import os
 import re
 import types
+from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
+from jaxtyping import PyTree
 
 from .io import check_folder_writable, load_npz, save_npz
 
@@ -133,7 +136,7 @@ def _feed_code(h, code) -> None:
             h.update(repr((type(const).__name__, const)).encode())
 
 
-def fingerprint(*parts) -> str:
+def fingerprint(*parts: Any) -> str:
     """The SHA-256 (hex) of `parts` (see the module docstring)."""
     h = hashlib.sha256()
     _feed(h, parts, 0, set())
@@ -173,7 +176,7 @@ def checked_directory(directory, what: str, *, readable_only: bool = False) -> P
     return path
 
 
-def checksum(kind: str, key: str, name: str, meta, arrays: dict) -> str:
+def checksum(kind: str, key: str, name: str, meta: Any, arrays: dict) -> str:
     """The SHA-256 (hex) of a record: its kind, fingerprint, name and metadata (as
     canonical JSON), then every array's name, dtype, shape and C-order bytes, by
     name (each descriptor fixes the byte count that follows it)."""
@@ -196,7 +199,7 @@ class Checkpoint:
     `key`, the run's `fingerprint`.
     """
 
-    def __init__(self, directory, kind: str, key: str):
+    def __init__(self, directory: str | os.PathLike[str], kind: str, key: str):
         self.directory = checked_directory(
             directory, "checkpoint_dir", readable_only=True
         )
@@ -239,7 +242,7 @@ class Checkpoint:
             "to recompute what it held (or use another directory)"
         )
 
-    def load(self, name: str):
+    def load(self, name: str) -> tuple[dict[str, np.ndarray], dict] | None:
         """Record `name` as `(arrays, meta)`, or `None` if there is none. The caller
         checks the content against its run (`mismatch`, and its own checks of the
         values and `meta`, raising `refused`).
@@ -318,7 +321,7 @@ def mismatch(arrays: dict, expected: dict) -> str | None:
     return None
 
 
-def nonfinite(arrays: dict, names) -> str | None:
+def nonfinite(arrays: dict, names: Iterable[str]) -> str | None:
     """Which of the arrays `names` holds values that are not finite, or `None`."""
     for k in names:
         bad = int(np.size(arrays[k]) - np.count_nonzero(np.isfinite(arrays[k])))
@@ -327,7 +330,7 @@ def nonfinite(arrays: dict, names) -> str | None:
     return None
 
 
-def tree_spec(tree, prefix: str) -> dict:
+def tree_spec(tree: PyTree, prefix: str) -> dict:
     """The shapes and dtypes `tree_arrays(tree, prefix)` would have (name ->
     `jax.ShapeDtypeStruct`), without copying anything."""
     out = {}
@@ -341,7 +344,7 @@ def tree_spec(tree, prefix: str) -> dict:
     return out
 
 
-def tree_arrays(tree, prefix: str) -> dict:
+def tree_arrays(tree: PyTree, prefix: str) -> dict:
     """The leaves of `tree` as arrays named ``{prefix}{i}``."""
     out = {}
     for i, leaf in enumerate(jax.tree.leaves(tree)):
@@ -351,7 +354,7 @@ def tree_arrays(tree, prefix: str) -> dict:
     return out
 
 
-def tree_from(arrays: dict, prefix: str, like):
+def tree_from(arrays: dict, prefix: str, like: PyTree) -> PyTree:
     """`like`'s structure with the leaves ``{prefix}{i}`` of `arrays`, which the
     caller has checked against ``tree_spec(like, prefix)`` (`mismatch`)."""
     leaves, treedef = jax.tree.flatten(like)

@@ -15,14 +15,16 @@ Only unsaturated feedback has this polynomial form; with input limits use
 """
 
 import functools
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _status as st
-from ._custom_types import escape_radius_checked
+from ._custom_types import ScalarLike, escape_radius_checked
 from ._gains import closed_loop_coefficients
 from ._kron import monomials, unique_to_kron
 from ._model import PolynomialModel
@@ -39,9 +41,9 @@ class BatchRollout(eqx.Module):
     converged).
     """
 
-    final_states: jax.Array
-    cost: jax.Array
-    status: jax.Array
+    final_states: Float[Array, "B n"]
+    cost: Float[Array, " B"]
+    status: Int[Array, " B"]
 
 
 def _unique(c, n: int, p: int):
@@ -59,12 +61,14 @@ class PolynomialClosedLoop(eqx.Module):
     Build it with `PolynomialClosedLoop.from_design(model, gains)`.
     """
 
-    state_coefficients: jax.Array
-    input_coefficients: jax.Array
+    state_coefficients: Float[Array, "n F"]
+    input_coefficients: Float[Array, "m Fr"]
     degree: int = eqx.field(static=True)
 
     @classmethod
-    def from_design(cls, model: PolynomialModel, gains) -> "PolynomialClosedLoop":
+    def from_design(
+        cls, model: PolynomialModel, gains: Sequence[Float[ArrayLike, "m _"]]
+    ) -> "PolynomialClosedLoop":
         """From a [`jaxcmsd.PolynomialModel`][] and gains ``(K_1, ..., K_r)``."""
         coeffs = closed_loop_coefficients(model, gains)
         n = model.n
@@ -78,6 +82,7 @@ class PolynomialClosedLoop(eqx.Module):
 
     @property
     def n(self) -> int:
+        """The state dimension."""
         return self.state_coefficients.shape[0]
 
     def _features(self, x):
@@ -102,7 +107,9 @@ class PolynomialClosedLoop(eqx.Module):
             for i in range(coeffs.shape[0])
         )
 
-    def step(self, x):
+    def step(
+        self, x: Float[ArrayLike, "n ..."]
+    ) -> tuple[Float[Array, "n ..."], Float[Array, "m ..."]]:
         """One closed-loop step: ``(X+, U)`` for `x` of shape `(n,)` (or `(n, B)`,
         state-major)."""
         feats = self._features(tuple(x[i] for i in range(self.n)))
@@ -117,13 +124,13 @@ class PolynomialClosedLoop(eqx.Module):
 
     def rollout_batch(
         self,
-        x0s,
+        x0s: Float[ArrayLike, "B n"],
         n_steps: int,
         *,
-        Q=None,
-        R=None,
+        Q: Float[ArrayLike, "n n"] | None = None,
+        R: Float[ArrayLike, "m m"] | None = None,
         tol: float = 1e-3,
-        escape_radius: float = st.ESCAPE_RADIUS,
+        escape_radius: ScalarLike = st.ESCAPE_RADIUS,
         chunk_size: int = 4096,
     ) -> BatchRollout:
         """Run every initial state of `x0s` `(B, n)` for `n_steps` steps.

@@ -7,13 +7,17 @@ gains) and passed to the rollouts of `jaxcmsd._rollout`.
 """
 
 import abc
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Float, Int, PyTree, Real
 
 from . import _status as st
+from ._custom_types import ScalarLike
 from ._kron import kron_power
 
 
@@ -49,16 +53,20 @@ class LinearController(eqx.Module):
     shape `(m,)`: each input is clipped to ``[-u_max_i, u_max_i]``.
     """
 
-    K: jnp.ndarray
-    u_max: jnp.ndarray | None = None
+    K: Float[Array, "m n"]
+    u_max: Real[Array, ""] | Real[Array, " m"] | None = None
 
-    def __init__(self, K, u_max=None):
+    def __init__(
+        self,
+        K: Float[ArrayLike, "m n"],
+        u_max: ScalarLike | Real[ArrayLike, " m"] | None = None,
+    ):
         self.K = jnp.asarray(K)
         if self.K.ndim != 2:
             raise ValueError(f"K must have shape (m, n), got {self.K.shape}")
         self.u_max = check_u_max(u_max, self.K.shape[0])
 
-    def __call__(self, x):
+    def __call__(self, x: Float[ArrayLike, " n"]) -> Float[Array, " m"]:
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
         return _saturate(-self.K @ x, self.u_max)
 
@@ -75,11 +83,16 @@ class PolynomialController(eqx.Module):
     **Raises:** `ValueError` if the gains' shapes do not fit.
     """
 
-    gains: tuple
-    u_max: jnp.ndarray | None = None
-    status: jnp.ndarray | None = None
+    gains: tuple[Float[Array, "m _"], ...]
+    u_max: Real[Array, ""] | Real[Array, " m"] | None = None
+    status: Int[Array, ""] | None = None
 
-    def __init__(self, gains, u_max=None, status=None):
+    def __init__(
+        self,
+        gains: Sequence[Float[ArrayLike, "m _"]],
+        u_max: ScalarLike | Real[ArrayLike, " m"] | None = None,
+        status: Int[ArrayLike, ""] | None = None,
+    ):
         gains = tuple(jnp.asarray(k) for k in gains)
         if not gains or gains[0].ndim != 2:
             raise ValueError("gains must start with K_1 of shape (m, n)")
@@ -91,7 +104,7 @@ class PolynomialController(eqx.Module):
         self.u_max = check_u_max(u_max, m)
         self.status = None if status is None else jnp.asarray(status, jnp.int32)
 
-    def __call__(self, x):
+    def __call__(self, x: Float[ArrayLike, " n"]) -> Float[Array, " m"]:
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
         u = -sum(k @ kron_power(x, j) for j, k in enumerate(self.gains, start=1))
         return _saturate(u, self.u_max)
@@ -142,16 +155,18 @@ class AbstractDynamicController(eqx.Module):
     n_states: eqx.AbstractVar[int]
     n_inputs: eqx.AbstractVar[int]
 
-    def design_status(self):
+    def design_status(self) -> Int[Array, ""]:
         """The status its loops start from (`SUCCESS` unless a design failed)."""
         return jnp.asarray(st.SUCCESS, jnp.int32)
 
     @abc.abstractmethod
-    def init(self, dtype):
+    def init(self, dtype: DTypeLike) -> PyTree:
         """The controller's state before the first sample."""
 
     @abc.abstractmethod
-    def step(self, k, x, state):
+    def step(
+        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: PyTree
+    ) -> tuple[Float[Array, " m"], PyTree, PyTree]:
         """``(u_k, state_{k+1}, record_k)`` at sample `k` for true state `x`."""
 
 

@@ -16,10 +16,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 Scalar = Float[Array, ""]
-ScalarLike = Float[ArrayLike, ""]
+# A real scalar as given (a Python int or float, a NumPy or JAX scalar).
+ScalarLike = Real[ArrayLike, ""]
 IntScalar = Int[Array, ""]
 BoolScalar = Bool[Array, ""]
 
@@ -308,3 +309,8 @@ def check_fits(what: str, shape, dtype) -> None:
             f"{jax.devices()[0]}; use smaller sizes, or chunks (e.g. sweep's "
             "chunk_size)"
         )
+
+
+# A system's scalar parameter as given, or a batch of them: leading axes that
+# broadcast against the other parameters' (a Python float beside a `(B,)` array).
+ParamLike = Real[ArrayLike, "*#batch"]

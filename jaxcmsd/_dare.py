@@ -59,6 +59,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._linalg import (
     cho_solve,
@@ -370,16 +371,16 @@ def _solve_dare(a, b, q, r, s, max_steps, throw, name):
 
 
 def solve_dare(
-    A,
-    B,
-    Q,
-    R,
-    S=None,
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"],
+    S: Float[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = DEFAULT_MAX_STEPS,
-):
+) -> Float[Array, "n n"] | tuple[Float[Array, "n n"], Bool[Array, ""]]:
     """Solve the discrete algebraic Riccati equation for its stabilising solution.
 
     Finds the symmetric ``X`` with

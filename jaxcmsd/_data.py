@@ -1,12 +1,14 @@
 """Data: a sampled experiment (`Dataset`), measurement noise, and running any system
 on an input to produce one."""
 
+from typing import Any
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, Real
 
-from ._custom_types import all_finite, sample_time
+from ._custom_types import ScalarLike, all_finite, sample_time
 from ._simulate import simulate_plant
 from ._system import AbstractSystem
 
@@ -33,7 +35,13 @@ class Dataset(eqx.Module):
     dt: Float[Array, ""]
     clean_states: Float[Array, "N+1 n"]
 
-    def __init__(self, states, inputs, dt, clean_states=None):
+    def __init__(
+        self,
+        states: Real[ArrayLike, "N1 n"],
+        inputs: Real[ArrayLike, "N m"],
+        dt: ScalarLike,
+        clean_states: Real[ArrayLike, "N1 n"] | None = None,
+    ):
         # Integer or boolean data become the default float (a dt of 0.01 must not
         # become the int 0); floating data keep their dtype.
         states = jnp.asarray(states)
@@ -76,7 +84,7 @@ class Dataset(eqx.Module):
         return self.inputs.shape[-2]
 
     @property
-    def ts(self) -> Float[Array, " N+1"]:
+    def ts(self) -> Float[Array, " T"]:
         """Sample times ``k dt``, ``k = 0..N``."""
         return jnp.arange(self.n_samples + 1, dtype=self.states.dtype) * self.dt
 
@@ -101,7 +109,12 @@ class IODataset(eqx.Module):
     inputs: Float[Array, "N nu"]
     dt: Float[Array, ""]
 
-    def __init__(self, outputs, inputs, dt):
+    def __init__(
+        self,
+        outputs: Real[ArrayLike, "N ny"] | Real[ArrayLike, " N"],
+        inputs: Real[ArrayLike, "N nu"] | Real[ArrayLike, " N"],
+        dt: ScalarLike,
+    ):
         outputs, inputs = jnp.asarray(outputs), jnp.asarray(inputs)
         outputs = outputs.astype(jnp.result_type(float, outputs))
         inputs = inputs.astype(jnp.result_type(float, inputs))
@@ -144,7 +157,9 @@ class IODataset(eqx.Module):
         return IODataset(self.outputs[index], self.inputs[index], self.dt)
 
 
-def add_measurement_noise(dataset: Dataset, std, key) -> Dataset:
+def add_measurement_noise(
+    dataset: Dataset, std: ScalarLike | Real[ArrayLike, " n"], key: PRNGKeyArray
+) -> Dataset:
     """Add white Gaussian measurement noise of standard deviation `std` to the states.
 
     **Arguments:** `dataset`, a `Dataset`; `std` >= 0 (scalar, or shape `(n,)` per
@@ -165,13 +180,13 @@ def add_measurement_noise(dataset: Dataset, std, key) -> Dataset:
 
 def run_experiment(
     params: AbstractSystem,
-    x0,
-    u,
-    dt,
+    x0: Float[ArrayLike, " n"],
+    u: Float[ArrayLike, "N m"],
+    dt: ScalarLike,
     *,
-    noise_std=0.0,
-    key=None,
-    **simulate_kwargs,
+    noise_std: ScalarLike | Real[ArrayLike, " n"] = 0.0,
+    key: PRNGKeyArray | None = None,
+    **simulate_kwargs: Any,
 ) -> Dataset:
     """Run the plant on a sampled input and return the dataset.
 

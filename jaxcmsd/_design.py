@@ -8,9 +8,11 @@ of eq. (20), eq. (18) and the implicit gradient of the DARE (`jaxcmsd.solve_dare
 
 import equinox as eqx
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Real
 
 from . import _status as st
 from ._controllers import PolynomialController, check_u_max
+from ._custom_types import ScalarLike
 from ._gains import all_gains_finite, kronecker_gains
 from ._lqr import lqr_gain
 from ._model import PolynomialModel
@@ -52,9 +54,14 @@ class LQRDesign(eqx.Module):
 
     model: PolynomialModel
     degree: int = eqx.field(static=True)
-    u_max: jnp.ndarray | None
+    u_max: Real[Array, ""] | Real[Array, " m"] | None
 
-    def __init__(self, model: PolynomialModel, degree: int = 1, u_max=None):
+    def __init__(
+        self,
+        model: PolynomialModel,
+        degree: int = 1,
+        u_max: ScalarLike | Real[ArrayLike, " m"] | None = None,
+    ):
         if not isinstance(model, PolynomialModel):
             raise ValueError(f"model must be a PolynomialModel, got {type(model)}")
         if not isinstance(degree, int) or degree < 1:
@@ -63,7 +70,9 @@ class LQRDesign(eqx.Module):
         self.degree = degree
         self.u_max = check_u_max(u_max, model.m)
 
-    def gains(self, Q, R):
+    def gains(
+        self, Q: Float[ArrayLike, "n n"], R: Float[ArrayLike, "m m"]
+    ) -> tuple[tuple[Float[Array, "m _"], ...], Bool[Array, ""]]:
         """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
         weights `Q` `(n, n)` and `R` `(m, m)`, and whether the design succeeded:
         the weights are finite, `Q` positive semi-definite and `R` positive
@@ -72,13 +81,17 @@ class LQRDesign(eqx.Module):
         over weights can flag it)."""
         return _design_gains(self, Q, R)
 
-    def __call__(self, Q, R) -> PolynomialController:
+    def __call__(
+        self, Q: Float[ArrayLike, "n n"], R: Float[ArrayLike, "m m"]
+    ) -> PolynomialController:
         """The controller ``U = sat(-sum_j K_j X^[j])`` for `Q` `(n, n)`, `R`
         `(m, m)`; where the DARE has no solution its `status` is `DESIGN_FAILED`
         (its gains are zero placeholders and rollouts with it report that status)."""
         return self._controller(*self.gains(Q, R))
 
-    def from_weights(self, weights: DiagonalWeights | CholeskyWeights):
+    def from_weights(
+        self, weights: DiagonalWeights | CholeskyWeights
+    ) -> tuple[PolynomialController, Bool[Array, ""]]:
         """`(controller, ok)` for parametrised weights."""
         gains, ok = self.gains(*weights.matrices())
         return self._controller(gains, ok), ok

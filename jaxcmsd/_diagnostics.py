@@ -10,8 +10,11 @@ on that B0 rests on numbers the experiment never measured.
 """
 
 import dataclasses
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from jaxtyping import ArrayLike, Real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,7 +26,7 @@ class CollinearGroup:
     `coefficients`, the null vector on `columns` (unit norm on the scaled columns).
     """
 
-    columns: tuple[int, ...]
+    columns: tuple[int | np.integer, ...]
     names: tuple[str, ...]
     relation: str
     coefficients: tuple[float, ...]
@@ -51,7 +54,7 @@ class RegressorDiagnostics:
     def full_rank(self) -> bool:
         return self.rank == self.n_columns
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         """This result as plain Python values (dicts, lists, numbers), ready for
         `json.dump`."""
         return {
@@ -76,7 +79,11 @@ def _fmt(c: float) -> str:
 
 
 def regressor_diagnostics(
-    regressors, names=None, *, rtol: float | None = None, corr_tol: float = 1e-8
+    regressors: Real[ArrayLike, "N p"],
+    names: Sequence[str] | None = None,
+    *,
+    rtol: float | None = None,
+    corr_tol: float = 1e-8,
 ) -> RegressorDiagnostics:
     """Numerical rank, condition number and collinear column groups of a regressor.
 

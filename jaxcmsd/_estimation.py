@@ -27,8 +27,9 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float
 
-from ._custom_types import is_concrete
+from ._custom_types import ScalarLike, is_concrete
 from ._dare import DEFAULT_MAX_STEPS, should_throw
 from ._linalg import lu_factor, lu_solve, solve
 from ._lqr import _dlqr, _eigvals
@@ -58,8 +59,22 @@ def _square(a, fn, name="A"):
     return a
 
 
-def dlqe(A, G, C, QN, RN, *, throw=None, return_status=False,
-         max_steps: int = DEFAULT_MAX_STEPS):  # fmt: skip
+def dlqe(
+    A: Float[ArrayLike, "n n"],
+    G: Float[ArrayLike, "n p"] | Float[ArrayLike, " n"],
+    C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
+    QN: Float[ArrayLike, "p p"] | ScalarLike,
+    RN: Float[ArrayLike, "q q"] | ScalarLike,
+    *,
+    throw: bool | None = None,
+    return_status: bool = False,
+    max_steps: int = DEFAULT_MAX_STEPS,
+) -> (
+    tuple[Float[Array, "n q"], Float[Array, "n n"], Complex[Array, " n"]]
+    | tuple[
+        Float[Array, "n q"], Float[Array, "n n"], Complex[Array, " n"], Bool[Array, ""]
+    ]
+):
     """Steady-state Kalman gain of ``x[k+1] = A x[k] + B u[k] + G w[k]``,
     ``y[k] = C x[k] + v[k]``, ``cov(w) = QN``, ``cov(v) = RN``, as python-control's
     `dlqe`: the DARE's dual, ``(L^T, P) = dlqr(A^T, C^T, G QN G^T, RN)``.
@@ -160,7 +175,9 @@ def _noise_code(qn, rn):
     return jnp.select(failed, [1, 2], 0).astype(jnp.int32)
 
 
-def ctrb(A, B):
+def ctrb(
+    A: Float[ArrayLike, "n n"], B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"]
+) -> Float[Array, "n nm"]:
     """The controllability matrix ``[B, A B, ..., A^(n-1) B]`` `(n, n m)` of `A`
     `(n, n)` and `B` `(n, m)`, as python-control's `ctrb`.
 
@@ -188,7 +205,9 @@ def ctrb(A, B):
     return jnp.concatenate(blocks, axis=1)
 
 
-def obsv(A, C):
+def obsv(
+    A: Float[ArrayLike, "n n"], C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"]
+) -> Float[Array, "nq n"]:
     """The observability matrix ``[C; C A; ...; C A^(n-1)]`` `(n q, n)` of `A`
     `(n, n)` and `C` `(q, n)`, as python-control's `obsv`: the transpose of
     ``ctrb(A^T, C^T)``.
@@ -221,7 +240,11 @@ def _rank(m, tol):
     return int(np.sum(s > tol))
 
 
-def is_controllable(A, B, tol=None) -> bool:
+def is_controllable(
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    tol: float | None = None,
+) -> bool:
     """Whether ``rank ctrb(A, B) = n`` (singular values above `tol`, default
     ``s_max max(shape) eps`` as `numpy.linalg.matrix_rank`). Eager.
 
@@ -243,7 +266,11 @@ def is_controllable(A, B, tol=None) -> bool:
     return _rank(m, tol) == m.shape[0]
 
 
-def is_observable(A, C, tol=None) -> bool:
+def is_observable(
+    A: Float[ArrayLike, "n n"],
+    C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
+    tol: float | None = None,
+) -> bool:
     """Whether ``rank obsv(A, C) = n`` (as `is_controllable`). Eager.
 
     **Arguments:**
@@ -371,8 +398,22 @@ def _finish(fn, x, k, ok, throw, return_status):
     return x, k
 
 
-def care(A, B, Q, R, S=None, *, iterations: int = 60, throw=None,
-         return_status=False):  # fmt: skip
+def care(
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"] | ScalarLike,
+    S: Float[ArrayLike, "n m"] | None = None,
+    *,
+    iterations: int = 60,
+    throw: bool | None = None,
+    return_status: bool = False,
+) -> (
+    tuple[Float[Array, "n n"], Complex[Array, " n"], Float[Array, "m n"]]
+    | tuple[
+        Float[Array, "n n"], Complex[Array, " n"], Float[Array, "m n"], Bool[Array, ""]
+    ]
+):
     """The stabilising solution of the continuous-time algebraic Riccati equation
     ``A^T X + X A - (X B + S) R^-1 (B^T X + S^T) + Q = 0``, as python-control's
     `care`. It is solved by the matrix sign function of the Hamiltonian (Roberts
@@ -397,8 +438,22 @@ def care(A, B, Q, R, S=None, *, iterations: int = 60, throw=None,
     return (x, e, k, ok) if return_status else (x, e, k)
 
 
-def lqr(A, B, Q, R, N=None, *, iterations: int = 60, throw=None,
-        return_status=False):  # fmt: skip
+def lqr(
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"] | ScalarLike,
+    N: Float[ArrayLike, "n m"] | None = None,
+    *,
+    iterations: int = 60,
+    throw: bool | None = None,
+    return_status: bool = False,
+) -> (
+    tuple[Float[Array, "m n"], Float[Array, "n n"], Complex[Array, " n"]]
+    | tuple[
+        Float[Array, "m n"], Float[Array, "n n"], Complex[Array, " n"], Bool[Array, ""]
+    ]
+):
     """Continuous-time LQR, as python-control's `lqr`: the law ``u = -K x``
     minimising ``int x^T Q x + u^T R u + 2 x^T N u dt`` for ``dx/dt = A x + B u``.
     A scalar `R` is accepted for one input.

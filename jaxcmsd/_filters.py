@@ -33,9 +33,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from . import _status as st
-from ._custom_types import all_finite, is_concrete, positive_finite
+from ._custom_types import ScalarLike, all_finite, is_concrete, positive_finite
 from ._estimation import _matrix
 from ._linalg import cho_solve, cholesky
 from ._simulate import (
@@ -61,10 +62,12 @@ class KalmanResult(eqx.Module):
     plant's). Every array is finite, also after a failure.
     """
 
-    states: jax.Array
-    covariances: jax.Array
-    innovations: jax.Array
-    status: jax.Array
+    # N1 = N + 1 (the estimates x[0] .. x[N]): a symbolic "N+1" cannot come first,
+    # before N is bound.
+    states: Float[Array, "N1 n"]
+    covariances: Float[Array, "N1 n n"]
+    innovations: Float[Array, "N q"]
+    status: Int[Array, ""]
 
 
 def _update(x_pred, p_pred, y, h_x, h_jac, rn):
@@ -187,7 +190,18 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
     return x0, p0, inputs, outputs
 
 
-def kalman_filter(A, B, C, QN, RN, outputs, inputs=None, *, x0, P0) -> KalmanResult:
+def kalman_filter(
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"],
+    C: Float[ArrayLike, "q n"],
+    QN: Float[ArrayLike, "n n"],
+    RN: Float[ArrayLike, "q q"] | ScalarLike,
+    outputs: Float[ArrayLike, "N q"] | Float[ArrayLike, " N"],
+    inputs: Float[ArrayLike, "N m"] | Float[ArrayLike, " N"] | None = None,
+    *,
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
+) -> KalmanResult:
     """The time-varying Kalman filter of ``x[k+1] = A x[k] + B u[k] + w[k]``,
     ``y[k] = C x[k] + v[k]`` (``cov w = QN`` on the state, ``cov v = RN``), from the
     prior ``x0``, ``P0``: one `lax.scan` (jit-, vmap- and grad-able) that predicts,
@@ -279,15 +293,15 @@ class _PlantStep(eqx.Module):
 
 def extended_kalman_filter(
     system: AbstractSystem,
-    outputs,
-    inputs,
-    dt,
+    outputs: Float[ArrayLike, "N q"] | Float[ArrayLike, " N"],
+    inputs: Float[ArrayLike, "N m"] | Float[ArrayLike, " N"],
+    dt: ScalarLike,
     *,
-    measure,
-    QN,
-    RN,
-    x0,
-    P0,
+    measure: Callable[[Float[Array, " n"]], Float[Array, " q"]],
+    QN: Float[ArrayLike, "n n"],
+    RN: Float[ArrayLike, "q q"] | ScalarLike,
+    x0: Float[ArrayLike, " n"],
+    P0: Float[ArrayLike, "n n"],
     integrator: Integrator | None = None,
 ) -> KalmanResult:
     """The extended Kalman filter of `system` sampled every `dt` with its input held

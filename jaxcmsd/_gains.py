@@ -30,8 +30,11 @@ most of them; `jaxcmsd reproduce` measures what that does to the region of
 attraction.)
 """
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import all_finite, check_fits
 from ._kron import kron_gain_lift
@@ -93,7 +96,13 @@ def _input_pinv(b0):
     return jnp.where(full_rank, full, deficient)
 
 
-def kronecker_gains(model: PolynomialModel, K1, degree: int, *, throw=True) -> tuple:
+def kronecker_gains(
+    model: PolynomialModel,
+    K1: Float[ArrayLike, "m n"],
+    degree: int,
+    *,
+    throw: bool = True,
+) -> tuple[Float[Array, "m _"], ...]:
     """The gains ``(K_1, ..., K_r)`` of eq. (12), ``K_p`` for ``p >= 2`` by the
     corrected eq. (20): with the closed loop ``X+ = sum_p C_p X^[p]``, each ``K_p``
     is the least-squares choice ``K_p = B_0^+ (A_p - sum_{i=1}^{p-1} B_i (K_{p-i}
@@ -186,7 +195,9 @@ def _uncancelled(model: PolynomialModel, gains, p: int):
     return out
 
 
-def closed_loop_coefficients(model: PolynomialModel, gains) -> tuple:
+def closed_loop_coefficients(
+    model: PolynomialModel, gains: Sequence[Float[ArrayLike, "m _"]]
+) -> tuple[Float[Array, "n _"], ...]:
     """The coefficients ``(C_1, ..., C_P)`` of the closed loop
     ``X+ = sum_p C_p X^[p]`` of eq. (13) under ``U = -sum_j K_j X^[j]``, for every
     power ``P`` that occurs (up to the model's degrees plus the controller's).

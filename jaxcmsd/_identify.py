@@ -1,9 +1,13 @@
 """Identification: a structure, a dataset and RLS give a `PolynomialModel`; the
 model is then judged by MSE and VAF (eq. (9)-(10)) one step ahead and in free run."""
 
-import equinox as eqx
-import jax.numpy as jnp
+from collections.abc import Iterable
 
+import equinox as eqx
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from ._custom_types import ScalarLike
 from ._data import Dataset
 from ._metrics import mse, vaf
 from ._model import PolynomialModel
@@ -15,10 +19,10 @@ def identify(
     dataset: Dataset,
     structure: Structure,
     *,
-    forgetting=1.0,
-    p0=1e6,
-    theta0=None,
-    checkpoints=(),
+    forgetting: ScalarLike = 1.0,
+    p0: ScalarLike | Float[ArrayLike, "n_params n_params"] = 1e6,
+    theta0: Float[ArrayLike, "n_params n"] | None = None,
+    checkpoints: Iterable[int | np.integer] = (),
     block_size: int | None = None,
     throw: bool = True,
     forgetting_mode: str = "exponential",
@@ -88,11 +92,11 @@ class ModelFit(eqx.Module):
     diverges is flagged and its metrics are computed on the held states).
     """
 
-    one_step_mse: jnp.ndarray
-    one_step_vaf: jnp.ndarray
-    free_run_mse: jnp.ndarray
-    free_run_vaf: jnp.ndarray
-    free_run_status: jnp.ndarray
+    one_step_mse: Float[Array, "*batch n"]
+    one_step_vaf: Float[Array, "*batch n"]
+    free_run_mse: Float[Array, "*batch n"]
+    free_run_vaf: Float[Array, "*batch n"]
+    free_run_status: Int[Array, "*batch"]
 
 
 @eqx.filter_jit

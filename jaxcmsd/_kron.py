@@ -14,11 +14,12 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._custom_types import check_fits
 
 
-def kron_power(x, i: int):
+def kron_power(x: Float[ArrayLike, "*batch n"], i: int) -> Float[Array, "*batch ni"]:
     """The Kronecker power ``X^[i]`` of eq. (4).
 
     **Arguments:**
@@ -42,7 +43,9 @@ def kron_power(x, i: int):
     return out
 
 
-def input_kron(u, x, i: int):
+def input_kron(
+    u: Float[ArrayLike, "*batch m"], x: Float[ArrayLike, "*batch n"], i: int
+) -> Float[Array, "*batch mni"]:
     """``(I_m (x) X^[i]) U = U (x) X^[i]``, the factor that B_i multiplies in eq. (3).
 
     **Arguments:** `u` shape `(..., m)`, `x` shape `(..., n)`, `i` >= 0.
@@ -54,7 +57,9 @@ def input_kron(u, x, i: int):
     return (u[..., :, None] * xi[..., None, :]).reshape(xi.shape[:-1] + (-1,))
 
 
-def kron_gain_lift(k, n: int, i: int):
+def kron_gain_lift(
+    k: Float[ArrayLike, "m nj"], n: int, i: int
+) -> Float[Array, "mni nij"]:
     """``K (x) I_{n^i}``: the matrix of the eq. (13) identity
     ``(I_m (x) X^[i]) K X^[j] = (K (x) I_{n^i}) X^[i+j]`` (docs/ERRATA.md, note 2).
 
@@ -95,7 +100,7 @@ def _kron_index_tuples(n: int, i: int) -> tuple[tuple[int, ...], ...]:
 
 
 @functools.cache
-def monomial_of_column(n: int, i: int) -> np.ndarray:
+def monomial_of_column(n: int, i: int) -> Int[np.ndarray, " ni"]:
     """For each of the ``n^i`` columns of ``X^[i]``, the index of its monomial in
     `monomials(n, i)`; shape `(n^i,)`."""
     where = {mono: j for j, mono in enumerate(monomials(n, i))}
@@ -103,7 +108,7 @@ def monomial_of_column(n: int, i: int) -> np.ndarray:
 
 
 @functools.cache
-def canonical_columns(n: int, i: int) -> np.ndarray:
+def canonical_columns(n: int, i: int) -> Int[np.ndarray, " c"]:
     """For each monomial of `monomials(n, i)`, the first column of ``X^[i]`` holding it
     (its sorted index tuple); shape `(C(n+i-1, i),)`."""
     return np.array(
@@ -112,7 +117,7 @@ def canonical_columns(n: int, i: int) -> np.ndarray:
     )
 
 
-def kron_to_unique(n: int, i: int) -> np.ndarray:
+def kron_to_unique(n: int, i: int) -> Float[np.ndarray, "c ni"]:
     """The selection matrix S, shape `(C, n^i)` with ``C = C(n+i-1, i)``
     (`n_monomials`), such that ``unique(X) = S X^[i]`` for `X` of `n` entries.
 
@@ -133,7 +138,7 @@ def kron_to_unique(n: int, i: int) -> np.ndarray:
     return s
 
 
-def unique_to_kron(n: int, i: int) -> np.ndarray:
+def unique_to_kron(n: int, i: int) -> Float[np.ndarray, "ni c"]:
     """The expansion matrix E, shape `(n^i, C)`, with ``X^[i] = E unique(X)``.
 
     **Arguments:** `n`, the state dimension (a Python int >= 1); `i`, the degree (a
@@ -156,7 +161,9 @@ def unique_to_kron(n: int, i: int) -> np.ndarray:
     return e
 
 
-def unique_monomials(x, i: int):
+def unique_monomials(
+    x: Float[ArrayLike, "*batch n"], i: int
+) -> Float[Array, "*batch c"]:
     """The distinct monomials of degree `i` of `x` (shape `(..., n)`), shape
     `(..., C(n+i-1, i))`, ordered as `monomials(n, i)`.
 

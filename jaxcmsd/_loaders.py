@@ -11,12 +11,15 @@ Files are read within the size ceiling of `jaxcmsd.io.max_file_bytes` (1 GiB unl
 """
 
 import csv
+import os
 import re
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from ._custom_types import ScalarLike
 from ._data import IODataset
 from ._saved import load_dataset
 from .io import (
@@ -87,11 +90,11 @@ def _is_npz(path: Path) -> bool:
 
 
 def load_io_data(
-    path,
+    path: str | os.PathLike[str],
     *,
-    inputs,
-    outputs,
-    dt=None,
+    inputs: str | int | Sequence[str | int],
+    outputs: str | int | Sequence[str | int],
+    dt: ScalarLike | None = None,
     max_samples: int | None = None,
 ) -> IODataset:
     """Load an input-output record from a file, choosing its columns.

@@ -12,7 +12,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float
 
+from ._custom_types import ScalarLike
 from ._dare import (
     DEFAULT_MAX_STEPS,
     OK,
@@ -73,15 +75,20 @@ def _dlqr(a, b, q, r, s, max_steps, throw, eigenvalues, name):
 
 
 def dlqr(
-    A,
-    B,
-    Q,
-    R,
-    S=None,
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"] | ScalarLike,
+    S: Float[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = DEFAULT_MAX_STEPS,
+) -> (
+    tuple[Float[Array, "m n"], Float[Array, "n n"], Complex[Array, " n"]]
+    | tuple[
+        Float[Array, "m n"], Float[Array, "n n"], Complex[Array, " n"], Bool[Array, ""]
+    ]
 ):
     """Discrete-time LQR gain, as MATLAB's and python-control's `dlqr`.
 
@@ -147,16 +154,16 @@ def dlqr(
 
 
 def lqr_gain(
-    A,
-    B,
-    Q,
-    R,
-    S=None,
+    A: Float[ArrayLike, "n n"],
+    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    Q: Float[ArrayLike, "n n"],
+    R: Float[ArrayLike, "m m"] | ScalarLike,
+    S: Float[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,
     max_steps: int = DEFAULT_MAX_STEPS,
-):
+) -> Float[Array, "m n"] | tuple[Float[Array, "m n"], Bool[Array, ""]]:
     """The DLQR gain ``K`` of eq. (18) alone: `dlqr` without the eigenvalues, so
     without a host callback (the form for jitted, vmapped and differentiated code).
 

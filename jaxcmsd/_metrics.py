@@ -32,6 +32,7 @@ large for the dtype saturates at its largest finite value.
 """
 
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
 from ._custom_types import all_finite
 
@@ -54,7 +55,9 @@ def _pair(y, y_hat):
     return all_finite(y, "y"), all_finite(y_hat, "y_hat")
 
 
-def mse(y, y_hat):
+def mse(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """Mean square error, eq. (9): ``(1/N) sum_k (y_k - y_hat_k)^2``, per column.
 
     **Arguments:** `y` (system) and `y_hat` (model), shape `(N,)` or `(N, q)`.
@@ -67,7 +70,9 @@ def mse(y, y_hat):
     return jnp.mean((y - y_hat) ** 2, axis=0)
 
 
-def vaf(y, y_hat):
+def vaf(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """Variance accounted for, eq. (10), in percent and clipped at 0, per column:
     ``max(1 - var(y - y_hat) / var(y), 0) * 100``.
 
@@ -127,7 +132,9 @@ def _sqrt(x):
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def rmse(y, y_hat):
+def rmse(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """Root-mean-square error, per column: ``sqrt((1/N) sum_k (y_k - y_hat_k)^2)``,
     the square root of `mse`, in the units of `y`.
 
@@ -155,7 +162,9 @@ def _normalised(y, y_hat):
     return jnp.where(constant, jnp.where(err <= tol2, 0.0, 1.0), ratio)
 
 
-def nrmse(y, y_hat):
+def nrmse(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """Normalised root-mean-square error, per column: ``rmse(y, y_hat) / std(y)``,
     the RMSE in units of the output's (population, divisor N) standard deviation.
 
@@ -176,7 +185,9 @@ def nrmse(y, y_hat):
     return _normalised(y, y_hat)
 
 
-def r2(y, y_hat):
+def r2(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """Coefficient of determination, per column: ``1 - SS_res / SS_tot`` with
     ``SS_res = sum_k (y_k - y_hat_k)^2`` and ``SS_tot = sum_k (y_k - mean(y))^2``
     (equal to ``1 - nrmse^2``).
@@ -195,7 +206,9 @@ def r2(y, y_hat):
     return 1.0 - _normalised(y, y_hat) ** 2
 
 
-def fit_percent(y, y_hat):
+def fit_percent(
+    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+) -> Float[Array, "*q"]:
     """The fit of MATLAB's ``compare``, in percent, per column (the normalised RMSE
     fit): ``100 (1 - ||y - y_hat|| / ||y - mean(y)||)``, norms over the samples
     (equal to ``100 (1 - nrmse)``).

@@ -3,13 +3,22 @@
 X_{k+1} = sum_{i>=1} A_i X_k^[i] + sum_{i>=0} B_i (I_m (x) X_k^[i]) U_k
 """
 
+from collections.abc import Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
+from jaxtyping import Array, ArrayLike, Float
 
 from . import _status as st
-from ._custom_types import all_finite, escape_radius_checked, is_concrete
+from ._custom_types import (
+    IntScalar,
+    ScalarLike,
+    all_finite,
+    escape_radius_checked,
+    is_concrete,
+)
 from ._kron import input_kron, kron_power
 
 
@@ -32,10 +41,12 @@ class PolynomialModel(eqx.Module):
     `jaxcmsd.LQRDesign` by a failed design.)
     """
 
-    A: tuple
-    B: tuple
+    A: tuple[Float[Array, "*batch n _"], ...]
+    B: tuple[Float[Array, "*batch n _"], ...]
 
-    def __init__(self, A, B):
+    def __init__(
+        self, A: Sequence[Float[ArrayLike, "n _"]], B: Sequence[Float[ArrayLike, "n _"]]
+    ):
         raw = {"A": tuple(A), "B": tuple(B)}
         A = tuple(jnp.asarray(a) for a in raw["A"])
         B = tuple(jnp.asarray(b) for b in raw["B"])
@@ -70,7 +81,9 @@ class PolynomialModel(eqx.Module):
     def m(self) -> int:
         return self.B[0].shape[-1]
 
-    def step(self, x, u):
+    def step(
+        self, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         """One step of eq. (1): ``X_{k+1}`` from `x` `(n,)` and `u` `(m,)`."""
         x, u = jnp.asarray(x), jnp.asarray(u)
         if x.shape != (self.n,) or u.shape != (self.m,):
@@ -81,7 +94,9 @@ class PolynomialModel(eqx.Module):
         out = sum(a @ kron_power(x, i) for i, a in enumerate(self.A, start=1))
         return out + sum(b @ input_kron(u, x, i) for i, b in enumerate(self.B))
 
-    def predict(self, states, inputs):
+    def predict(
+        self, states: Float[ArrayLike, "Ns n"], inputs: Float[ArrayLike, "N m"]
+    ) -> Float[Array, "N n"]:
         """One-step-ahead prediction ``X_hat_{k+1} = f(X_k, U_k)`` from measured states.
 
         **Arguments:** `states` `(N+1, n)` (or `(N, n)`), `inputs` `(N, m)`.
@@ -97,8 +112,13 @@ class PolynomialModel(eqx.Module):
         return jax.vmap(self.step)(states[: inputs.shape[0]], inputs)
 
     def simulate(
-        self, x0, inputs, *, escape_radius=st.ESCAPE_RADIUS, return_status=False
-    ):
+        self,
+        x0: Float[ArrayLike, " n"],
+        inputs: Float[ArrayLike, "N m"],
+        *,
+        escape_radius: ScalarLike = st.ESCAPE_RADIUS,
+        return_status: bool = False,
+    ) -> Float[Array, "N+1 n"] | tuple[Float[Array, "N+1 n"], IntScalar]:
         """Free-run simulation: iterate eq. (1) from `x0` (`lax.scan`).
 
         **Arguments:**

@@ -22,16 +22,35 @@ diverging run is ``inf`` or NaN, and so is its gradient.) Runs that stayed bound
 did not reach the tolerance (`not_converged`) count with their cost.
 """
 
+from typing import Any, Protocol, runtime_checkable
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from . import _status as st
-from ._custom_types import checked, positive_finite
+from ._custom_types import ScalarLike, checked, positive_finite
+from ._rollout import Rollout
 from ._weights import check_weight, default_weights
 
 
-def mean_over_runs(values, status, failure_penalty):
+@runtime_checkable
+class PerRunObjective(Protocol):
+    """What [`jaxcmsd.sweep`][] and [`jaxcmsd.stream_sweep`][] take as an
+    `objective`: anything with a `per_run(runs)` method that gives one value per run
+    of a batched `Rollout` (e.g. a `ClosedLoopObjective`)."""
+
+    def per_run(self, runs: Rollout) -> Float[Array, "*batch"]:
+        """One value per run, shape `(B,)`."""
+        ...
+
+
+def mean_over_runs(
+    values: Float[ArrayLike, " B"],
+    status: Int[ArrayLike, " B"],
+    failure_penalty: ScalarLike,
+) -> Float[Array, ""]:
     """``mean_b (failure_penalty if run b failed else values[b])``.
 
     The building block for user objectives: `values` `(B,)` per-run values computed
@@ -97,23 +116,23 @@ class ClosedLoopObjective(eqx.Module):
     negative or not finite (traced values get an `eqx.error_if` instead).
     """
 
-    Q: jnp.ndarray | None
-    R: jnp.ndarray | None
-    dt: jnp.ndarray
-    time_power: jnp.ndarray
-    input_limit: jnp.ndarray
-    input_weight: jnp.ndarray
-    failure_penalty: jnp.ndarray
+    Q: Real[Array, "n n"] | None
+    R: Real[Array, "m m"] | None
+    dt: Real[Array, ""]
+    time_power: Real[Array, ""]
+    input_limit: Real[Array, ""] | Real[Array, " m"]
+    input_weight: Real[Array, ""]
+    failure_penalty: Real[Array, ""]
 
     def __init__(
         self,
-        Q,
-        R,
-        dt,
-        time_power=0.0,
-        input_limit=jnp.inf,
-        input_weight=0.0,
-        failure_penalty=1e4,
+        Q: Real[ArrayLike, "n n"] | None,
+        R: Real[ArrayLike, "m m"] | None,
+        dt: ScalarLike,
+        time_power: ScalarLike = 0.0,
+        input_limit: ScalarLike | Real[ArrayLike, " m"] = jnp.inf,
+        input_weight: ScalarLike = 0.0,
+        failure_penalty: ScalarLike = 1e4,
     ):
         for name, a in (("Q", Q), ("R", R)):
             shape = None if a is None else np.shape(a)
@@ -151,7 +170,7 @@ class ClosedLoopObjective(eqx.Module):
                 f"{self.input_limit.shape}"
             )
 
-    def per_run(self, runs):
+    def per_run(self, runs: Rollout) -> Float[Array, "*batch"]:
         """``j_b`` for every run, shape `(B,)` (not yet replaced for failed runs)."""
         x, u = runs.states[..., :-1, :], runs.inputs
         n, m = x.shape[-1], u.shape[-1]
@@ -173,12 +192,17 @@ class ClosedLoopObjective(eqx.Module):
         over = jnp.sum(excess**2, axis=(-2, -1))
         return jnp.sum(w * xq + ur, axis=-1) + self.input_weight.astype(dtype) * over
 
-    def __call__(self, runs):
+    def __call__(self, runs: Rollout) -> Float[Array, ""]:
         """The objective, a scalar."""
         return mean_over_runs(self.per_run(runs), runs.status, self.failure_penalty)
 
 
-def quadratic_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
+def quadratic_cost(
+    dt: ScalarLike,
+    Q: Real[ArrayLike, "n n"] | None = None,
+    R: Real[ArrayLike, "m m"] | None = None,
+    **kwargs: Any,
+) -> ClosedLoopObjective:
     """``mean_b sum_k X_k^T Q X_k + U_k^T R U_k`` (eq. (17) without the 1/2; default
     ``Q = I``, ``R = 0.01 I`` of the runs' dimensions, as the paper's); `kwargs` as
     `ClosedLoopObjective`.
@@ -204,7 +228,12 @@ def quadratic_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
     return ClosedLoopObjective(Q, R, dt, time_power=0.0, **kwargs)
 
 
-def settling_cost(dt, Q=None, R=None, **kwargs) -> ClosedLoopObjective:
+def settling_cost(
+    dt: ScalarLike,
+    Q: Real[ArrayLike, "n n"] | None = None,
+    R: Real[ArrayLike, "m m"] | None = None,
+    **kwargs: Any,
+) -> ClosedLoopObjective:
     """``mean_b sum_k t_k X_k^T Q X_k + U_k^T R U_k``: a settling-time proxy (errors
     that persist cost more the later they occur); `dt` the sample time (``t_k = k
     dt``), `Q`, `R` and `kwargs` as `quadratic_cost`.

@@ -17,12 +17,16 @@ this is the stationary Kalman filter, and python-control's predictor gain is
 gain from the model's linear part, the prediction through the whole model.
 """
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Float, Int, PRNGKeyArray, Real
 
 from ._controllers import AbstractDynamicController, design_status
-from ._custom_types import is_concrete
+from ._custom_types import ScalarLike, is_concrete
 from ._estimation import dlqe
 from ._linalg import solve
 from ._model import PolynomialModel
@@ -44,11 +48,16 @@ class LinearSensor(eqx.Module):
     shape, negative, or positive without a `key`.
     """
 
-    C: jax.Array
-    noise_std: jax.Array | float = 0.0
-    key: jax.Array | None = None
+    C: Float[Array, "q n"]
+    noise_std: Real[Array, ""] | Real[Array, " q"] = 0.0
+    key: PRNGKeyArray | None = None
 
-    def __init__(self, C, noise_std=0.0, key=None):
+    def __init__(
+        self,
+        C: Float[ArrayLike, "q n"],
+        noise_std: ScalarLike | Real[ArrayLike, " q"] = 0.0,
+        key: PRNGKeyArray | None = None,
+    ):
         self.C = jnp.asarray(C)
         if self.C.ndim != 2:
             raise ValueError(
@@ -74,7 +83,9 @@ class LinearSensor(eqx.Module):
         self.noise_std = std
         self.key = key
 
-    def __call__(self, k, x):
+    def __call__(
+        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"]
+    ) -> Float[Array, " q"]:
         """The measurement ``y_k = C x_k + v_k`` of state `x` at sample `k`."""
         y = self.C.astype(x.dtype) @ x
         if self.key is None:
@@ -111,8 +122,8 @@ class KalmanObserver(eqx.Module):
     """
 
     model: PolynomialModel
-    C: jax.Array
-    gain: jax.Array
+    C: Float[ArrayLike, "q n"]
+    gain: Float[ArrayLike, "n q"]
 
     def __check_init__(self):
         n = self.model.n
@@ -125,7 +136,14 @@ class KalmanObserver(eqx.Module):
                              f"{jnp.shape(self.gain)}")  # fmt: skip
 
     @classmethod
-    def design(cls, model: PolynomialModel, C, QN, RN, G=None) -> "KalmanObserver":
+    def design(
+        cls,
+        model: PolynomialModel,
+        C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
+        QN: Float[ArrayLike, "p p"] | ScalarLike,
+        RN: Float[ArrayLike, "q q"] | ScalarLike,
+        G: Float[ArrayLike, "n p"] | None = None,
+    ) -> "KalmanObserver":
         """The steady-state Kalman observer of the model's linear part
         ``x+ = A_1 x + B_0 u + G w``, ``y = C x + v`` (`jaxcmsd.dlqe`'s problem;
         `G` defaults to the identity, `QN`, `RN` the covariances of ``w`` and ``v``).
@@ -140,13 +158,17 @@ class KalmanObserver(eqx.Module):
         rn = rn.reshape(1, 1) if rn.ndim == 0 else rn
         return cls(model, c, filter_gain(p, c, rn))
 
-    def correct(self, x_pred, y):
+    def correct(
+        self, x_pred: Float[Array, " n"], y: Float[ArrayLike, " q"]
+    ) -> Float[Array, " n"]:
         """The measurement update ``x_pred + M (y - C x_pred)``."""
         return x_pred + self.gain.astype(x_pred.dtype) @ (
             y - self.C.astype(x_pred.dtype) @ x_pred
         )
 
-    def predict(self, x_filt, u):
+    def predict(
+        self, x_filt: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         """The model's prediction ``f(x_filt, u)``, in the estimate's dtype."""
         return self.model.step(x_filt, u).astype(x_filt.dtype)
 
@@ -188,12 +210,18 @@ class OutputFeedback(AbstractDynamicController):
     ```
     """
 
-    feedback: eqx.Module
+    feedback: Callable[[Float[Array, " n"]], Float[Array, " m"]]
     observer: KalmanObserver
     sensor: LinearSensor
-    x0_estimate: jax.Array
+    x0_estimate: Float[Array, " n"]
 
-    def __init__(self, feedback, observer, sensor=None, x0_estimate=None):
+    def __init__(
+        self,
+        feedback: Callable[[Float[Array, " n"]], Float[Array, " m"]],
+        observer: KalmanObserver,
+        sensor: LinearSensor | None = None,
+        x0_estimate: Float[ArrayLike, " n"] | None = None,
+    ):
         self.feedback = feedback
         self.observer = observer
         n = observer.model.n
@@ -218,13 +246,18 @@ class OutputFeedback(AbstractDynamicController):
     def n_inputs(self) -> int:
         return self.observer.model.m
 
-    def design_status(self):
+    def design_status(self) -> Int[Array, ""]:
         return design_status(self.feedback)
 
-    def init(self, dtype):
+    def init(self, dtype: DTypeLike) -> Float[Array, " n"]:
         return self.x0_estimate.astype(dtype)
 
-    def step(self, k, x, state):
+    def step(
+        self,
+        k: Int[ArrayLike, ""],
+        x: Float[ArrayLike, " n"],
+        state: Float[Array, " n"],
+    ) -> tuple[Float[Array, " m"], Float[Array, " n"], Float[Array, " n"]]:
         y = self.sensor(k, x)
         xf = self.observer.correct(state, y)
         u = jnp.asarray(self.feedback(xf), x.dtype)
@@ -239,20 +272,21 @@ class ScheduledController(AbstractDynamicController):
     index (an int or an int array, vmappable); `n_states`, `n_inputs` (static).
     """
 
-    before: eqx.Module
-    after: eqx.Module
-    k_switch: jax.Array | int
+    before: Callable[[Float[Array, " n"]], Float[Array, " m"]]
+    after: Callable[[Float[Array, " n"]], Float[Array, " m"]]
+    k_switch: Int[ArrayLike, ""]
     n_states: int = eqx.field(static=True)
     n_inputs: int = eqx.field(static=True)
 
-    def design_status(self):
+    def design_status(self) -> Int[Array, ""]:
         return jnp.maximum(design_status(self.before), design_status(self.after))
 
-    def init(self, dtype):
+    def init(self, dtype: DTypeLike) -> tuple[()]:
         return ()
 
-    def step(self, k, x, state):
+    def step(
+        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: tuple[()]
+    ) -> tuple[Float[Array, " m"], tuple[()], None]:
         early = k < self.k_switch
         u = jnp.where(early, self.before(x), self.after(x))
         return u, state, None
-

@@ -2,6 +2,7 @@
 
 import sys
 import time
+from typing import Any
 
 
 class ProgressBar:
@@ -12,7 +13,9 @@ class ProgressBar:
     the run, so CI logs stay short. `enabled=False` writes nothing.
     """
 
-    def __init__(self, total: int, enabled: bool = True, stream=None, width: int = 24):
+    def __init__(
+        self, total: int, enabled: bool = True, stream: Any = None, width: int = 24
+    ):
         self.total, self.enabled, self.width = total, enabled, width
         self.stream = sys.stderr if stream is None else stream
         isatty = getattr(self.stream, "isatty", lambda: False)()
@@ -22,7 +25,7 @@ class ProgressBar:
         self.every = max(1, total // 10)
         self.start = time.perf_counter()
 
-    def update(self, done: int, **fields):
+    def update(self, done: int, **fields: Any) -> None:
         if not self.enabled:
             return
         if not self.inplace and done % self.every and done != self.total:
@@ -38,7 +41,7 @@ class ProgressBar:
         self.stream.write(("\r" if self.inplace else "") + line + end)
         self.stream.flush()
 
-    def close(self):
+    def close(self) -> None:
         if self.enabled and self.inplace:
             self.stream.write("\n")
             self.stream.flush()

@@ -77,6 +77,7 @@ semi-definite in exact arithmetic is subtracted, so ``R`` stays positive definit
 rounding whenever the data and prior are well conditioned for the precision.
 """
 
+from collections.abc import Iterable
 from typing import NamedTuple
 
 import equinox as eqx
@@ -84,9 +85,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, DTypeLike, Float
 
-from ._custom_types import is_concrete
+from ._custom_types import ScalarLike, is_concrete
 from ._linalg import cho_solve, cholesky, spd_inverse
 
 
@@ -169,9 +170,9 @@ class RecursiveLeastSquares(eqx.Module):
       which: [identification from states](../guides/identification.md)).
     """
 
-    forgetting: Float[Array, ""] | float = 1.0
-    p0: Float[Array, "..."] | float = 1e6
-    theta0: Float[Array, "p q"] | None = None
+    forgetting: ScalarLike = 1.0
+    p0: ScalarLike | Float[ArrayLike, "p p"] = 1e6
+    theta0: Float[ArrayLike, "p q"] | None = None
     forgetting_mode: str = eqx.field(default="exponential", static=True)
 
     def __check_init__(self):
@@ -215,7 +216,9 @@ class RecursiveLeastSquares(eqx.Module):
             )
         return theta
 
-    def init(self, n_params: int, n_outputs: int, dtype=None) -> RLSState:
+    def init(
+        self, n_params: int, n_outputs: int, dtype: DTypeLike | None = None
+    ) -> RLSState:
         """The state before any sample: ``theta0`` and ``R_0 = P0^-1``.
 
         **Raises:** `ValueError` for shapes that do not fit `(n_params, n_outputs)` or
@@ -233,7 +236,12 @@ class RecursiveLeastSquares(eqx.Module):
             )
         return RLSState(r0, r0 @ theta0, r0, theta0)
 
-    def update(self, state: RLSState, psi, y) -> RLSState:
+    def update(
+        self,
+        state: RLSState,
+        psi: Float[ArrayLike, "*B p"],
+        y: Float[ArrayLike, "*B q"],
+    ) -> RLSState:
         """Absorb one sample (`psi` `(p,)`, `y` `(q,)`: eq. (7)-(8)) or a block of
         samples (`psi` `(B, p)`, `y` `(B, q)`, oldest first; with directional
         forgetting they are absorbed one by one, in a `lax.scan`).
@@ -350,7 +358,7 @@ class RLSResult(eqx.Module):
     ok: Bool[Array, ""]
     checkpoints: tuple[int, ...] = eqx.field(static=True)
 
-    def at(self, k: int):
+    def at(self, k: int) -> Float[Array, "p q"]:
         """The estimate after k samples, for a checkpoint k."""
         if k not in self.checkpoints:
             raise ValueError(f"{k} is not a checkpoint; have {self.checkpoints}")
@@ -422,13 +430,13 @@ def _raise_if_failed(outputs, ok, regressors, targets):
 
 
 def rls(
-    regressors,
-    targets,
+    regressors: Float[ArrayLike, "N p"],
+    targets: Float[ArrayLike, "N q"],
     *,
-    forgetting=1.0,
-    p0=1e6,
-    theta0=None,
-    checkpoints=(),
+    forgetting: ScalarLike = 1.0,
+    p0: ScalarLike | Float[ArrayLike, "p p"] = 1e6,
+    theta0: Float[ArrayLike, "p q"] | None = None,
+    checkpoints: Iterable[int | np.integer] = (),
     block_size: int | None = None,
     throw: bool = True,
     forgetting_mode: str = "exponential",

@@ -8,19 +8,24 @@ horizon) and a status. Write one run; `jax.vmap` gives Monte-Carlo sweeps over i
 states, plant parameters or controllers.
 """
 
+from collections.abc import Callable
+from typing import Any
+
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
 from . import _status as st
 from ._controllers import AbstractDynamicController, design_status
-from ._custom_types import check_fits, escape_radius_checked
+from ._custom_types import ScalarLike, check_fits, escape_radius_checked
+from ._integrator import Integrator, forward_mode_hint, resolve_integrator
 from ._linalg import quadratic_form
 from ._model import PolynomialModel
 from ._simulate import (
-    Integrator,
     check_dt,
     check_finite,
     check_output_shape,
@@ -28,13 +33,15 @@ from ._simulate import (
     check_system,
     check_vector_field,
     float_dtype,
-    forward_mode_hint,
     prepared,
-    resolve_integrator,
     zoh_scan,
 )
 from ._system import AbstractSystem
 from ._weights import check_weight, default_weights
+
+#: A feedback law: a callable ``X (n,) -> U (m,)`` (e.g. a `LinearController`), or a
+#: controller with memory (`jaxcmsd.AbstractDynamicController`).
+Controller = Callable[..., Any] | AbstractDynamicController
 
 
 class Rollout(eqx.Module):
@@ -58,15 +65,17 @@ class Rollout(eqx.Module):
       and rejected redesigns.
     """
 
-    states: jax.Array
-    inputs: jax.Array
-    cost: jax.Array
-    status: jax.Array
-    records: object = None
-    controller_state: object = None
+    # (T = N + 1 sample times; a field cannot refer to another's size.)
+    states: Float[Array, "*batch T n"]
+    inputs: Float[Array, "*batch N m"]
+    cost: Float[Array, "*batch"]
+    status: Int[Array, "*batch"]
+    records: PyTree = None
+    controller_state: PyTree = None
 
     @property
-    def converged(self):
+    def converged(self) -> Bool[Array, "*batch"]:
+        """Whether each run converged (`status` is `SUCCESS`)."""
         return self.status == st.SUCCESS
 
 
@@ -158,14 +167,14 @@ def check_steps(n_steps):
 
 def rollout_model(
     model: PolynomialModel,
-    controller,
-    x0,
+    controller: Controller,
+    x0: Float[ArrayLike, " n"],
     n_steps: int,
     *,
-    Q=None,
-    R=None,
+    Q: Float[ArrayLike, "n n"] | None = None,
+    R: Float[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
-    escape_radius: float = st.ESCAPE_RADIUS,
+    escape_radius: ScalarLike = st.ESCAPE_RADIUS,
 ) -> Rollout:
     """The closed loop ``X_{k+1} = f(X_k, c(X_k))`` on a polynomial model (eq. (13)),
     by `lax.scan`.
@@ -199,6 +208,15 @@ def model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius):
     check_steps(n_steps)
     escape_radius = escape_radius_checked(escape_radius, "rollout_model")
     x0 = check_state(x0, model.n)
+    return model_run_unchecked(model, controller, x0, n_steps, Q, R, tol,
+                               escape_radius)  # fmt: skip
+
+
+def model_run_unchecked(model, controller, x0, n_steps, Q, R, tol, escape_radius):
+    """`model_run` for arguments its caller has checked at its door (a sweep's:
+    `n_steps`, the escape radius of its resolved `Integrator`, and `x0` of shape
+    `(n,)`, a row of a checked `Scenarios`). The checks that depend on the run (its
+    dtype, the weights, the controller) and the run-time checks stay."""
     dtype = float_dtype(x0, model.B[0], name="rollout_model")
     x0 = check_finite(x0.astype(dtype), "x0")
     check_fits(f"rollout_model: n_steps={n_steps}", (n_steps + 1, model.n), dtype)
@@ -231,22 +249,22 @@ def model_run(model, controller, x0, n_steps, Q, R, tol, escape_radius):
 
 def rollout_plant(
     system: AbstractSystem,
-    controller,
-    x0,
+    controller: Controller,
+    x0: Float[ArrayLike, " n"],
     n_steps: int,
-    dt,
+    dt: ScalarLike,
     *,
-    Q=None,
-    R=None,
+    Q: Float[ArrayLike, "n n"] | None = None,
+    R: Float[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
-    escape_radius=None,
-    solver=None,
-    rtol=None,
-    atol=None,
-    stepsize_controller=None,
-    max_steps=None,
-    adjoint=None,
+    escape_radius: ScalarLike | None = None,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: ScalarLike | None = None,
+    atol: ScalarLike | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
+    adjoint: diffrax.AbstractAdjoint | None = None,
 ) -> Rollout:
     """The sampled-data closed loop on a true plant: at ``t = k dt`` the controller
     sees ``X_k``, its output is held on ``[k dt, (k+1) dt)`` and the system is
@@ -297,18 +315,32 @@ def rollout_plant(
 
 
 def plant_run(system, controller, x0, n_steps, dt, Q, R, tol, integrator):
-    """`rollout_plant` with its arguments resolved (the form vmapped by sweeps), and
-    the final state from the scan's carry: `(Rollout, X_N)`.
+    """`rollout_plant` with its arguments resolved, and the final state from the
+    scan's carry: `(Rollout, X_N)`.
     The cost is summed in the scan's carry too, so a sweep that keeps only costs,
     statuses and final states never materialises the trajectories (which would
     otherwise be most of a sweep's run time)."""
     check_steps(n_steps)
-    n, m = system.n_states, system.n_inputs
-    x0 = check_state(x0, n)
+    x0 = check_state(x0, system.n_states)
     dt = check_dt(dt)
+    return plant_run_unchecked(system, controller, x0, n_steps, dt, Q, R, tol,
+                               integrator, check_field=True)  # fmt: skip
+
+
+def plant_run_unchecked(system, controller, x0, n_steps, dt, Q, R, tol, integrator,
+                        check_field: bool = False):  # fmt: skip
+    """`plant_run` for arguments its caller has checked at its door (the form
+    vmapped by sweeps): `n_steps`; `x0` of shape `(n,)` and a plant whose vector
+    field maps `(n,)`, `(m,)` to `(n,)` (a row and the plant of a checked
+    `Scenarios`); a scalar `dt`, given for a true plant. The checks that depend on
+    the run (its dtype and size, the weights, the controller) and the run-time
+    checks (`prepared`) stay; `check_field` (`plant_run`'s) checks the vector field
+    too, in its place among them."""
+    n, m = system.n_states, system.n_inputs
     dtype = float_dtype(x0, dt, name="rollout_plant")
     check_fits(f"rollout_plant: n_steps={n_steps}", (n_steps + 1, n), dtype)
-    check_vector_field(system, x0.astype(dtype), m)
+    if check_field:
+        check_vector_field(system, x0.astype(dtype), m)
     system, x0, dt = prepared(system, x0, dt, dtype)
     q, r = check_weights(Q, R, n, m, dtype)
     check_controller(controller, x0, m)

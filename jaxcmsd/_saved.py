@@ -29,10 +29,14 @@ array).
 import dataclasses
 import hashlib
 import json
+import os
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from ._data import Dataset
 from ._model import PolynomialModel
@@ -61,10 +65,10 @@ class SavedHeader:
 
     kind: str
     version: str
-    config: dict
-    arrays: dict
+    config: dict[str, Any]
+    arrays: dict[str, tuple[str, tuple[int, ...]]]
     sha256: str
-    narx_structure: dict | None = None
+    narx_structure: dict[str, Any] | None = None
 
 
 def _digest(arrays: dict, structure: dict | None = None) -> str:
@@ -246,7 +250,7 @@ def _check_names(path, arrays: dict, expected: set, what: str) -> None:
         )
 
 
-def read_header(path) -> SavedHeader:
+def read_header(path: str | os.PathLike[str]) -> SavedHeader:
     """Read and check the header of a saved result without building it.
 
     Any kind is accepted, and a file written by another jaxcmsd version is read too
@@ -265,7 +269,11 @@ def read_header(path) -> SavedHeader:
     return _read(path, kind=None)[1]
 
 
-def save_model(path, model: PolynomialModel | NARXModel, config: dict | None = None):
+def save_model(
+    path: str | os.PathLike[str],
+    model: PolynomialModel | NARXModel,
+    config: dict[str, Any] | None = None,
+) -> None:
     """Save a polynomial model, eq. (1)-(3), or a NARX model, atomically.
 
     **Arguments:**
@@ -304,7 +312,7 @@ def save_model(path, model: PolynomialModel | NARXModel, config: dict | None = N
     _save(path, "model", arrays, config)
 
 
-def load_model(path) -> PolynomialModel | NARXModel:
+def load_model(path: str | os.PathLike[str]) -> PolynomialModel | NARXModel:
     """Load a model saved by `save_model` (bitwise, in its saved dtype).
 
     **Arguments:** `path`.
@@ -359,7 +367,11 @@ def _check_gains(gains) -> tuple:
     return gains
 
 
-def save_gains(path, gains, config: dict | None = None):
+def save_gains(
+    path: str | os.PathLike[str],
+    gains: Sequence[Float[ArrayLike, "m _"]],
+    config: dict[str, Any] | None = None,
+) -> None:
     """Save the gains ``(K_1, ..., K_r)`` of the feedback of eq. (12), atomically.
 
     **Arguments:**
@@ -377,7 +389,7 @@ def save_gains(path, gains, config: dict | None = None):
     _save(path, "gains", {f"K{j}": k for j, k in enumerate(gains, 1)}, config)
 
 
-def load_gains(path) -> tuple:
+def load_gains(path: str | os.PathLike[str]) -> tuple[Float[Array, "m _"], ...]:
     """Load gains saved by `save_gains` (bitwise, in their saved dtype).
 
     **Arguments:** `path`.
@@ -400,7 +412,9 @@ def load_gains(path) -> tuple:
 _DATASET_ARRAYS = ("states", "inputs", "dt", "clean_states")
 
 
-def save_dataset(path, dataset: Dataset, config: dict | None = None):
+def save_dataset(
+    path: str | os.PathLike[str], dataset: Dataset, config: dict[str, Any] | None = None
+) -> None:
     """Save an experiment's dataset, atomically.
 
     **Arguments:**
@@ -419,7 +433,7 @@ def save_dataset(path, dataset: Dataset, config: dict | None = None):
     _save(path, "dataset", {k: getattr(dataset, k) for k in _DATASET_ARRAYS}, config)
 
 
-def load_dataset(path) -> Dataset:
+def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     """Load a dataset saved by `save_dataset` (bitwise, in its saved dtype).
 
     **Arguments:** `path`.

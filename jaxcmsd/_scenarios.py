@@ -4,14 +4,22 @@ initial state, for Monte-Carlo sweeps and for the training and held-out sets of
 `jaxcmsd.PolynomialModel`) can be the plant."""
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Float, PRNGKeyArray, Real
 
-from ._custom_types import check_fits, checked, floating_dtype, is_concrete
+from ._custom_types import (
+    ScalarLike,
+    check_fits,
+    checked,
+    floating_dtype,
+    is_concrete,
+)
 from ._model import PolynomialModel
 from ._system import (
     AbstractSystem,
@@ -117,11 +125,16 @@ class Scenarios(eqx.Module):
     `per_scenario_plant` is not given.
     """
 
-    x0s: jnp.ndarray
+    x0s: Float[Array, "B n"]
     plant: AbstractSystem | PolynomialModel
     per_scenario_plant: bool = eqx.field(static=True)
 
-    def __init__(self, x0s, plant, per_scenario_plant: bool | None = None):
+    def __init__(
+        self,
+        x0s: Float[ArrayLike, "B n"],
+        plant: AbstractSystem | PolynomialModel,
+        per_scenario_plant: bool | None = None,
+    ):
         # Asked of the argument as given: inside a jit trace even jnp.asarray of a
         # closed-over array can give a tracer.
         raw, concrete = x0s, is_concrete(x0s)
@@ -159,10 +172,12 @@ class Scenarios(eqx.Module):
 
     @property
     def size(self) -> int:
+        """The number of scenarios, `B`."""
         return self.x0s.shape[0]
 
     @property
     def n_states(self) -> int:
+        """The state dimension, `n`."""
         return self.x0s.shape[1]
 
     def __getitem__(self, index) -> "Scenarios":
@@ -173,6 +188,36 @@ class Scenarios(eqx.Module):
             else self.plant
         )
         return Scenarios(self.x0s[index], plant, self.per_scenario_plant)
+
+
+def unchecked_scenarios(x0s, plant, per_scenario_plant: bool) -> Scenarios:
+    """A `Scenarios` of parts of a checked one (a chunk, a block, a padded or
+    sharded copy), made without `Scenarios`'s checks: its shapes, the reading of
+    its plant and its rows were checked when that one was made, and checking them
+    again (inside a trace: the plant's vector field evaluated once more) would
+    find nothing new. Built as JAX unflattens a module (no `__init__`)."""
+    scenarios = object.__new__(Scenarios)
+    for name, value in (("x0s", x0s), ("plant", plant),
+                        ("per_scenario_plant", per_scenario_plant)):  # fmt: skip
+        object.__setattr__(scenarios, name, value)
+    return scenarios
+
+
+def unchecked_sub_batch(scenarios: Scenarios, index) -> Scenarios:
+    """`scenarios[index]` for an `index` that selects a valid sub-batch (an integer
+    array of indices into it), not checked again (`unchecked_scenarios`)."""
+    plant = (
+        map_batch(lambda p: p[index], scenarios.plant)
+        if scenarios.per_scenario_plant
+        else scenarios.plant
+    )
+    return unchecked_scenarios(
+        scenarios.x0s[index], plant, scenarios.per_scenario_plant
+    )
+
+
+#: A box's half-width: a scalar, or one per coordinate.
+Extent = ScalarLike | Real[ArrayLike, " k"] | Sequence[ScalarLike]
 
 
 def _check_coords(n_states, coords):
@@ -223,8 +268,13 @@ def _representable(extent, dtype):
 
 
 def initial_state_grid(
-    extent, n_grid: int, dtype=None, *, n_states: int = 4, coords=(0, 2)
-):
+    extent: Extent,
+    n_grid: int,
+    dtype: DTypeLike | None = None,
+    *,
+    n_states: int = 4,
+    coords: Sequence[int] | None = (0, 2),
+) -> Float[Array, "P n"]:
     """Initial states on a grid of `n_grid` points per coordinate over the box
     ``[-extent, extent]`` in the state coordinates `coords`, the others zero.
 
@@ -259,8 +309,14 @@ def initial_state_grid(
 
 
 def sample_initial_states(
-    key, n: int, extent=2.0, dtype=None, *, n_states: int = 4, coords=(0, 2)
-):
+    key: PRNGKeyArray,
+    n: int,
+    extent: Extent = 2.0,
+    dtype: DTypeLike | None = None,
+    *,
+    n_states: int = 4,
+    coords: Sequence[int] | None = (0, 2),
+) -> Float[Array, "B n"]:
     """`n` initial states uniform in the box ``[-extent, extent]`` in the state
     coordinates `coords` (any number; `None` for all), the others zero (defaults as
     `initial_state_grid`: the CMSD's displacements, the tuning study's ``+-2 m``).
@@ -319,8 +375,13 @@ def _floating_params(node, prefix: str = "") -> tuple[str, ...]:
     return tuple(names)
 
 
-def sample_params(key, n: int, nominal: AbstractSystem, spread: float = 0.2,
-                  fields=None) -> AbstractSystem:  # fmt: skip
+def sample_params(
+    key: PRNGKeyArray,
+    n: int,
+    nominal: AbstractSystem,
+    spread: float = 0.2,
+    fields: Sequence[str] | None = None,
+) -> AbstractSystem:
     """`n` plants whose parameters `fields` are the nominal values times independent
     uniform factors in ``[1 - spread, 1 + spread]`` (one factor per array element);
     the other parameters stay nominal.

@@ -8,6 +8,7 @@ identified (docs/ERRATA.md, note 7). `multisine` and `prbs` give independent cha
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, DTypeLike, Float, PRNGKeyArray
 
 from ._custom_types import (
     check_fits,
@@ -18,7 +19,9 @@ from ._custom_types import (
 )
 
 
-def paper_input(n_samples: int = 3000, dt: float = 0.01, dtype=None):
+def paper_input(
+    n_samples: int = 3000, dt: float = 0.01, dtype: DTypeLike | None = None
+) -> Float[Array, "N 2"]:
     """The paper's excitation, ``u1_k = sin(k pi Te)/3``, ``u2_k = sin(k pi Te)/5``.
 
     **Arguments:**
@@ -78,7 +81,7 @@ def multisine_frequencies(
     n_tones: int = 39,
     f_min: float | None = None,
     f_max: float | None = None,
-) -> np.ndarray:
+) -> Float[np.ndarray, "n_channels n_tones"]:
     """The tone frequencies (Hz) of `multisine`, shape `(n_channels, n_tones)`.
 
     Tones lie on the DFT grid ``j / (N dt)`` inside ``[f_min, f_max]`` and are dealt
@@ -132,7 +135,7 @@ def multisine_frequencies(
 
 
 def multisine(
-    key,
+    key: PRNGKeyArray,
     n_samples: int,
     dt: float,
     *,
@@ -141,8 +144,8 @@ def multisine(
     f_min: float | None = None,
     f_max: float | None = None,
     amplitude: float = 0.3,
-    dtype=None,
-):
+    dtype: DTypeLike | None = None,
+) -> Float[Array, "N n_channels"]:
     """A random-phase multisine per input channel, seeded by a PRNG key.
 
     ``u_c(t_k) = a_c sum_j cos(2 pi f_cj t_k + phi_cj)`` with phases ``phi`` uniform
@@ -177,14 +180,14 @@ def multisine(
 
 
 def prbs(
-    key,
+    key: PRNGKeyArray,
     n_samples: int,
     *,
     n_channels: int = 2,
     amplitude: float = 0.3,
     hold: int = 10,
-    dtype=None,
-):
+    dtype: DTypeLike | None = None,
+) -> Float[Array, "N n_channels"]:
     """A pseudo-random binary sequence per input channel, seeded by a PRNG key.
 
     Each channel takes the values ``+-amplitude``; a new random level is drawn every

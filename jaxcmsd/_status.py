@@ -11,10 +11,14 @@ summed over a sweep). `held_step` is the one implementation of "stop a run at it
 first failure and hold its state".
 """
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Shaped
 
+from ._custom_types import IntScalar, ScalarLike
 from ._linalg import max_abs
 
 #: The escape radius of every run (true plant and identified model) unless told
@@ -98,7 +102,7 @@ _NAMES = {
 }
 
 
-def status_name(code) -> str | np.ndarray:
+def status_name(code: Int[ArrayLike, "*shape"]) -> str | Shaped[np.ndarray, "*shape"]:
     """The name of a status code, or an array of names for an array of codes.
 
     **Arguments:**
@@ -121,7 +125,7 @@ def status_name(code) -> str | np.ndarray:
     return np.vectorize(_NAMES.__getitem__, otypes=[object])(arr)
 
 
-def run_failed(status):
+def run_failed(status: Int[ArrayLike, "*shape"]) -> Bool[ArrayLike, "*shape"]:
     """Whether a run failed: escaped, solver failed, non-finite or design failed (a
     run that is merely not converged did not fail). Works on NumPy and JAX arrays.
 
@@ -143,14 +147,19 @@ def run_failed(status):
     )
 
 
-def raise_on_failure(x, code, where: str):
+def raise_on_failure(x: PyTree, code: Int[ArrayLike, ""], where: str) -> PyTree:
     """`x` with a run-time error (`eqx.error_if`) if `code` is not `SUCCESS`, whose
     message names `where` and the status."""
     messages = [f"{where}: {m}" if m else "" for m in RESULTS._index_to_message]
     return eqx.branched_error_if(x, code != SUCCESS, code, messages)
 
 
-def held_step(step, x, u, code):
+def held_step(
+    step: Callable[..., tuple[Float[Array, "*n"], Int[Array, ""]]],
+    x: Float[ArrayLike, "*n"],
+    u: Float[ArrayLike, "*m"],
+    code: Int[ArrayLike, ""],
+) -> tuple[Float[Array, "*n"], Float[Array, "*m"], IntScalar]:
     """One step of a run that stops at its first failure.
 
     A non-finite input fails the run before `step` sees it. A run that has failed
@@ -172,7 +181,7 @@ def held_step(step, x, u, code):
     return jnp.where(code == SUCCESS, y, x), u, code
 
 
-def bounded_status(y, escape_radius):
+def bounded_status(y: Float[ArrayLike, "..."], escape_radius: ScalarLike) -> IntScalar:
     """`SUCCESS`, `ESCAPED` (``max |y_i| > escape_radius``) or `NONFINITE` for a new
     state `y`."""
     return jnp.where(

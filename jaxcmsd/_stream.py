@@ -32,6 +32,8 @@ the last block written, ending with the uninterrupted summary, bitwise.
 import dataclasses
 import json
 import math
+import os
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import equinox as eqx
@@ -39,17 +41,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
+from jaxtyping import ArrayLike, Float, Int
 
 from . import _status as st
 from ._checkpoint import Checkpoint, checked_directory, fingerprint, mismatch
-from ._custom_types import positive_finite
+from ._custom_types import ScalarLike, positive_finite
+from ._integrator import Integrator, resolve_integrator
+from ._model import PolynomialModel
+from ._objectives import PerRunObjective
 from ._progress import ProgressBar
-from ._rollout import check_steps
+from ._rollout import Controller, check_steps
 from ._scenarios import Scenarios
-from ._simulate import Integrator, resolve_integrator
+from ._simulate import check_dt
 from ._sweep import (
+    Devices,
     SweepResult,
     _sweep,
+    check_scenarios_given,
     concatenated,
     devices_list,
     gathered,
@@ -322,29 +330,33 @@ def _block(controller, objective, sample, start, block, n_steps, dt, Q, R, tol,
             f"stream_sweep: sample(indices) must return {block} scenarios for "
             f"{block} indices, got {scenarios.size}"
         )
+    # What the vmapped runs trust (`plant_run_unchecked`), checked once, here.
+    check_scenarios_given(scenarios)
+    if not isinstance(scenarios.plant, PolynomialModel):
+        check_dt(dt)
     return _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
                   chunk_size, mesh)  # fmt: skip
 
 
 def stream_sweep(
-    controller,
-    sample,
+    controller: Controller,
+    sample: Callable[[Int[ArrayLike, " K"]], Scenarios],
     n_runs: int,
     n_steps: int,
     *,
-    dt=None,
-    objective=None,
-    Q=None,
-    R=None,
+    dt: ScalarLike | None = None,
+    objective: PerRunObjective | None = None,
+    Q: Float[ArrayLike, "n n"] | None = None,
+    R: Float[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     chunk_size: int = 256,
     chunks_per_block: int = 16,
-    devices=None,
+    devices: Devices = None,
     integrator: Integrator | None = None,
-    quantiles=_QUANTILES,
+    quantiles: Sequence[float] = _QUANTILES,
     accuracy: float = 0.005,
-    runs_dir=None,
-    checkpoint_dir=None,
+    runs_dir: str | os.PathLike | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> StreamSummary:
     """A sweep over `n_runs` generated scenarios, reduced on the fly: memory does not
@@ -490,7 +502,7 @@ def stream_sweep(
     return reduction.summary(tuple(quantiles))
 
 
-def load_runs(runs_dir) -> SweepResult:
+def load_runs(runs_dir: str | os.PathLike) -> SweepResult:
     """The per-run results `stream_sweep(..., runs_dir=)` wrote into the folder
     `runs_dir`, as one [`jaxcmsd.SweepResult`][] (in run order).
 

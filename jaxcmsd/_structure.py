@@ -10,10 +10,13 @@ and ``X_{k+1} = theta^T psi_k`` with theta of shape `(n_params, n)`: every state
 equation shares one regressor, so one RLS covariance serves all outputs (eq. (7)).
 """
 
+from collections.abc import Iterable, Sequence
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
 from ._kron import canonical_columns, input_kron, kron_power
 from ._model import PolynomialModel
@@ -44,7 +47,13 @@ class Structure(eqx.Module):
     a_columns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
     b_columns: tuple[tuple[int, ...], ...] = eqx.field(static=True)
 
-    def __init__(self, n: int, m: int, a_columns, b_columns):
+    def __init__(
+        self,
+        n: int,
+        m: int,
+        a_columns: Iterable[Iterable[int | np.integer]],
+        b_columns: Iterable[Iterable[int | np.integer]],
+    ):
         if int(n) < 1 or int(m) < 1:
             raise ValueError(f"need n >= 1 and m >= 1, got n={n}, m={m}")
         self.n, self.m = int(n), int(m)
@@ -98,7 +107,9 @@ class Structure(eqx.Module):
         """Parameters per state equation (the regressor length)."""
         return sum(map(len, self.a_columns)) + sum(map(len, self.b_columns))
 
-    def regressor(self, x, u):
+    def regressor(
+        self, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n_params"]:
         """The regressor psi of eq. (6) for state `x` `(n,)` and input `u` `(m,)`;
         shape `(n_params,)`. Batch with `jax.vmap` or use `regressors`."""
         x, u = jnp.asarray(x), jnp.asarray(u)
@@ -117,7 +128,9 @@ class Structure(eqx.Module):
         ]
         return jnp.concatenate(parts)
 
-    def regressors(self, states, inputs):
+    def regressors(
+        self, states: Float[ArrayLike, "Ns n"], inputs: Float[ArrayLike, "N m"]
+    ) -> Float[Array, "N n_params"]:
         """Regressors of a dataset: ``psi_k`` from ``(X_k, U_k)``, ``k = 0..N-1``.
 
         **Arguments:** `states` `(N+1, n)` (or `(N, n)`), `inputs` `(N, m)`.
@@ -140,7 +153,7 @@ class Structure(eqx.Module):
             )
         return _regressors(self, states, inputs)
 
-    def to_model(self, theta) -> PolynomialModel:
+    def to_model(self, theta: Float[ArrayLike, "n_params n"]) -> PolynomialModel:
         """Scatter ``theta`` `(n_params, n)` into the matrices of a `PolynomialModel`;
         coefficients that are not free are zero."""
         theta = jnp.asarray(theta)
@@ -150,7 +163,7 @@ class Structure(eqx.Module):
             )
         return _scatter(self, theta)
 
-    def from_model(self, model: PolynomialModel):
+    def from_model(self, model: PolynomialModel) -> Float[Array, "n_params n"]:
         """Gather the free coefficients of `model` into theta `(n_params, n)`."""
         if len(model.A) < len(self.a_columns) or len(model.B) < len(self.b_columns):
             raise ValueError("the model has lower degrees than the structure")
@@ -158,8 +171,8 @@ class Structure(eqx.Module):
 
     def column_names(
         self,
-        state_names=("x1", "Ω1", "x2", "Ω2"),
-        input_names=("u1", "u2"),
+        state_names: Sequence[str] = ("x1", "Ω1", "x2", "Ω2"),
+        input_names: Sequence[str] = ("u1", "u2"),
     ) -> list[str]:
         """A name per regressor column, e.g. ``"x1·x2"`` or ``"u2·Ω1"``."""
         if len(state_names) != self.n or len(input_names) != self.m:

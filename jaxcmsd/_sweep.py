@@ -21,27 +21,59 @@ sample interval, at the CMSD's ``dt = 0.01 s`` within ~1e-13 of the adaptive cos
 (tested) at a fraction of the time; check it against the default at your ``dt``.
 """
 
+import os
 import warnings
+from collections.abc import Sequence
+from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec as P
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from . import _status as st
 from ._checkpoint import Checkpoint, fingerprint, mismatch, nonfinite
-from ._custom_types import positive_finite
+from ._custom_types import ScalarLike, positive_finite
+from ._integrator import Integrator, forward_mode_hint, resolve_integrator
 from ._model import PolynomialModel
-from ._rollout import Rollout, check_steps, model_run, plant_run
-from ._scenarios import Scenarios, initial_state_grid, plant_dims
-from ._simulate import Integrator, forward_mode_hint, resolve_integrator
-from ._system import batch_axes
+from ._objectives import PerRunObjective
+from ._rollout import (
+    Controller,
+    Rollout,
+    check_steps,
+    model_run_unchecked,
+    plant_run_unchecked,
+)
+from ._scenarios import (
+    Scenarios,
+    initial_state_grid,
+    plant_dims,
+    unchecked_scenarios,
+    unchecked_sub_batch,
+)
+from ._system import AbstractSystem, batch_axes
 
 
-def check_scenarios(scenarios, dt):
+def check_scenarios(scenarios, dt, *, check_value: bool = True):
     """Check `scenarios` (and that the true plant has a `dt`); return `dt` as an
-    array (or `None`)."""
+    array (or `None`; as given without `check_value`: a `dt` checked already, for
+    another set of scenarios). With `n_steps` checked (`check_steps`) and the
+    integrator resolved (`resolve_integrator`), the door of the vmapped runs: they
+    trust what is checked here (`model_run_unchecked`, `plant_run_unchecked`)."""
+    check_scenarios_given(scenarios)
+    if not isinstance(scenarios.plant, PolynomialModel) and dt is None:
+        raise ValueError("dt (the sample time) is required to run the true plant")
+    if dt is None or not check_value:
+        return dt
+    return positive_finite(dt, "dt")
+
+
+def check_scenarios_given(scenarios) -> None:
+    """`scenarios` checked to be a non-empty `Scenarios` whose initial states are
+    rows `(n,)` of its plant (as its constructor leaves it)."""
     if not isinstance(scenarios, Scenarios):
         raise ValueError(
             f"scenarios must be a jaxcmsd.Scenarios, got {type(scenarios).__name__}"
@@ -49,17 +81,20 @@ def check_scenarios(scenarios, dt):
     if scenarios.size == 0:
         # Every rate and mean over no runs would be 0/0.
         raise ValueError("scenarios holds no initial states (x0s of shape (0, n))")
-    if not isinstance(scenarios.plant, PolynomialModel) and dt is None:
-        raise ValueError("dt (the sample time) is required to run the true plant")
-    return None if dt is None else positive_finite(dt, "dt")
+    n, _ = plant_dims(scenarios.plant)
+    if scenarios.x0s.ndim != 2 or scenarios.x0s.shape[1] != n:
+        raise ValueError(f"x0s must have shape (B, {n}), got {scenarios.x0s.shape}")
 
 
 def _one_run(controller, x0, plant, n_steps, dt, Q, R, tol, integrator):
-    """`(Rollout, X_N)`, the final state from the scan's carry."""
+    """`(Rollout, X_N)`, the final state from the scan's carry; the arguments as
+    checked at a sweep's door (`check_steps`, `check_scenarios`,
+    `resolve_integrator`)."""
     if isinstance(plant, PolynomialModel):
-        return model_run(plant, controller, x0, n_steps, Q, R, tol,
-                         integrator.escape_radius)  # fmt: skip
-    return plant_run(plant, controller, x0, n_steps, dt, Q, R, tol, integrator)
+        return model_run_unchecked(plant, controller, x0, n_steps, Q, R, tol,
+                                   integrator.escape_radius)  # fmt: skip
+    return plant_run_unchecked(plant, controller, x0, n_steps, dt, Q, R, tol,
+                               integrator)  # fmt: skip
 
 
 def vmapped_runs_and_finals(controller, scenarios, n_steps, dt, Q, R, tol,
@@ -86,18 +121,18 @@ def vmapped_runs(controller, scenarios, n_steps, dt, Q, R, tol, integrator):
 
 
 def closed_loop_runs(
-    controller,
+    controller: Controller,
     scenarios: Scenarios,
     n_steps: int,
     *,
-    dt=None,
-    Q=None,
-    R=None,
+    dt: ScalarLike | None = None,
+    Q: Float[ArrayLike, "n n"] | None = None,
+    R: Float[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
 ) -> Rollout:
     """The closed loop of `controller` in every scenario, vmapped.
 
@@ -139,10 +174,10 @@ class SweepResult(eqx.Module):
     `final_states` `(B, n)`.
     """
 
-    cost: jnp.ndarray
-    value: jnp.ndarray | None
-    status: jnp.ndarray
-    final_states: jnp.ndarray
+    cost: Float[Array, " B"]
+    value: Real[Array, " B"] | None
+    status: Int[Array, " B"]
+    final_states: Float[Array, "B n"]
 
 
 def _summaries(controller, objective, scenarios, n_steps, dt, Q, R, tol, options):
@@ -164,7 +199,9 @@ def _sweep(controller, objective, scenarios, n_steps, dt, Q, R, tol, options,
     def local(controller, objective, x0s, p_arr, dt, Q, R):
         def chunk(x0s, p_arr):
             plant = eqx.combine(p_arr, p_static)
-            return _summaries(controller, objective, Scenarios(x0s, plant, batched),
+            # A chunk of the checked scenarios: not checked again.
+            return _summaries(controller, objective,
+                              unchecked_scenarios(x0s, plant, batched),
                               n_steps, dt, Q, R, tol, options)  # fmt: skip
 
         size = x0s.shape[0]
@@ -267,6 +304,11 @@ def require_single_process(what: str) -> None:
         )
 
 
+#: The devices to shard over: `None` (all of `jax.devices()`), `1` (no sharding) or
+#: a sequence of devices.
+Devices = Sequence[jax.Device] | int | None
+
+
 def devices_list(devices) -> list:
     """`None` (all of `jax.devices()`), `1` (no sharding) or a sequence of devices."""
     if devices is None:
@@ -285,22 +327,22 @@ def devices_list(devices) -> list:
 
 
 def sweep(
-    controller,
+    controller: Controller,
     scenarios: Scenarios,
     n_steps: int,
     *,
-    dt=None,
-    objective=None,
-    Q=None,
-    R=None,
+    dt: ScalarLike | None = None,
+    objective: PerRunObjective | None = None,
+    Q: Float[ArrayLike, "n n"] | None = None,
+    R: Float[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     chunk_size: int = 256,
-    devices=None,
+    devices: Devices = None,
     integrator: Integrator | None = None,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
-    checkpoint_dir=None,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
     checkpoint_every: int = 16,
 ) -> SweepResult:
     """Run `controller` in every scenario; keep per-run summaries only.
@@ -402,7 +444,9 @@ def sweep(
     def block_args(start):
         # The last block padded with its last scenario: one compiled program.
         index = np.minimum(np.arange(start, start + block), size - 1)
-        return (controller, objective, scenarios[index], n_steps, dt, Q, R, tol,
+        # A block of the checked scenarios: not checked again.
+        block_scenarios = unchecked_sub_batch(scenarios, index)
+        return (controller, objective, block_scenarios, n_steps, dt, Q, R, tol,
                 integrator, chunk_size, mesh)  # fmt: skip
 
     parts = []
@@ -473,7 +517,9 @@ def _block_values_problem(arrays) -> str | None:
     return nonfinite(arrays, ("final_states", "cost"))
 
 
-def summarise(result: SweepResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:
+def summarise(
+    result: SweepResult, quantiles: Sequence[float] = (0.05, 0.25, 0.5, 0.75, 0.95)
+) -> dict[str, Any]:
     """Summary statistics of a sweep, as plain Python numbers.
 
     **Arguments:** `result`, a [`jaxcmsd.SweepResult`][]; `quantiles`, the
@@ -540,9 +586,9 @@ class RegionOfAttraction(eqx.Module):
     coordinate along rows); `result` the `SweepResult` of the `G^2` runs.
     """
 
-    grid: jnp.ndarray
+    grid: Float[Array, " G"]
     coords: tuple[int, int] = eqx.field(static=True)
-    status: jnp.ndarray
+    status: Int[Array, "G G"]
     result: SweepResult
 
     @property
@@ -552,17 +598,17 @@ class RegionOfAttraction(eqx.Module):
 
 
 def region_of_attraction(
-    controller,
-    plant,
+    controller: Controller,
+    plant: AbstractSystem | PolynomialModel,
     n_steps: int,
     *,
-    extent: float,
+    extent: ScalarLike,
     n_grid: int,
-    coords,
-    dt=None,
+    coords: Sequence[int],
+    dt: ScalarLike | None = None,
     tol: float = 1e-3,
     chunk_size: int = 256,
-    devices=None,
+    devices: Devices = None,
     integrator: Integrator | None = None,
 ) -> RegionOfAttraction:
     """The region of attraction of `controller` on `plant` over two chosen state

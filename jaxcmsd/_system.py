@@ -9,14 +9,15 @@ concrete system type (equinox's abstract/final pattern).
 """
 
 import abc
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, DTypeLike, Float, Int, PyTree
 
-from ._custom_types import all_finite, positive_finite
+from ._custom_types import ScalarLike, all_finite, positive_finite
 from ._linalg import expm
 
 
@@ -73,11 +74,13 @@ class AbstractSystem(eqx.Module):
     n_inputs: eqx.AbstractVar[int]
 
     @abc.abstractmethod
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         """``dx/dt`` at time `t` (scalar), state `x` `(n_states,)` and input `u`
         `(n_inputs,)`; returns shape `(n_states,)`."""
 
-    def check(self):
+    def check(self) -> "AbstractSystem":
         """`self` with a run-time check that every floating parameter is finite."""
         return jax.tree.map(
             lambda p: (
@@ -100,7 +103,7 @@ class AbstractSystem(eqx.Module):
     def input_names(self) -> tuple[str, ...]:
         return tuple(f"u{i}" for i in range(self.n_inputs))
 
-    def astype(self, dtype):
+    def astype(self, dtype: DTypeLike) -> "AbstractSystem":
         """The same system with its floating parameters (and Python numbers) as
         arrays of `dtype`; integer and boolean arrays are kept."""
 
@@ -113,7 +116,13 @@ class AbstractSystem(eqx.Module):
 
         return jax.tree.map(cast, self)
 
-    def linearise(self, x=None, u=None, t=0.0, dtype=None):
+    def linearise(
+        self,
+        x: Float[ArrayLike, " n"] | None = None,
+        u: Float[ArrayLike, " m"] | None = None,
+        t: ScalarLike = 0.0,
+        dtype: DTypeLike | None = None,
+    ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
         """``(A, B)``, the Jacobians of `vector_field` with respect to the state and
         the input at ``(t, x, u)`` (default: the origin), by `jax.jacfwd`.
 
@@ -137,7 +146,9 @@ class AbstractSystem(eqx.Module):
             # differentiated eagerly (the same error, if any, is then raised there).
             return _jacobians(sys, t, x, u)
 
-    def on_interval(self, k, t0, dt):
+    def on_interval(
+        self, k: Int[ArrayLike, ""], t0: ScalarLike, dt: ScalarLike
+    ) -> "AbstractSystem":
         """The system integrated over sample interval `k` (an `int32` scalar), which
         starts at `t0` and lasts `dt`, of a sampled-data run: itself, by default. A
         system with something that changes on sample instants returns the system of
@@ -147,7 +158,13 @@ class AbstractSystem(eqx.Module):
         the next one's (`jaxcmsd.systems.Switched`, `SampledDisturbance`)."""
         return self
 
-    def discretise(self, dt, x=None, u=None, dtype=None):
+    def discretise(
+        self,
+        dt: ScalarLike,
+        x: Float[ArrayLike, " n"] | None = None,
+        u: Float[ArrayLike, " m"] | None = None,
+        dtype: DTypeLike | None = None,
+    ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
         """``(Ad, Bd)``: the exact zero-order-hold discretisation, at sample time
         `dt`, of the linearisation at ``(x, u)`` (default: the origin)."""
         return zoh_discretise(*self.linearise(x, u, dtype=dtype), dt)
@@ -176,11 +193,13 @@ class ODESystem(AbstractSystem):
     there); `names`: optional `(state_names, input_names)` (static).
     """
 
-    fn: Callable = eqx.field(static=True)
+    fn: Callable[..., Any] = eqx.field(static=True)
     n_states: int = eqx.field(static=True)
     n_inputs: int = eqx.field(static=True)
-    params: Any = None
-    names: tuple | None = eqx.field(static=True, default=None)
+    params: PyTree = None
+    names: tuple[Sequence[str], Sequence[str]] | None = eqx.field(
+        static=True, default=None
+    )
 
     def __check_init__(self):
         for name in ("n_states", "n_inputs"):
@@ -192,15 +211,17 @@ class ODESystem(AbstractSystem):
         if not callable(self.fn):
             raise ValueError("ODESystem: fn must be callable as fn(t, x, u, params)")
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         return self.fn(t, x, u, self.params)
 
     @property
-    def state_names(self):
+    def state_names(self) -> tuple[str, ...]:
         return super().state_names if self.names is None else tuple(self.names[0])
 
     @property
-    def input_names(self):
+    def input_names(self) -> tuple[str, ...]:
         return super().input_names if self.names is None else tuple(self.names[1])
 
 
@@ -235,7 +256,7 @@ def _resolve(system, name: str):
     return node
 
 
-def get_param(system: AbstractSystem, name: str):
+def get_param(system: AbstractSystem, name: str) -> PyTree:
     """The parameter of `system` at `name`: a field name (``"k1"``) or a dotted
     path into nested modules and mappings (``"params.k"`` for an `ODESystem`).
 
@@ -255,7 +276,7 @@ def get_param(system: AbstractSystem, name: str):
     return _resolve(system, name)
 
 
-def replace_params(system: AbstractSystem, values: Mapping[str, Any]):
+def replace_params(system: AbstractSystem, values: Mapping[str, Any]) -> AbstractSystem:
     """A copy of `system` with the parameters named in `values` replaced.
 
     **Arguments:** `system`; `values`, ``{name: value}`` with names as for
@@ -291,7 +312,9 @@ def _set_path(node, parts, value):
     )
 
 
-def zoh_discretise(a, b, dt):
+def zoh_discretise(
+    a: Float[ArrayLike, "n n"], b: Float[ArrayLike, "n m"], dt: ScalarLike
+) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
     """Exact zero-order-hold discretisation of ``dX/dt = A X + B U``.
 
     Uses the block matrix exponential ``expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]``

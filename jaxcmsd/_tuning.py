@@ -11,40 +11,42 @@ DARE.
 """
 
 import dataclasses
-import math
+import os
 import warnings
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, Literal, NamedTuple
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jaxtyping import Array, Bool, Float, Int, Real
 
 from . import _status as st
-from ._checkpoint import (
-    Checkpoint,
-    fingerprint,
-    mismatch,
-    nonfinite,
-    tree_arrays,
-    tree_from,
-    tree_spec,
-)
+from ._checkpoint import Checkpoint, fingerprint
+from ._custom_types import ScalarLike
 from ._design import LQRDesign
+from ._integrator import Integrator, resolve_integrator
 from ._progress import ProgressBar
-from ._rollout import check_steps
-from ._scenarios import Scenarios
-from ._simulate import Integrator, resolve_integrator
+from ._rollout import Controller, Rollout, check_steps
+from ._scenarios import Scenarios, unchecked_scenarios
 from ._sweep import (
+    Devices,
     _pad,
     check_scenarios,
     devices_list,
     require_single_process,
     vmapped_runs,
 )
+from ._tuning_records import LoopState, TuningRun, restore_state, save_state
 from ._weights import CholeskyWeights, DiagonalWeights, check_weight
+
+#: A closed-loop objective: a batched `Rollout` -> a scalar (e.g. a
+#: `ClosedLoopObjective`).
+Objective = Callable[[Rollout], Any]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,14 +61,15 @@ class TuningHistory:
     `loss` is then that of the zero gains a failed design has, not meaningful).
     """
 
-    loss: np.ndarray
-    test_loss: np.ndarray
-    n_failed: np.ndarray
-    test_n_failed: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
-    K: np.ndarray
-    accepted: np.ndarray
+    # (I rows: the iterates 0 .. I.)
+    loss: Float[np.ndarray, " I"]
+    test_loss: Float[np.ndarray, " I"]
+    n_failed: Int[np.ndarray, " I"]
+    test_n_failed: Int[np.ndarray, " I"]
+    Q: Float[np.ndarray, "I n n"]
+    R: Float[np.ndarray, "I m m"]
+    K: Float[np.ndarray, "I m n"]
+    accepted: Bool[np.ndarray, " I"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,15 +87,15 @@ class TuningResult:
     """
 
     weights: DiagonalWeights | CholeskyWeights
-    Q: np.ndarray
-    R: np.ndarray
-    gains: tuple
-    controller: object
+    Q: Float[np.ndarray, "n n"]
+    R: Float[np.ndarray, "m m"]
+    gains: tuple[Float[np.ndarray, "m _"], ...]
+    controller: Controller
     best_iteration: int
     best_loss: float
     final_weights: DiagonalWeights | CholeskyWeights
     history: TuningHistory
-    stop_reason: str
+    stop_reason: Literal["iterations", "patience", "rejected"]
 
     @property
     def stopped_early(self) -> bool:
@@ -170,15 +173,15 @@ def _held_out(controller, objective, scenarios, n_steps, dt, tol, options, size=
 
 
 def evaluate_controller(
-    controller,
-    objective,
+    controller: Controller,
+    objective: Objective,
     scenarios: Scenarios,
     *,
     n_steps: int,
-    dt=None,
+    dt: ScalarLike | None = None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
-):
+) -> tuple[Real[Array, ""], Int[Array, " B"], Rollout]:
     """A controller's objective over a set of scenarios, as `tune_qr` judges its
     held-out set (the same compiled program, for the same settings).
 
@@ -228,30 +231,32 @@ def _shard(scenarios: Scenarios, devices) -> tuple[Scenarios, int | None]:
     if batched:
         arrays = jax.device_put(arrays, batch)
     plant = eqx.combine(arrays, static)
-    return Scenarios(x0s, plant, scenarios.per_scenario_plant), size if pad else None
+    # A padded, sharded copy of the checked scenarios: not checked again.
+    sharded = unchecked_scenarios(x0s, plant, scenarios.per_scenario_plant)
+    return sharded, size if pad else None
 
 
 def tune_qr(
     design: LQRDesign,
-    objective,
+    objective: Objective,
     weights: DiagonalWeights | CholeskyWeights,
     optimizer: optax.GradientTransformation,
     train: Scenarios,
     test: Scenarios | None = None,
     *,
     n_steps: int,
-    dt=None,
+    dt: ScalarLike | None = None,
     iterations: int = 60,
     patience: int | None = None,
     min_delta: float = 0.0,
     progress: bool = True,
-    devices=None,
+    devices: Devices = None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
-    solver=None,
-    stepsize_controller=None,
-    max_steps=None,
-    checkpoint_dir=None,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    max_steps: int | None = None,
+    checkpoint_dir: str | os.PathLike | None = None,
 ) -> TuningResult:
     """Tune ``Q``, ``R`` by gradient descent on a closed-loop objective.
 
@@ -325,6 +330,32 @@ def tune_qr(
     print(result.history.loss[0], result.best_loss, jnp.diag(result.Q))
     ```
     """
+    _check_tuning(design, objective, weights, optimizer, n_steps, iterations,
+                  patience, min_delta)  # fmt: skip
+    if test is not None:
+        dt = check_scenarios(test, dt)
+    # dt's value is checked once, for both sets.
+    dt = check_scenarios(train, dt, check_value=test is None)
+    sizes = (train.size, 0 if test is None else test.size)
+    train, n_train = _shard(train, devices)
+    test, n_test = (None, None) if test is None else _shard(test, devices)
+    integrator = resolve_integrator(
+        integrator,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+    )
+    job = _Job(design, objective, optimizer, train, test,
+               _run_statics(n_steps, dt, tol, integrator), n_train, n_test,
+               iterations, patience, min_delta)  # fmt: skip
+    state, checkpoint, run = _start(job, weights, checkpoint_dir, sizes, devices)
+    _iterate(job, state, checkpoint, run, progress)
+    return _result(design, state)
+
+
+def _check_tuning(design, objective, weights, optimizer, n_steps, iterations,
+                  patience, min_delta) -> None:  # fmt: skip
+    """`tune_qr`'s checks of its arguments but the scenarios and the integrator."""
     if not isinstance(design, LQRDesign):
         raise ValueError(f"design must be a jaxcmsd.LQRDesign, got {type(design)}")
     if not isinstance(weights, (DiagonalWeights, CholeskyWeights)):
@@ -352,114 +383,137 @@ def tune_qr(
         raise ValueError(f"patience must be a positive int or None, got {patience!r}")
     if not min_delta >= 0:
         raise ValueError(f"min_delta must be >= 0, got {min_delta!r}")
-    if test is not None:
-        check_scenarios(test, dt)
-    dt = check_scenarios(train, dt)
-    sizes = (train.size, 0 if test is None else test.size)
-    train, n_train = _shard(train, devices)
-    test, n_test = (None, None) if test is None else _shard(test, devices)
-    integrator = resolve_integrator(
-        integrator,
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        max_steps=max_steps,
-    )
-    statics = _run_statics(n_steps, dt, tol, integrator)
 
-    opt_state = optax.with_extra_args_support(optimizer).init(
+
+class _Job(NamedTuple):
+    """What a `tune_qr` call fixes: the design, objective and optimizer, the
+    (sharded) scenarios and their real sizes (`None`: not padded), the arguments of
+    the runs (`_run_statics`), and the loop's bounds."""
+
+    design: LQRDesign
+    objective: Objective
+    optimizer: optax.GradientTransformation
+    train: Scenarios
+    test: Scenarios | None
+    statics: tuple
+    n_train: int | None
+    n_test: int | None
+    iterations: int
+    patience: int | None
+    min_delta: float
+
+
+def _start(job: _Job, weights, checkpoint_dir, sizes, devices):
+    """`(state, checkpoint, run)`: the loop's state before its first iteration,
+    fresh or restored from this run's record in `checkpoint_dir`, the checkpoint and
+    what its records are checked against (`None` and `None` without one)."""
+    opt_state = optax.with_extra_args_support(job.optimizer).init(
         eqx.filter(weights, eqx.is_array)
     )
-    rows = []
-    best = (np.inf, 0, weights)
-    since_best, stop_reason = 0, "iterations"
-    start = 0
-    checkpoint = None
-    if checkpoint_dir is not None:
-        require_single_process("tune_qr")
-        checkpoint = Checkpoint(
-            checkpoint_dir,
-            "tune_qr",
-            fingerprint(
-                design, objective, weights, optimizer, train, test, statics,
-                iterations, patience, float(min_delta), len(devices_list(devices)),
-            ),
-        )  # fmt: skip
-        run = _Run(iterations, patience, *sizes, test is not None)
-        saved = checkpoint.load("tune_qr")
-        if saved is not None:
-            (weights, opt_state, best, since_best, stop_reason, start, rows) = _restore(
-                checkpoint, saved, weights, opt_state, design, run
-            )
+    state = LoopState(weights, opt_state, (np.inf, 0, weights), 0, "iterations", 0, [])
+    if checkpoint_dir is None:
+        return state, None, None
+    require_single_process("tune_qr")
+    checkpoint = Checkpoint(
+        checkpoint_dir,
+        "tune_qr",
+        fingerprint(
+            job.design, job.objective, weights, job.optimizer, job.train, job.test,
+            job.statics, job.iterations, job.patience, float(job.min_delta),
+            len(devices_list(devices)),
+        ),
+    )  # fmt: skip
+    run = TuningRun(job.iterations, job.patience, *sizes, job.test is not None)
+    saved = checkpoint.load("tune_qr")
+    if saved is not None:
+        state = restore_state(checkpoint, saved, weights, opt_state, job.design, run)
+    return state, checkpoint, run
 
+
+def _iterate(job: _Job, state: LoopState, checkpoint, run, progress: bool) -> None:
+    """The optimisation loop from `state` (updated in place): evaluate the iterate,
+    keep the best, stop (rejected, patience, done) or step; checkpointed after every
+    step and at the end."""
     # For optimizers that evaluate the objective themselves (optax.lbfgs's line
     # search): the training objective, as a pytree (`Partial`), so that `_update`
     # is not recompiled for every call of `tune_qr`.
     value_fn = jax.tree_util.Partial(
-        _train_value, design, objective, train, *statics, n_train
+        _train_value, job.design, job.objective, job.train, *job.statics, job.n_train
     )
-
-    bar = ProgressBar(iterations, progress)
-    finished = start > 0 and (stop_reason != "iterations" or start > iterations)
+    bar = ProgressBar(job.iterations, progress)
+    finished = state.start > 0 and (
+        state.stop_reason != "iterations" or state.start > job.iterations
+    )
     if checkpoint is not None and not finished:
         checkpoint.require_writable()  # before the first iteration it would keep
-    for i in range(start, iterations + 1):
+    for i in range(state.start, job.iterations + 1):
         if finished:
             break
-        loss, aux, grads = _value_and_grad(
-            weights, design, objective, train, *statics, n_train
-        )
-        row = {k: np.asarray(v) for k, v in aux.items()}
-        row["loss"] = float(loss)
-        if test is not None:
-            controller, ok = design.from_weights(weights)
-            test_loss, status, _ = _held_out(
-                controller, objective, test, *statics, n_test
-            )
-            row["test_loss"] = float(test_loss)
-            row["test_n_failed"] = int(np.sum(st.run_failed(np.asarray(status))))
-            accepted = bool(row["accepted"]) and bool(ok)
-            monitored = row["test_loss"]
-        else:
-            row["test_loss"], row["test_n_failed"] = np.nan, 0
-            accepted, monitored = bool(row["accepted"]), row["loss"]
-        rows.append(row)
+        row, accepted, monitored, loss, grads = _evaluate_iterate(job, state.weights)
+        state.rows.append(row)
         if not accepted:
             # The step left the region where the design exists (DARE not solvable)
             # or the objective is finite: stepping on from here would only follow
             # momentum further out, so the run ends with the best iterate so far.
-            stop_reason = "rejected"
+            state.stop_reason = "rejected"
             warnings.warn(
                 f"tune_qr: iterate {i} rejected (the DARE was not solvable or the "
                 "objective or its gradient was not finite); stopping with the best "
-                f"iterate so far ({best[1]}). A smaller learning rate may help.",
-                stacklevel=2,
+                f"iterate so far ({state.best[1]}). A smaller learning rate may help.",
+                stacklevel=3,
             )
             break
-        if monitored < best[0] - min_delta:
-            best, since_best = (monitored, i, weights), 0
+        if monitored < state.best[0] - job.min_delta:
+            state.best, state.since_best = (monitored, i, state.weights), 0
         else:
-            since_best += 1
-        if patience is not None and since_best >= patience:
-            stop_reason = "patience"
+            state.since_best += 1
+        if job.patience is not None and state.since_best >= job.patience:
+            state.stop_reason = "patience"
             break
-        if i == iterations:
+        if i == job.iterations:
             break
-        weights, opt_state = _update(
-            optimizer, grads, opt_state, weights, loss, value_fn
+        state.weights, state.opt_state = _update(
+            job.optimizer, grads, state.opt_state, state.weights, loss, value_fn
         )
         if checkpoint is not None:
-            _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason,
-                  i + 1, rows)  # fmt: skip
+            save_state(checkpoint, run, state, i + 1)
         fields = {"loss": row["loss"]}
-        if test is not None:
+        if job.test is not None:
             fields["test"] = row["test_loss"]
         bar.update(i + 1, **fields)
     bar.close()
     if checkpoint is not None and not finished:
         # The final state: a rerun returns this result without computing anything.
-        _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason,
-              iterations + 1, rows)  # fmt: skip
+        save_state(checkpoint, run, state, job.iterations + 1)
 
+
+def _evaluate_iterate(job: _Job, weights):
+    """`(row, accepted, monitored, loss, grads)` of the iterate `weights`: its
+    history row, whether it is accepted, the objective the best is chosen by (the
+    held-out one, with a held-out set), the training objective and its gradient."""
+    loss, aux, grads = _value_and_grad(
+        weights, job.design, job.objective, job.train, *job.statics, job.n_train
+    )
+    row = {k: np.asarray(v) for k, v in aux.items()}
+    row["loss"] = float(loss)
+    if job.test is not None:
+        controller, ok = job.design.from_weights(weights)
+        test_loss, status, _ = _held_out(
+            controller, job.objective, job.test, *job.statics, job.n_test
+        )
+        row["test_loss"] = float(test_loss)
+        row["test_n_failed"] = int(np.sum(st.run_failed(np.asarray(status))))
+        accepted = bool(row["accepted"]) and bool(ok)
+        monitored = row["test_loss"]
+    else:
+        row["test_loss"], row["test_n_failed"] = np.nan, 0
+        accepted, monitored = bool(row["accepted"]), row["loss"]
+    return row, accepted, monitored, loss, grads
+
+
+def _result(design: LQRDesign, state: LoopState) -> TuningResult:
+    """The `TuningResult` of the finished loop's `state`."""
+    rows = state.rows
     history = TuningHistory(
         loss=np.array([r["loss"] for r in rows]),
         test_loss=np.array([r["test_loss"] for r in rows]),
@@ -470,7 +524,7 @@ def tune_qr(
         K=np.stack([r["K"] for r in rows]),
         accepted=np.array([bool(r["accepted"]) for r in rows]),
     )
-    best_loss, best_i, best_w = best
+    best_loss, best_i, best_w = state.best
     controller, _ = design.from_weights(best_w)
     q, r = best_w.matrices()
     return TuningResult(
@@ -481,189 +535,7 @@ def tune_qr(
         controller=controller,
         best_iteration=best_i,
         best_loss=float(best_loss),
-        final_weights=weights,
+        final_weights=state.weights,
         history=history,
-        stop_reason=stop_reason,
+        stop_reason=state.stop_reason,
     )
-
-
-_ROW_KEYS = ("ok", "n_failed", "Q", "R", "K", "accepted", "loss", "test_loss",
-             "test_n_failed")  # fmt: skip
-_META_KEYS = ("next", "rows", "best_loss", "best_iteration", "since_best",
-              "stop_reason")  # fmt: skip
-_INT_KEYS = ("next", "rows", "best_iteration", "since_best")
-_STOP_REASONS = ("iterations", "patience", "rejected")
-
-
-class _Run(NamedTuple):
-    """What a `tune_qr` record is checked against besides its shapes and dtypes."""
-
-    iterations: int
-    patience: int | None
-    n_train: int  # training runs (without padding)
-    n_test: int  # held-out runs (0 without a held-out set)
-    with_test: bool
-
-
-def _save(checkpoint, run, weights, opt_state, best, since_best, stop_reason, next_i,
-          rows):  # fmt: skip
-    """`tune_qr`'s state after iteration ``next_i - 1`` (rows ``0 .. len(rows)-1``)."""
-    arrays = {
-        **tree_arrays(eqx.filter(weights, eqx.is_array), "w"),
-        **tree_arrays(opt_state, "o"),
-        **tree_arrays(eqx.filter(best[2], eqx.is_array), "b"),
-    }
-    for k in _ROW_KEYS:
-        arrays[f"row_{k}"] = np.stack([np.asarray(r[k]) for r in rows])
-    meta = {
-        "next": int(next_i),
-        "rows": len(rows),
-        "best_loss": float(best[0]),
-        "best_iteration": int(best[1]),
-        "since_best": int(since_best),
-        "stop_reason": stop_reason,
-    }
-    problem = _meta_problem(meta, run) or _values_problem(arrays, meta, run)
-    if problem is not None:
-        # A state the checks of a resumed run would refuse (an optimizer that
-        # stepped to weights that are not finite) is not written: a resumed run
-        # starts again from the record before it.
-        warnings.warn(
-            f"tune_qr: the state after iteration {next_i - 1} is not checkpointed: "
-            f"it {problem}",
-            stacklevel=3,
-        )
-        return
-    checkpoint.save("tune_qr", arrays, meta)
-
-
-def _meta_problem(meta, run: _Run) -> str | None:
-    """What is wrong with a record's metadata for `run`, or `None`."""
-    if set(meta) != set(_META_KEYS):
-        return f"has metadata fields {sorted(meta)[:8]}, not {sorted(_META_KEYS)}"
-    if (
-        any(type(meta[k]) is not int for k in _INT_KEYS)
-        or type(meta["best_loss"]) is not float
-        or meta["stop_reason"] not in _STOP_REASONS
-    ):
-        return (
-            f"has metadata {str(meta)[:160]} (needs ints next, rows, best_iteration "
-            f"and since_best, a float best_loss, stop_reason one of {_STOP_REASONS})"
-        )
-    rows, stop, since = meta["rows"], meta["stop_reason"], meta["since_best"]
-    if not 1 <= rows <= run.iterations + 1:
-        return (
-            f"has {rows} history rows; a run of {run.iterations} iterations has "
-            f"1 .. {run.iterations + 1}"
-        )
-    # Written after iteration next - 1 with a row per iteration, or finished.
-    if meta["next"] != (rows if stop == "iterations" else run.iterations + 1):
-        return f"has next = {meta['next']} with {rows} rows and stop_reason {stop!r}"
-    if not 0 <= meta["best_iteration"] < rows:
-        return f"has best_iteration {meta['best_iteration']} of {rows} rows"
-    if math.isnan(meta["best_loss"]):
-        return "has a NaN best_loss"
-    if stop == "patience" and since != run.patience:
-        return (
-            f"stopped by patience after {since} iterates without improvement; this "
-            f"run's patience is {run.patience}"
-        )
-    if stop != "patience" and run.patience is not None and since >= run.patience:
-        return (
-            f"has {since} iterates without improvement and stop_reason {stop!r}; "
-            f"with patience {run.patience} the run stops there"
-        )
-    return None
-
-
-def _values_problem(arrays, meta, run: _Run) -> str | None:
-    """What is wrong with a record's arrays (of the shapes and dtypes the run writes)
-    for its metadata `meta` and `run`, or `None`: the history as the loop writes it
-    (only the last iterate can be rejected, and it is iff the run stopped there; an
-    accepted iterate has a successful design, finite loss, weights and gain; counts
-    within the sets; the best-so-far and the count since it as the loop keeps
-    them), and finite weights."""
-    rows, stop = meta["rows"], meta["stop_reason"]
-    accepted, ok = arrays["row_accepted"], arrays["row_ok"]
-    if not np.all(accepted[:-1]):
-        return "has a rejected iterate before the last (a run stops at the first)"
-    if (stop == "rejected") == bool(accepted[-1]):
-        was = "accepted" if accepted[-1] else "rejected"
-        return f"has stop_reason {stop!r}, but its last iterate was {was}"
-    if np.any(accepted & ~ok):
-        return "has an accepted iterate whose design failed"
-    problem = nonfinite(
-        {f"row_{k}": arrays[f"row_{k}"][accepted] for k in ("loss", "Q", "R", "K")},
-        ("row_loss", "row_Q", "row_R", "row_K"),
-    ) or nonfinite(arrays, [k for k in arrays if k[0] in "wb" and k[1:].isdigit()])
-    if problem is not None:
-        return problem
-    for k, most in (("n_failed", run.n_train), ("test_n_failed", run.n_test)):
-        counts = arrays[f"row_{k}"]
-        if np.any((counts < 0) | (counts > most)):
-            return f"has row_{k} outside 0 .. {most}: {counts.tolist()[:8]}"
-    if not run.with_test and not np.all(np.isnan(arrays["row_test_loss"])):
-        return "has held-out losses, but this run has no held-out set"
-    monitored = arrays["row_test_loss" if run.with_test else "row_loss"]
-    best, best_i = meta["best_loss"], meta["best_iteration"]
-    compared = rows - (stop == "rejected")  # the iterates compared with the best
-    if best == math.inf:  # never improved on the start
-        since = compared
-        if best_i != 0:
-            return f"has best_iteration {best_i} but no best loss"
-    else:
-        since = compared - 1 - best_i
-        if not (bool(accepted[best_i]) and monitored[best_i] == best):
-            return (
-                f"has best_loss {best!r}, but iterate {best_i}'s monitored loss is "
-                f"{float(monitored[best_i])!r}"
-            )
-    if meta["since_best"] != since:
-        return (
-            f"has since_best {meta['since_best']}; its history has {since} iterates "
-            f"after the best"
-        )
-    return None
-
-
-def _restore(checkpoint, saved, weights, opt_state, design, run: _Run):
-    """The loop's state from a record, once it is certain that it is this run's:
-    refused (`checkpoint.refused`) otherwise."""
-    arrays, meta = saved
-    w_arr, w_static = eqx.partition(weights, eqx.is_array)
-    problem = _meta_problem(meta, run)
-    if problem is None:
-        n = meta["rows"]
-        q, r = weights.matrices()
-        # The dtype of K1 as the design computes it: a trace, nothing runs.
-        k = eqx.filter_eval_shape(lambda w: design.from_weights(w)[0].gains[0], weights)
-        row = jax.ShapeDtypeStruct
-        spec = {
-            **tree_spec(w_arr, "w"),
-            **tree_spec(opt_state, "o"),
-            **tree_spec(w_arr, "b"),
-            "row_ok": row((n,), np.bool_),
-            "row_accepted": row((n,), np.bool_),
-            # A count over a batch (`jnp.sum`: JAX's default int), a Python int and
-            # Python floats, as `tune_qr` stacks them.
-            "row_n_failed": row((n,), jax.dtypes.canonicalize_dtype(np.int64)),
-            "row_test_n_failed": row((n,), np.asarray(0).dtype),
-            "row_loss": row((n,), np.asarray(0.0).dtype),
-            "row_test_loss": row((n,), np.asarray(0.0).dtype),
-            "row_Q": row((n, *q.shape), q.dtype),
-            "row_R": row((n, *r.shape), r.dtype),
-            "row_K": row((n, *k.shape), k.dtype),
-        }
-        problem = mismatch(arrays, spec) or _values_problem(arrays, meta, run)
-    if problem is not None:
-        raise checkpoint.refused("tune_qr", problem)
-    weights_now = eqx.combine(tree_from(arrays, "w", w_arr), w_static)
-    best_w = eqx.combine(tree_from(arrays, "b", w_arr), w_static)
-    opt_state = tree_from(arrays, "o", opt_state)
-    rows = [{k: arrays[f"row_{k}"][j] for k in _ROW_KEYS} for j in range(n)]
-    for r in rows:
-        r["loss"], r["test_loss"] = float(r["loss"]), float(r["test_loss"])
-        r["test_n_failed"] = int(r["test_n_failed"])
-    best = (meta["best_loss"], meta["best_iteration"], best_w)
-    return (weights_now, opt_state, best, meta["since_best"], meta["stop_reason"],
-            meta["next"], rows)  # fmt: skip

@@ -19,6 +19,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._custom_types import checked
 from ._linalg import cholesky
@@ -107,10 +109,12 @@ class DiagonalWeights(eqx.Module):
     weights to `jax.vmap` over has the same leading axes on both).
     """
 
-    log_q: jnp.ndarray
-    log_r: jnp.ndarray
+    log_q: Float[Array, "*batch n"]
+    log_r: Float[Array, "*batch m"]
 
-    def __init__(self, log_q, log_r):
+    def __init__(
+        self, log_q: Real[ArrayLike, "*batch n"], log_r: Real[ArrayLike, "*batch m"]
+    ):
         self.log_q = _float_param(log_q)
         self.log_r = _float_param(log_r)
         if (
@@ -124,7 +128,9 @@ class DiagonalWeights(eqx.Module):
             )
 
     @classmethod
-    def from_matrices(cls, Q, R) -> "DiagonalWeights":
+    def from_matrices(
+        cls, Q: Float[ArrayLike, "*batch n n"], R: Float[ArrayLike, "*batch m m"]
+    ) -> "DiagonalWeights":
         """The parameters of diagonal `Q` `(n, n)` and `R` `(m, m)`.
 
         **Raises:** `ValueError` if a matrix has non-zero off-diagonal entries or a
@@ -145,12 +151,16 @@ class DiagonalWeights(eqx.Module):
         )
 
     @classmethod
-    def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "DiagonalWeights":
+    def paper(
+        cls, n: int = 4, m: int = 2, dtype: DTypeLike | None = None
+    ) -> "DiagonalWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (docs/ERRATA.md, note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return cls(jnp.zeros(n, dtype), jnp.full(m, np.log(R_SCALE), dtype))
 
-    def matrices(self):
+    def matrices(
+        self,
+    ) -> tuple[Float[Array, "*batch n n"], Float[Array, "*batch m m"]]:
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
         return _diag_matrix(jnp.exp(self.log_q)), _diag_matrix(jnp.exp(self.log_r))
 
@@ -175,10 +185,14 @@ class CholeskyWeights(eqx.Module):
     the factors' diagonals; the upper triangles are unused.
     """
 
-    q_factor: jnp.ndarray
-    r_factor: jnp.ndarray
+    q_factor: Float[Array, "*batch n n"]
+    r_factor: Float[Array, "*batch m m"]
 
-    def __init__(self, q_factor, r_factor):
+    def __init__(
+        self,
+        q_factor: Real[ArrayLike, "*batch n n"],
+        r_factor: Real[ArrayLike, "*batch m m"],
+    ):
         self.q_factor = _float_param(_check_square("q_factor", q_factor))
         self.r_factor = _float_param(_check_square("r_factor", r_factor))
         if self.q_factor.shape[:-2] != self.r_factor.shape[:-2]:
@@ -188,7 +202,9 @@ class CholeskyWeights(eqx.Module):
             )
 
     @classmethod
-    def from_matrices(cls, Q, R) -> "CholeskyWeights":
+    def from_matrices(
+        cls, Q: Float[ArrayLike, "*batch n n"], R: Float[ArrayLike, "*batch m m"]
+    ) -> "CholeskyWeights":
         """The parameters of symmetric positive definite `Q` `(n, n)`, `R` `(m, m)`.
 
         **Raises:** `ValueError` if a matrix is not symmetric or not positive
@@ -208,7 +224,9 @@ class CholeskyWeights(eqx.Module):
         return cls(_unfactor(cholesky(q)), _unfactor(cholesky(r)))
 
     @classmethod
-    def paper(cls, n: int = 4, m: int = 2, dtype=None) -> "CholeskyWeights":
+    def paper(
+        cls, n: int = 4, m: int = 2, dtype: DTypeLike | None = None
+    ) -> "CholeskyWeights":
         """``Q = I_n``, ``R = 0.01 I_m`` (docs/ERRATA.md, note 5)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         return cls(
@@ -216,7 +234,9 @@ class CholeskyWeights(eqx.Module):
             jnp.diag(jnp.full(m, np.log(np.sqrt(R_SCALE)), dtype)),
         )
 
-    def matrices(self):
+    def matrices(
+        self,
+    ) -> tuple[Float[Array, "*batch n n"], Float[Array, "*batch m m"]]:
         """``(Q, R)``, shapes `(n, n)` and `(m, m)`."""
         lq, lr = _factor(self.q_factor), _factor(self.r_factor)
         return lq @ jnp.swapaxes(lq, -1, -2), lr @ jnp.swapaxes(lr, -1, -2)

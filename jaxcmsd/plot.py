@@ -9,7 +9,15 @@ figure without saving or closing it. Inputs are anything `numpy.asarray` accepts
 (NumPy or JAX arrays, lists).
 """
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
 import numpy as np
+from jaxtyping import ArrayLike, Real, Shaped
+
+if TYPE_CHECKING:  # matplotlib is optional, imported only when a function draws
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["identification_fit", "region_of_attraction", "trajectory", "tuning_history"]
 
@@ -73,15 +81,15 @@ def _draw_series(ax, t, y, label, batched: bool, step: bool):
 
 
 def trajectory(
-    ts,
-    states,
-    inputs=None,
+    ts: Real[ArrayLike, " T"],
+    states: Real[ArrayLike, "*batch T n"],
+    inputs: Real[ArrayLike, "*ibatch N m"] | None = None,
     *,
-    state_names=None,
-    input_names=None,
-    label=None,
-    axes=None,
-):
+    state_names: Sequence[str] | None = None,
+    input_names: Sequence[str] | None = None,
+    label: str | None = None,
+    axes: 'Axes | Sequence[Axes] | Shaped[np.ndarray, "..."] | None' = None,
+) -> "Figure":
     """States (and inputs) against time, one panel per state and per input.
 
     The states are drawn as lines, the inputs as zero-order-hold steps
@@ -162,8 +170,14 @@ def trajectory(
 
 
 def identification_fit(
-    ts, measured, one_step=None, free_run=None, *, state_names=None, axes=None
-):
+    ts: Real[ArrayLike, " T"],
+    measured: Real[ArrayLike, "T n"],
+    one_step: Real[ArrayLike, "T n"] | None = None,
+    free_run: Real[ArrayLike, "T n"] | None = None,
+    *,
+    state_names: Sequence[str] | None = None,
+    axes: 'Axes | Sequence[Axes] | Shaped[np.ndarray, "..."] | None' = None,
+) -> "Figure":
     """Measured states beside a model's one-step and free-run predictions, and the
     prediction errors.
 
@@ -267,17 +281,17 @@ _OTHER_COLOURS = (
 
 
 def region_of_attraction(
-    grid_x,
-    grid_y,
-    status,
+    grid_x: Real[ArrayLike, " nx"],
+    grid_y: Real[ArrayLike, " ny"],
+    status: Real[ArrayLike, " nx*ny"] | Real[ArrayLike, "nx ny"],
     *,
-    success=0,
-    names=None,
-    xlabel="x",
-    ylabel="y",
-    ax=None,
-    title=None,
-):
+    success: int = 0,
+    names: dict[int, str] | None = None,
+    xlabel: str = "x",
+    ylabel: str = "y",
+    ax: "Axes | None" = None,
+    title: str | None = None,
+) -> "Figure":
     """The status of runs started on a grid of initial conditions, as coloured cells.
 
     Cell ``(i, j)``, centred on ``(grid_x[i], grid_y[j])``, is coloured by
@@ -385,7 +399,7 @@ def region_of_attraction(
     return fig
 
 
-def tuning_history(history, *, ax=None):
+def tuning_history(history: Any, *, ax: "Axes | None" = None) -> "Figure":
     """The training and held-out objectives along a tuning run.
 
     Draws `history.loss` (the first line) and, unless it is all NaN,

@@ -16,7 +16,7 @@ import scipy.optimize
 from hypothesis import given, settings, strategies as hst
 
 import jaxcmsd as jc
-from jaxcmsd import _greybox
+from jaxcmsd._greybox import fit as gb_fit, parametrisation, problem, shooting
 from jaxcmsd.paper import THIRD_ORDER_STEP, paper_experiment
 from jaxcmsd.systems import Duffing
 
@@ -222,8 +222,16 @@ def test_coverage_of_the_nominal_intervals_by_monte_carlo():
     def one(k, clean, start):
         noisy = clean.states + 0.01 * jax.random.normal(k, clean.states.shape)
         data = jc.Dataset(noisy, clean.inputs, clean.dt)
-        return jc.fit_parameters(start, data, free=CMSD_FREE, positive=CMSD_FREE,
-                                 fit_x0=True, rtol=1e-7, atol=1e-9, integrator=step)
+        return jc.fit_parameters(
+            start,
+            data,
+            free=CMSD_FREE,
+            positive=CMSD_FREE,
+            fit_x0=True,
+            rtol=1e-7,
+            atol=1e-9,
+            integrator=step,
+        )
 
     # The experiment and the start are arguments, not constants closed over: XLA
     # would constant-fold through them, which makes the compile many times slower.
@@ -275,11 +283,11 @@ def test_multiple_shooting_fits_where_single_shooting_escapes(cmsd_data):
     single = _fit_cmsd(guess, cmsd_data)
     assert jc.status_name(single.status) == "escaped"
     assert _all_finite(single)
-    shot = _fit_cmsd(guess, cmsd_data, shooting=100)
+    shot = _fit_cmsd(guess, cmsd_data, shooting=jc.MultipleShooting(100))
     assert jc.status_name(shot.status) == "success" and bool(shot.polished)
     assert shot.method == "multiple shooting, then single shooting"
     assert _relative_error(shot.values, true, CMSD_FREE) <= 1e-6
-    raw = _fit_cmsd(guess, cmsd_data, shooting=100, polish=False)
+    raw = _fit_cmsd(guess, cmsd_data, shooting=jc.MultipleShooting(100, polish=False))
     assert raw.method == "multiple shooting" and not bool(raw.polished)
     assert _relative_error(raw.values, true, CMSD_FREE) <= 1e-6
 
@@ -287,28 +295,28 @@ def test_multiple_shooting_fits_where_single_shooting_escapes(cmsd_data):
 def test_shooting_jacobian_equals_dense_forward_mode(duffing_data):
     """The structured JVP of the shooting residual against plain `jacfwd`."""
     system = jc.replace_params(DUFFING, {"k": jnp.asarray(2.2)})
-    problem = _greybox._problem(
-        system, duffing_data, None, None, None, None, None, None
-    )
-    free, shapes, names, p0, kinds, los, his = _greybox._free_entries(
+    data = problem._problem(system, duffing_data, None, None, None, None, None, None)
+    free, shapes, names, p0, kinds, los, his = parametrisation._free_entries(
         system, DUFFING_FREE, (), None
     )
-    transform = _greybox._Transform(p0, kinds, jnp.asarray(los), jnp.asarray(his))
-    starts, _, nxt, length = _greybox._segments(problem.n_times, 40)
-    ctx = _greybox._ShootingContext(
+    transform = parametrisation._Transform(
+        p0, kinds, jnp.asarray(los), jnp.asarray(his)
+    )
+    starts, _, nxt, length = shooting._segments(data.n_times, 40)
+    ctx = shooting._ShootingContext(
         jc.systems.Duffing(*[jnp.asarray(v) for v in (1.0, 0.3, 2.2, 0.8)]),
-        problem, transform, jnp.asarray(starts), jnp.asarray(nxt),
-        _greybox._forward_mode(FIXED),
+        data, transform, jnp.asarray(starts), jnp.asarray(nxt),
+        gb_fit._forward_mode(FIXED),
     )  # fmt: skip
     static = (free, shapes, length)
     z = jnp.array([0.1, -0.2, 0.05, 0.3])
     s = duffing_data.states[starts] + 0.01
 
     def structured(z, s):
-        return _greybox._shoot(z, s, ctx, static=static)
+        return shooting._shoot(z, s, ctx, static=static)
 
     def dense(z, s):
-        return _greybox._shoot_primal(z, s, ctx, static)
+        return shooting._shoot_primal(z, s, ctx, static)
 
     a = jax.jacfwd(structured, argnums=(0, 1))(z, s)
     b = jax.jacfwd(dense, argnums=(0, 1))(z, s)
@@ -422,6 +430,68 @@ def test_optax_optimizer(duffing_data):
     assert jc.status_name(fit.status) == "success"
     assert fit.history[-1] < 1e-8 * fit.history[0]
     assert _relative_error(fit.values, DUFFING, DUFFING_FREE) <= 1e-4
+
+
+def test_an_optimistix_gauss_newton_solver_is_an_optimizer(duffing_data):
+    import optimistix as optx
+
+    guess = jc.replace_params(DUFFING, {"k": 2.2, "c": 0.33})
+    solver = optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    fit = _fit_duffing(guess, duffing_data, optimizer=solver)
+    assert jc.status_name(fit.status) == "success"
+    assert _relative_error(fit.values, DUFFING, DUFFING_FREE) <= 1e-6
+    with pytest.raises(ValueError, match="an optimistix solver has its own"):
+        _fit_duffing(guess, duffing_data, optimizer=solver, rtol=1e-6)
+    with pytest.raises(ValueError, match="the Gauss-Newton family"):
+        _fit_duffing(guess, duffing_data, optimizer=optx.BFGS(rtol=1e-6, atol=1e-8))
+
+
+def test_the_string_and_int_options_are_deprecated_and_fit_the_same(duffing_data):
+    """One release of grace for the old forms: each warns and gives exactly the fit
+    of the strategy object it stands for."""
+    guess = jc.replace_params(DUFFING, {"k": 2.2, "c": 0.33})
+    data = jc.Dataset(duffing_data.states[:121], duffing_data.inputs[:120], DT)
+    kw = dict(max_steps=8)
+    new = _fit_duffing(guess, data, shooting=jc.MultipleShooting(40, 50.0, False), **kw)
+    with pytest.warns(DeprecationWarning, match="MultipleShooting"):
+        old = _fit_duffing(
+            guess, data, shooting=40, continuity=50.0, polish=False, **kw
+        )
+    assert old.method == new.method == "multiple shooting"
+    np.testing.assert_array_equal(old.values, new.values)
+    np.testing.assert_array_equal(old.covariance, new.covariance)
+    plain = _fit_duffing(guess, data, **kw)
+    with pytest.warns(DeprecationWarning, match="levenberg_marquardt"):
+        named = _fit_duffing(guess, data, optimizer="levenberg_marquardt", **kw)
+    np.testing.assert_array_equal(named.values, plain.values)
+    with pytest.warns(DeprecationWarning):  # continuity without shooting: no effect
+        alone = _fit_duffing(guess, data, continuity=10.0, **kw)
+    np.testing.assert_array_equal(alone.values, plain.values)
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: jc.MultipleShooting(0), "segment_length must be >= 1, got 0"),
+        (lambda: jc.MultipleShooting(2.5), "segment_length must be an int"),
+        (lambda: jc.MultipleShooting(10, continuity=-1.0), "continuity must be"),
+        (lambda: jc.MultipleShooting(10, continuity=np.nan), "continuity must be"),
+        (lambda: jc.MultipleShooting(10, polish="yes"), "polish must be a bool"),
+    ],
+)
+def test_bad_shooting_options_are_clear_errors(make, match):
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_options_beside_a_shooting_object_are_refused(duffing_data):
+    with pytest.raises(ValueError, match="continuity belong to MultipleShooting"):
+        jc.fit_parameters(
+            DUFFING, duffing_data, free=("k",), shooting=jc.MultipleShooting(10),
+            continuity=5.0,
+        )  # fmt: skip
+    with pytest.raises(ValueError, match="shooting must be None"):
+        jc.fit_parameters(DUFFING, duffing_data, free=("k",), shooting="multiple")
 
 
 def test_float32_keeps_the_dtype(duffing_data):

@@ -17,8 +17,12 @@ CONFIG = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlin
 
 
 def _layers() -> list[list[str]]:
-    layers = next(c for c in CONFIG["contracts"] if c["id"] == "layers")["layers"]
-    return [[m.strip() for m in layer.replace("|", ":").split(":")] for layer in layers]
+    contract = next(c for c in CONFIG["contracts"] if c["id"] == "layers")
+    (container,) = contract["containers"]
+    return [
+        [f"{container}.{m.strip()}" for m in layer.replace("|", ":").split(":")]
+        for layer in contract["layers"]
+    ]
 
 
 def _module_name(path: pathlib.Path) -> str:
@@ -33,15 +37,46 @@ def _layer_of(module: str) -> int | None:
     return None
 
 
-def test_import_linter_contracts_pass():
+def _lint_imports(root: pathlib.Path) -> subprocess.CompletedProcess:
     exe = shutil.which("lint-imports", path=str(pathlib.Path(sys.executable).parent))
     assert exe, "lint-imports (import-linter) is not installed: pip install -e '.[dev]'"
-    out = subprocess.run(
-        [exe, "--config", str(ROOT / "pyproject.toml")],
-        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    return subprocess.run(
+        [exe, "--config", str(root / "pyproject.toml"), "--no-cache"],
+        cwd=root, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
+
+
+def test_import_linter_contracts_pass():
+    out = _lint_imports(ROOT)
     assert out.returncode == 0, out.stdout[-4000:] + out.stderr[-2000:]
     assert "0 broken" in out.stdout
+
+
+def _copy(tmp_path: pathlib.Path) -> pathlib.Path:
+    """The package, its configuration and the contract types, in `tmp_path`."""
+    ignore = shutil.ignore_patterns("__pycache__")
+    shutil.copytree(PACKAGE, tmp_path / "jaxcmsd", ignore=ignore)
+    shutil.copytree(ROOT / "tools", tmp_path / "tools", ignore=ignore)
+    shutil.copy(ROOT / "pyproject.toml", tmp_path)
+    return tmp_path
+
+
+def test_a_module_in_no_layer_breaks_the_contracts(tmp_path):
+    # The layers are exhaustive: a new module must be given its layer.
+    root = _copy(tmp_path)
+    (root / "jaxcmsd" / "_newcomer.py").write_text("X = 1\n")
+    out = _lint_imports(root)
+    assert out.returncode != 0 and "jaxcmsd._newcomer" in out.stdout, out.stdout
+
+
+def test_an_application_importing_a_private_module_breaks_the_contracts(tmp_path):
+    # By name: a private module added to the library is covered without an edit.
+    root = _copy(tmp_path)
+    with open(root / "jaxcmsd" / "paper" / "_constants.py", "a") as f:
+        f.write("\nfrom jaxcmsd._narx import model as _model  # noqa\n")
+    out = _lint_imports(root)
+    assert out.returncode != 0, out.stdout
+    assert "jaxcmsd.paper._constants -> jaxcmsd._narx.model" in out.stdout, out.stdout
 
 
 def test_every_module_is_in_a_layer():

@@ -73,7 +73,7 @@ def test_shipped_duffing_fitted_by_simulation_error(silverbox):
         measure=(0,),
         x0=jnp.array([y[part][0], 0.0]),
         fit_x0=True,
-        shooting=2000,
+        shooting=jc.MultipleShooting(2000),
         integrator=jc.Integrator.fixed_step(),
         max_steps=60,
     )

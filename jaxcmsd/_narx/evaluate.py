@@ -3,11 +3,11 @@
 `evaluate_model` does for state-space models."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .. import _status as st
-from .._custom_types import escape_radius_checked
+from .._custom_types import ScalarLike, escape_radius_checked
 from .._data import IODataset
 from .._metrics import fit_percent, mse, nrmse, r2, rmse, vaf
 from .model import NARXModel
@@ -23,15 +23,17 @@ class FitMetrics(eqx.Module):
     Build one with `FitMetrics.of(y, y_hat)`.
     """
 
-    mse: jax.Array
-    rmse: jax.Array
-    nrmse: jax.Array
-    r2: jax.Array
-    fit_percent: jax.Array
-    vaf: jax.Array
+    mse: Float[Array, "*q"]
+    rmse: Float[Array, "*q"]
+    nrmse: Float[Array, "*q"]
+    r2: Float[Array, "*q"]
+    fit_percent: Float[Array, "*q"]
+    vaf: Float[Array, "*q"]
 
     @classmethod
-    def of(cls, y, y_hat) -> "FitMetrics":
+    def of(
+        cls, y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    ) -> "FitMetrics":
         """The metrics of `y_hat` against `y`, both of shape `(N, q)` (or `(N,)`:
         then every field is a scalar). **Raises:** as `jaxcmsd.vaf`."""
         return cls(
@@ -62,8 +64,8 @@ class NARXFit(eqx.Module):
 
     one_step: FitMetrics
     free_run: FitMetrics
-    free_run_status: jax.Array
-    simulated: jax.Array
+    free_run_status: Int[Array, "*batch"]
+    simulated: Float[Array, "*batch N ny"]
     init: int = eqx.field(static=True)
 
 
@@ -72,7 +74,7 @@ def evaluate_narx(
     data: IODataset,
     init: int | None = None,
     *,
-    escape_radius=None,
+    escape_radius: ScalarLike | None = None,
 ) -> NARXFit:
     """Judge a NARX model on a record, one step ahead and in free run.
 

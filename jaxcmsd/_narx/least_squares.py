@@ -4,6 +4,7 @@ that the selection methods (FROLS, STLSQ) share.
 """
 
 import warnings
+from typing import Any
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -65,7 +66,11 @@ def _warn_if_undetermined(what, n_terms, n_equations, max_lag, rank=None):
 
 
 def fit_narx(
-    data: IODataset, structure: NARXStructure, *, method: str = "lstsq", **rls_kwargs
+    data: IODataset,
+    structure: NARXStructure,
+    *,
+    method: str = "lstsq",
+    **rls_kwargs: Any,
 ) -> NARXModel:
     """One-step (equation-error) least squares of a NARX structure on a record.
 

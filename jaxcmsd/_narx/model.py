@@ -11,15 +11,19 @@ A NARX model is also a state-space model in lagged (companion) form, with state
 import collections
 import itertools
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from .. import _status as st
 from .._custom_types import (
+    IntScalar,
+    ScalarLike,
     all_finite,
     check_fits,
     escape_radius_checked,
@@ -49,9 +53,11 @@ class NARXModel(eqx.Module):
     """
 
     structure: NARXStructure
-    theta: jax.Array
+    theta: Float[Array, "*batch n_terms n_outputs"]
 
-    def __init__(self, structure: NARXStructure, theta):
+    def __init__(
+        self, structure: NARXStructure, theta: Real[ArrayLike, "n_terms n_outputs"]
+    ):
         if not isinstance(structure, NARXStructure):
             raise ValueError(
                 f"structure must be a NARXStructure, got {type(structure).__name__}"
@@ -66,7 +72,13 @@ class NARXModel(eqx.Module):
             theta = all_finite(theta, "NARXModel: theta")
         self.structure, self.theta = structure, theta
 
-    def unstandardise(self, output_mean, output_std, input_mean, input_std):
+    def unstandardise(
+        self,
+        output_mean: ScalarLike | Real[ArrayLike, " n_outputs"],
+        output_std: ScalarLike | Real[ArrayLike, " n_outputs"],
+        input_mean: ScalarLike | Real[ArrayLike, " n_inputs"],
+        input_std: ScalarLike | Real[ArrayLike, " n_inputs"],
+    ) -> "NARXModel":
         """The same model on the raw signals, for a model fitted on standardised ones,
         ``(y - output_mean) / output_std`` and ``(u - input_mean) / input_std`` (per
         channel): each term's product of ``(z - mean) / std`` is expanded, so the
@@ -140,7 +152,13 @@ class NARXModel(eqx.Module):
             raw, jnp.asarray(np.stack([coeffs[t] for t in terms]), self.theta.dtype)
         )
 
-    def equations(self, output_names=None, input_names=None, *, precision=6) -> str:
+    def equations(
+        self,
+        output_names: Sequence[str] | None = None,
+        input_names: Sequence[str] | None = None,
+        *,
+        precision: int = 6,
+    ) -> str:
         """The identified model as text, one equation per output, every term in the
         structure's order: ``y[k] = 1.93 y[k-1] - 0.95 y[k-2] + ...``."""
         s = self.structure
@@ -158,7 +176,7 @@ class NARXModel(eqx.Module):
             lines.append(f"{y}[k] = " + " ".join(parts))
         return "\n".join(lines)
 
-    def predict(self, data: IODataset):
+    def predict(self, data: IODataset) -> Float[Array, "M n_outputs"]:
         """One-step-ahead prediction of ``y[k]``, ``k = max_lag .. N-1``, from the
         measured outputs and inputs; shape `(N - max_lag, n_outputs)`."""
         phi, _ = self.structure.regressors(data)
@@ -166,12 +184,12 @@ class NARXModel(eqx.Module):
 
     def simulate(
         self,
-        inputs,
-        initial_outputs,
+        inputs: Real[ArrayLike, "N n_inputs"],
+        initial_outputs: Real[ArrayLike, "N0 n_outputs"],
         *,
-        escape_radius=st.ESCAPE_RADIUS,
-        return_status=False,
-    ):
+        escape_radius: ScalarLike = st.ESCAPE_RADIUS,
+        return_status: bool = False,
+    ) -> Float[Array, "N n_outputs"] | tuple[Float[Array, "N n_outputs"], IntScalar]:
         """Free-run simulation: the outputs from the inputs alone, started from the
         given first outputs (`lax.scan`; differentiable in `theta`).
 
@@ -228,7 +246,9 @@ class NARXModel(eqx.Module):
             return outputs, code
         return st.raise_on_failure(outputs, code, "NARXModel.simulate")
 
-    def free_run(self, data: IODataset, init: int | None = None, **kwargs):
+    def free_run(
+        self, data: IODataset, init: int | None = None, **kwargs: Any
+    ) -> Float[Array, "N n_outputs"] | tuple[Float[Array, "N n_outputs"], IntScalar]:
         """`simulate` on a dataset's inputs from its first `init` measured outputs
         (default `max_lag`, at least 1); keyword arguments go to `simulate`."""
         init = max(self.structure.max_lag, 1) if init is None else int(init)
@@ -323,7 +343,12 @@ class NARXModel(eqx.Module):
         B[0] = B[0] + jnp.asarray(b0, dtype)
         return PolynomialModel(tuple(A), tuple(B))
 
-    def companion_state(self, outputs, inputs, k: int):
+    def companion_state(
+        self,
+        outputs: Real[ArrayLike, "No n_outputs"],
+        inputs: Real[ArrayLike, "Ni n_inputs"],
+        k: int,
+    ) -> Float[Array, " n"]:
         """The companion state ``X_k`` of `to_polynomial_model` from measured data
         (``y[k-na..k-1]`` and ``u[k-nb..k-1]``); needs ``max_lag <= k``."""
         s = self.structure

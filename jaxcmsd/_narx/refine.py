@@ -14,12 +14,14 @@ least-squares estimate (`refine_free_run`).
 """
 
 import functools
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jaxtyping import Array, Float, Int
 
 from .. import _status as st
 from .._custom_types import check_fits, nonnegative_finite
@@ -53,10 +55,10 @@ class RefineResult(eqx.Module):
     """
 
     model: NARXModel
-    rmse: jax.Array
-    statuses: jax.Array
-    losses: jax.Array
-    steps: jax.Array
+    rmse: Float[Array, " k"]
+    statuses: Int[Array, " k"]
+    losses: Float[Array, " stages"]
+    steps: Int[Array, " stages"]
     stages: tuple[str, ...] = eqx.field(static=True)
     best: int = eqx.field(static=True)
     status: int = eqx.field(static=True)
@@ -313,8 +315,8 @@ def refine_free_run(
     init: int | None = None,
     optimizer: str = "levenberg_marquardt",
     segments: int | None = None,
-    windows=None,
-    max_steps=30,
+    windows: Sequence[int] | None = None,
+    max_steps: int | Sequence[int] = 30,
     rtol: float = 1e-8,
     atol: float = 1e-12,
     validation: IODataset | None = None,

@@ -18,10 +18,12 @@ indices in ``z`` (``()`` is the constant): terms nonlinear in the input are allo
 
 import itertools
 import math
+from collections.abc import Iterable, Sequence
 
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from .._custom_types import (
     check_fits,
@@ -190,7 +192,7 @@ class NARXStructure(eqx.Module):
         output_lags: int,
         input_lags: int,
         current_input: bool,
-        terms,
+        terms: Iterable[Iterable[int | np.integer]],
     ):
         self.n_outputs = _integer(n_outputs, "n_outputs", 1)
         self.n_inputs = _integer(n_inputs, "n_inputs", 1)
@@ -321,7 +323,11 @@ class NARXStructure(eqx.Module):
         """``max(na, nb)``: the first sample whose regressor the data fully give."""
         return max(self.output_lags, self.input_lags)
 
-    def variable_names(self, output_names=None, input_names=None) -> list[str]:
+    def variable_names(
+        self,
+        output_names: Sequence[str] | None = None,
+        input_names: Sequence[str] | None = None,
+    ) -> list[str]:
         """Names of the regressor variables, ``y[k-1]``, ``u[k]`` (``y2[k-1]`` for
         several outputs, or the given channel names)."""
         ys = _channel_names(output_names, self.n_outputs, "y")
@@ -333,7 +339,11 @@ class NARXStructure(eqx.Module):
             for i in range(first, self.input_lags + 1)
         ]
 
-    def term_names(self, output_names=None, input_names=None) -> list[str]:
+    def term_names(
+        self,
+        output_names: Sequence[str] | None = None,
+        input_names: Sequence[str] | None = None,
+    ) -> list[str]:
         """A name per term: ``"1"``, ``"y[k-1]"``, ``"y[k-1]^2 u[k]"``."""
         names = self.variable_names(output_names, input_names)
         out = []
@@ -348,7 +358,7 @@ class NARXStructure(eqx.Module):
             out.append(" ".join(parts))
         return out
 
-    def select(self, indices) -> "NARXStructure":
+    def select(self, indices: Sequence[int] | Int[ArrayLike, "..."]) -> "NARXStructure":
         """The structure with only the terms at `indices` (in that order)."""
         indices = [
             _integer(i, "select: an index", 0) for i in np.asarray(indices).reshape(-1)
@@ -380,7 +390,9 @@ class NARXStructure(eqx.Module):
             index[i, : len(t)] = t
         return index
 
-    def phi(self, z):
+    def phi(
+        self, z: Float[ArrayLike, "*batch n_variables"]
+    ) -> Float[Array, "*batch n_terms"]:
         """The terms ``phi(z)`` of regressor variables `z` `(..., n_variables)`;
         shape `(..., n_terms)`."""
         z = jnp.asarray(z)
@@ -424,12 +436,16 @@ class NARXStructure(eqx.Module):
         )
         return outputs, inputs
 
-    def variables(self, outputs, inputs):
+    def variables(
+        self, outputs: Float[ArrayLike, "N ny"], inputs: Float[ArrayLike, "N nu"]
+    ) -> Float[Array, "M n_variables"]:
         """``z_k`` for ``k = max_lag .. N-1``, shape `(N - max_lag, n_variables)`."""
         outputs, inputs = self._check_data(outputs, inputs, "variables")
         return _variables(self, outputs, inputs)
 
-    def regressors(self, data: IODataset):
+    def regressors(
+        self, data: IODataset
+    ) -> tuple[Float[Array, "M n_terms"], Float[Array, "M ny"]]:
         """Regressors and targets of a dataset: ``phi(z_k)`` and ``y[k]`` for
         ``k = max_lag .. N-1``.
 

@@ -20,6 +20,7 @@ paper's CMSD or any shipped system (``--system``):
 import argparse
 import os
 import sys
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -93,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; returns the exit code: 0, 2 for a user error (one line on
     stderr: a bad value, a missing, malformed or too large file, an output that is an
     input or cannot be written, a size past the load limits) and 130 for Ctrl-C

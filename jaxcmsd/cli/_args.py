@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import equinox as eqx
@@ -308,7 +309,7 @@ def ctrl_c():
 
 
 @contextlib.contextmanager
-def one_line_warnings(prog: str):
+def one_line_warnings(prog: str) -> Iterator[None]:
     """Within the block, every warning is one line on stderr, ``PROG: warning: ...``,
     as the command line's errors are (Python's own format adds a second line, the
     source line that warned, which means nothing to a user of the command)."""

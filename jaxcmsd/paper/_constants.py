@@ -9,6 +9,7 @@ each stated once here and used by every study.
 
 import diffrax
 import numpy as np
+from jaxtyping import Float
 
 import jaxcmsd as jc
 
@@ -176,7 +177,11 @@ K2 = np.array(
 A2_COLUMNS = (0, 1, 2, 3, 8)
 
 
-def table3_matrices(k: int = 3000):
+def table3_matrices(
+    k: int = 3000,
+) -> tuple[
+    Float[np.ndarray, "4 4"], Float[np.ndarray, "4 16"], Float[np.ndarray, "4 2"]
+]:
     """A1 `(4, 4)`, A2 `(4, 16)` and B0 `(4, 2)` assembled from Table III at
     iteration `k` (one of 1000, 2500, 3000); a_{3,9} is taken as 0, as printed. B1
     cannot be assembled (see `TABLE3_B1_AS_PRINTED`)."""

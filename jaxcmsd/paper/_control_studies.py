@@ -9,6 +9,8 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+from jaxtyping import Array, ArrayLike, Complex, Float, Int, Real
 
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
@@ -63,7 +65,7 @@ class MultisineModels:
 
 
 def multisine_models(
-    n_samples: int, dtype, convention: str = CONTROL_CONVENTION
+    n_samples: int, dtype: DTypeLike, convention: str = CONTROL_CONVENTION
 ) -> MultisineModels:
     """The paper's structure (eq. (22)) and the degree-3 structure (unique monomials
     with B1, whose A3 holds the cubic springs), both identified on one persistently
@@ -91,9 +93,9 @@ class B0Summary:
     """A model's ``B0`` `(4, 2)`, its condition number and the ratio of its columns
     (row by row: ``b0_r2 / b0_r1``)."""
 
-    b0: np.ndarray
+    b0: Float[np.ndarray, "n m"]
     condition_number: float
-    column_ratio: np.ndarray
+    column_ratio: Float[np.ndarray, " n"]
 
     @classmethod
     def of(cls, model: jc.PolynomialModel) -> "B0Summary":
@@ -121,15 +123,15 @@ class K1Comparison:
     `from_multisine_paper_structure_model`, `from_degree3_model`: K1 on our models.
     """
 
-    q: np.ndarray
-    r: np.ndarray
-    paper: np.ndarray
-    from_table3_matrices: np.ndarray
+    q: Float[np.ndarray, "n n"]
+    r: Float[np.ndarray, "m m"]
+    paper: Float[np.ndarray, "m n"]
+    from_table3_matrices: Float[np.ndarray, "m n"]
     max_abs_error_vs_paper: float
-    closed_loop_eigenvalues_table3: np.ndarray
-    from_paper_experiment_model: np.ndarray
-    from_multisine_paper_structure_model: np.ndarray
-    from_degree3_model: np.ndarray
+    closed_loop_eigenvalues_table3: Complex[np.ndarray, " n"]
+    from_paper_experiment_model: Float[np.ndarray, "m n"]
+    from_multisine_paper_structure_model: Float[np.ndarray, "m n"]
+    from_degree3_model: Float[np.ndarray, "m n"]
 
     note: ClassVar[str] = (
         "K1 = dlqr(A1, B0, Q = I4, R = 0.01 I2) on Table III (k = 3000) "
@@ -175,8 +177,8 @@ class K2Comparison:
     experiment, and `paper_experiment_max_abs_entry` of the K2 it gives.
     """
 
-    paper: np.ndarray
-    ours_from_printed_k1: np.ndarray
+    paper: Float[np.ndarray, "m nn"]
+    ours_from_printed_k1: Float[np.ndarray, "m nn"]
     max_abs_difference: float
     range_of_b0_residual: float
     multisine_model: B0Summary
@@ -231,18 +233,18 @@ class Gains:
     on the degree-3 model; `k1` and `k2`, the comparisons the report prints.
     """
 
-    printed_k1: jax.Array
-    k2_ours: jax.Array
-    k2_experiment: jax.Array
-    paper_gains: tuple
-    k1_cubic: jax.Array
-    cubic_gains: tuple
+    printed_k1: Float[Array, "m n"]
+    k2_ours: Float[Array, "m nn"]
+    k2_experiment: Float[Array, "m nn"]
+    paper_gains: tuple[Float[Array, "m _"], ...]
+    k1_cubic: Float[Array, "m n"]
+    cubic_gains: tuple[Float[Array, "m _"], ...]
     k1: K1Comparison
     k2: K2Comparison
 
 
 def gains(
-    experiment_model: jc.PolynomialModel, models: MultisineModels, dtype
+    experiment_model: jc.PolynomialModel, models: MultisineModels, dtype: DTypeLike
 ) -> Gains:
     """K1 from the printed Table III matrices and from our models; K2 and K3 by the
     corrected eq. (20).
@@ -297,7 +299,9 @@ def gains(
     )
 
 
-def designs_for(g: Gains, u_max=None) -> dict:
+def designs_for(
+    g: Gains, u_max: Real[ArrayLike, ""] | Real[ArrayLike, " m"] | None = None
+) -> dict[str, jc.LinearController | jc.PolynomialController]:
     """The controllers compared in the report (design name -> controller)."""
     printed_k1 = g.printed_k1
     return {
@@ -401,7 +405,11 @@ class PaperLoop:
         }
 
 
-def paper_loop(designs: dict, n_steps: int, dtype) -> PaperLoop:
+def paper_loop(
+    designs: dict[str, jc.LinearController | jc.PolynomialController],
+    n_steps: int,
+    dtype: DTypeLike,
+) -> PaperLoop:
     """Each design (name -> controller) on the true plant from the paper's X0."""
     params = CMSDParams.paper(CONTROL_CONVENTION)
     x0 = jnp.asarray(PAPER_X0, dtype)
@@ -452,11 +460,11 @@ class RegionOfAttractionStudy:
     """
 
     convention: str
-    grid: np.ndarray
+    grid: Float[np.ndarray, " G"]
     extent: float
     horizon_s: float
     rows: tuple[RegionOfAttractionRow, ...]
-    maps: dict[str, np.ndarray] = dataclasses.field(repr=False)
+    maps: dict[str, Int[np.ndarray, "G G"]] = dataclasses.field(repr=False)
 
     converged: ClassVar[str] = "max |x_i| <= 1e-3 at the end of the horizon"
     integrator: ClassVar[str] = "diffrax Bosh3, one fixed step per sample (Te = 0.01 s)"
@@ -494,14 +502,18 @@ class RegionOfAttractionStudy:
         }
 
 
-def status_counts(status) -> dict:
+def status_counts(status: Int[ArrayLike, "..."]) -> dict[str, int]:
     """Status name -> number of runs, for the statuses that occur."""
     s = np.asarray(status)
     return {str(jc.status_name(int(c))): int((s == c).sum()) for c in np.unique(s)}
 
 
 def region_of_attraction(
-    designs: dict, n_grid: int, extent: float, n_steps: int, dtype
+    designs: dict[str, jc.LinearController | jc.PolynomialController],
+    n_grid: int,
+    extent: float,
+    n_steps: int,
+    dtype: DTypeLike,
 ) -> RegionOfAttractionStudy:
     """Which initial displacements ``(x1, 0, x2, 0)`` on an `n_grid` x `n_grid` grid
     over ``[-extent, extent]^2`` each design brings to ``max |x| <= 1e-3`` after

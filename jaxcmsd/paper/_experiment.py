@@ -1,7 +1,11 @@
 """The paper's identification experiment (Section IV-A-3): the CMSD plant of Table I,
 the paper's input, from the paper's initial state."""
 
+from typing import Any
+
 import jax.numpy as jnp
+from jax.typing import DTypeLike
+from jaxtyping import ArrayLike, Float, PRNGKeyArray, Real
 
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
@@ -21,11 +25,11 @@ def paper_experiment(
     convention: str = "printed",
     n_samples: int = N_SAMPLES,
     dt: float = TE,
-    x0=PAPER_X0,
-    noise_std=0.0,
-    key=None,
-    dtype=None,
-    **simulate_kwargs,
+    x0: Float[ArrayLike, "4"] | tuple[float, ...] = PAPER_X0,
+    noise_std: Real[ArrayLike, ""] = 0.0,
+    key: PRNGKeyArray | None = None,
+    dtype: DTypeLike | None = None,
+    **simulate_kwargs: Any,
 ) -> jc.Dataset:
     """The paper's identification experiment (Section IV-A-3).
 

@@ -9,16 +9,22 @@ titles are added to what `jaxcmsd.plot` returns; each figure is written atomical
 """
 
 import math
+import os
 from pathlib import Path
 
 import jax
 import numpy as np
+from jaxtyping import ArrayLike, Int, Real
 
 import jaxcmsd as jc
 import jaxcmsd.plot as jplot
 from jaxcmsd.io import atomic_write
 
+from ._adaptive_study import AdaptiveStudy, OutputFeedbackStudy
 from ._constants import ADAPTIVE_T_CHANGE, TE
+from ._control_studies import PaperLoop, RegionOfAttractionStudy
+from ._studies import BeyondPaper, PaperIdentification
+from ._tuning_study import TuningComparison
 
 __all__ = [
     "FIGURES",
@@ -72,7 +78,9 @@ def _save(fig, path) -> Path:
         fig.clear()
 
 
-def plot_open_loop(datasets: dict, path) -> Path:
+def plot_open_loop(
+    datasets: dict[str, jc.Dataset], path: str | os.PathLike[str]
+) -> Path:
     """The open-loop states of one or more datasets (name -> `jaxcmsd.Dataset`)
     over time."""
     fig = _figure((8, 8))
@@ -92,7 +100,14 @@ def plot_open_loop(datasets: dict, path) -> Path:
     return _save(fig, path)
 
 
-def plot_identification(ts, real, models: dict, state: int, path, title: str) -> Path:
+def plot_identification(
+    ts: Real[ArrayLike, " T"],
+    real: Real[ArrayLike, "T n"],
+    models: dict[str, Real[ArrayLike, "T n"]],
+    state: int,
+    path: str | os.PathLike[str],
+    title: str,
+) -> Path:
     """Figures 2 and 3: one state of the real system beside the free run of each
     model (top) and the model's error (bottom), one column per model (name ->
     states `(T, 4)`)."""
@@ -120,7 +135,9 @@ def _transient(ax, ts):
     ax.set_xlim(0, min(10.0, float(ts[-1])))
 
 
-def plot_control_signals(ts, runs: dict, path) -> Path:
+def plot_control_signals(
+    ts: Real[ArrayLike, " T"], runs: dict[str, jc.Rollout], path: str | os.PathLike[str]
+) -> Path:
     """Figure 4: the control signals u1, u2 of closed loops (name ->
     `jaxcmsd.Rollout`), zero-order hold."""
     fig = _figure((8, 5.5))
@@ -140,7 +157,10 @@ def plot_control_signals(ts, runs: dict, path) -> Path:
 
 
 def plot_closed_loop_states(
-    ts, runs: dict, path, title="Figure 5: closed-loop x1, x2 on the true plant"
+    ts: Real[ArrayLike, " T"],
+    runs: dict[str, jc.Rollout],
+    path: str | os.PathLike[str],
+    title: str = "Figure 5: closed-loop x1, x2 on the true plant",
 ) -> Path:
     """Figure 5: closed-loop x1 and x2 (name -> `jaxcmsd.Rollout`); also the tuning
     figure."""
@@ -160,8 +180,13 @@ def plot_closed_loop_states(
     return _save(fig, path)
 
 
-def plot_region_of_attraction(grid, maps: dict, path, horizon_s: float,
-                              tol: float = 1e-3) -> Path:  # fmt: skip
+def plot_region_of_attraction(
+    grid: Real[ArrayLike, " G"],
+    maps: dict[str, Int[ArrayLike, "G G"]],
+    path: str | os.PathLike[str],
+    horizon_s: float,
+    tol: float = 1e-3,
+) -> Path:
     """The status of every initial displacement (x1, x2) per design (name -> status
     `(G, G)`, x1 along rows), converged in green."""
     k = len(maps)
@@ -211,7 +236,9 @@ def plot_adaptive(example: dict, path, dt: float, t_change: float) -> Path:
     return _save(fig, path)
 
 
-def plot_tuning_history(histories: dict, path) -> Path:
+def plot_tuning_history(
+    histories: dict[str, jc.TuningHistory], path: str | os.PathLike[str]
+) -> Path:
     """The objective along each tuning run (name -> `jaxcmsd.TuningHistory`):
     training and held-out values per iteration, from the paper's Q, R."""
     k = len(histories)
@@ -230,9 +257,17 @@ def plot_tuning_history(histories: dict, path) -> Path:
 
 
 def write_figures(
-    out, *, identifications, beyond, closed_loop, region, tuning, control_steps,
-    output_feedback, adaptive=None,
-) -> dict:
+    out: str | os.PathLike[str],
+    *,
+    identifications: dict[str, PaperIdentification],
+    beyond: BeyondPaper,
+    closed_loop: PaperLoop,
+    region: RegionOfAttractionStudy,
+    tuning: TuningComparison,
+    control_steps: int,
+    output_feedback: OutputFeedbackStudy,
+    adaptive: AdaptiveStudy | None = None,
+) -> dict[str, str]:
     """Every figure of a reproduction (`FIGURES`) into the folder `out`, from the
     studies' results; returns the part of `FIGURES` written: all of it, or all but
     the adaptive study's when `adaptive` is None (`reproduce` draws that one in the
@@ -298,7 +333,9 @@ def write_figures(
     return dict(FIGURES)
 
 
-def write_adaptive_figure(out, adaptive) -> dict:
+def write_adaptive_figure(
+    out: str | os.PathLike[str], adaptive: AdaptiveStudy
+) -> dict[str, str]:
     """The adaptive study's figure (`FIGURES["adaptive"]`) into the folder `out`;
     returns ``{"adaptive": file name}``."""
     plot_adaptive(

@@ -3,11 +3,13 @@ stage, turn their typed results into ``report.json``, and write the data, the fi
 ``report.json`` and ``report.md`` into one folder."""
 
 import dataclasses
+import os
 import platform
 import sys
 import threading
 import time
 from pathlib import Path
+from typing import TextIO
 
 import jax
 import jax.numpy as jnp
@@ -325,7 +327,35 @@ _ROA_DESIGNS = (
 def _identification_and_control(stages, config, n, dtype, out):
     """The first chain: the paper's identification, beyond it, and the control
     studies (they need its models and gains)."""
-    # 1. The paper's experiment and identification, in both mass conventions.
+    idents = _paper_identifications(stages, n, dtype, out)
+    beyond, noise = _beyond_the_paper(stages, config, n, dtype)
+    control = _control(stages, config, n, dtype, idents)
+    tuning = _tuning(stages, config, dtype, control["multisine_models"])
+    figures = stages.run(
+        "figures",
+        write_figures,
+        out,
+        identifications=idents,
+        beyond=beyond,
+        closed_loop=control["closed_loop"],
+        region=control["region_of_attraction"],
+        tuning=tuning,
+        control_steps=config.control_steps,
+        output_feedback=control["output_feedback"],
+    )
+    return dict(
+        figures=figures,
+        identifications=idents,
+        beyond_paper=beyond,
+        noise_study=noise,
+        **control,
+        tuning=tuning,
+    )
+
+
+def _paper_identifications(stages, n, dtype, out) -> dict:
+    """1. The paper's experiment and identification, in both mass conventions (each
+    experiment also written to `out`)."""
     idents = {}
     for convention in ("printed", "table3"):
         ident = stages.run(
@@ -345,9 +375,11 @@ def _identification_and_control(stages, config, n, dtype, out):
                 "params": _params_json(CMSDParams.paper(convention)),
             },
         )
+    return idents
 
-    # 2. Beyond the paper: persistently exciting input, degree-3 structure,
-    # noise.
+
+def _beyond_the_paper(stages, config, n, dtype) -> tuple:
+    """2. Beyond the paper: persistently exciting input, degree-3 structure, noise."""
     beyond = stages.run(
         "multisine identification, degree 3 vs paper structure",
         _studies.beyond_paper,
@@ -365,8 +397,13 @@ def _identification_and_control(stages, config, n, dtype, out):
         jax.random.key(config.seed + 1),
         n_realisations=config.n_realisations,
     )
+    return beyond, noise
 
-    # 3. Control: K1, K2, K3; the paper's loop; the region of attraction.
+
+def _control(stages, config, n, dtype, idents) -> dict:
+    """3. Control: K1, K2, K3; the paper's loop; the region of attraction; and 5a,
+    control from measurements: output feedback. Returns the results by their names
+    in `Reproduction`."""
     ms_models = stages.run(
         "multisine identification on the Table III plant: paper structure, degree 3",
         cs.multisine_models,
@@ -398,8 +435,6 @@ def _identification_and_control(stages, config, n, dtype, out):
         config.control_steps,
         dtype,
     )
-
-    # 5a. Control from measurements: output feedback.
     output_feedback = stages.run(
         f"output feedback: observer on x1, x2 vs the state "
         f"({config.output_feedback_grid}x{config.output_feedback_grid} grid x "
@@ -413,9 +448,19 @@ def _identification_and_control(stages, config, n, dtype, out):
         dtype,
         config.seed,
     )
+    return dict(
+        multisine_models=ms_models,
+        gains=gains,
+        closed_loop=closed_loop,
+        region_of_attraction=region,
+        output_feedback=output_feedback,
+    )
 
-    # 4. Tuning Q, R by gradient descent against the paper's weights.
-    tuning = stages.run(
+
+def _tuning(stages, config, dtype, ms_models):
+    """4. Tuning Q, R by gradient descent against the paper's weights, on the
+    paper's structure identified from a multisine."""
+    return stages.run(
         f"tuning Q, R by Adam on the true plant (3 objectives x "
         f"{config.tuning_seeds} seeds, {config.tuning_train} training / "
         f"{config.tuning_test} validation + test states, "
@@ -429,30 +474,6 @@ def _identification_and_control(stages, config, n, dtype, out):
         learning_rate=config.tuning_learning_rate,
         dtype=dtype,
         seed=config.seed,
-    )
-    figures = stages.run(
-        "figures",
-        write_figures,
-        out,
-        identifications=idents,
-        beyond=beyond,
-        closed_loop=closed_loop,
-        region=region,
-        tuning=tuning,
-        control_steps=config.control_steps,
-        output_feedback=output_feedback,
-    )
-    return dict(
-        figures=figures,
-        identifications=idents,
-        beyond_paper=beyond,
-        noise_study=noise,
-        multisine_models=ms_models,
-        gains=gains,
-        closed_loop=closed_loop,
-        region_of_attraction=region,
-        output_feedback=output_feedback,
-        tuning=tuning,
     )
 
 
@@ -491,7 +512,9 @@ def _greybox_and_adaptive(stages, config, n, dtype, out):
 
 
 def reproduce(
-    out_dir, config: ReproduceConfig = ReproduceConfig(), stream=None
+    out_dir: str | os.PathLike[str],
+    config: ReproduceConfig = ReproduceConfig(),
+    stream: TextIO | None = None,
 ) -> Reproduction:
     """Run the pipeline and write its files into `out_dir`; return its results
     (`Reproduction.to_json()` is what ``report.json`` holds).

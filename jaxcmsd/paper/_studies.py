@@ -5,12 +5,15 @@ fields); `to_json()` gives its section of ``report.json``."""
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.typing import DTypeLike
+from jaxtyping import Float, PRNGKeyArray
 
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
@@ -138,13 +141,15 @@ class PaperIdentification:
     convention: str
     dataset: jc.Dataset
     model: jc.PolynomialModel
-    theta_at: np.ndarray
+    theta_at: Float[np.ndarray, "K p n"]
     checkpoints: tuple[int, ...]
     fit: jc.ModelFit
     diagnostics: jc.RegressorDiagnostics
 
 
-def identify_paper(convention: str, n_samples: int, dtype) -> PaperIdentification:
+def identify_paper(
+    convention: str, n_samples: int, dtype: DTypeLike
+) -> PaperIdentification:
     """The paper's experiment and structure, RLS with P0 = 1e6 I, theta0 = 0."""
     data = paper_experiment(convention=convention, n_samples=n_samples, dtype=dtype)
     structure = jc.Structure.paper()
@@ -371,7 +376,7 @@ class StructureComparison:
     rank: int
     condition: float
     validation: FitSummary
-    b0: np.ndarray
+    b0: Float[np.ndarray, "n m"]
     b0_relative_error: float
     model: jc.PolynomialModel = dataclasses.field(repr=False)
 
@@ -398,7 +403,7 @@ class BeyondPaper:
     excitation: Excitation
     degree3: StructureComparison
     paper_structure: StructureComparison
-    b0_exact_zoh: np.ndarray
+    b0_exact_zoh: Float[np.ndarray, "n m"]
     dataset: jc.Dataset = dataclasses.field(repr=False)
 
     def to_json(self) -> dict:
@@ -419,7 +424,9 @@ def _exact_b0(params: CMSDParams, dtype) -> np.ndarray:
     return np.asarray(jc.zoh_discretise(a, b, TE)[1])
 
 
-def beyond_paper(convention: str, n_samples: int, dtype, key) -> BeyondPaper:
+def beyond_paper(
+    convention: str, n_samples: int, dtype: DTypeLike, key: PRNGKeyArray
+) -> BeyondPaper:
     """Multisine identification, degree-3 unique-monomial structure with B1 against the
     paper's structure on the same data, judged on a fresh validation multisine."""
     params = CMSDParams.paper(convention)
@@ -537,11 +544,11 @@ class NoiseStudy:
 def noise_study(
     convention: str,
     n_samples: int,
-    dtype,
-    key,
+    dtype: DTypeLike,
+    key: PRNGKeyArray,
     *,
-    stds=(1e-4, 1e-3),
-    forgettings=(1.0, 0.999, 0.99),
+    stds: Sequence[float] = (1e-4, 1e-3),
+    forgettings: Sequence[float] = (1.0, 0.999, 0.99),
     n_realisations: int = 100,
 ) -> NoiseStudy:
     """Bias and spread of B0 (degree-3 structure) over seeded noise realisations,

@@ -16,12 +16,14 @@ The numbers are those of `jaxcmsd.paper`'s constants (`TUNING_U_MAX`, ...).
 """
 
 import dataclasses
+from collections.abc import Iterable
 from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.typing import DTypeLike
 
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
@@ -230,14 +232,14 @@ class TuningComparison:
 
 
 def tuning_comparison(
-    model,
+    model: jc.PolynomialModel,
     *,
     n_train: int,
     n_test: int,
     iterations: int,
     seeds: int,
     learning_rate: float,
-    dtype,
+    dtype: DTypeLike,
     seed: int = 0,
 ) -> TuningComparison:
     """Run the three comparisons on `model` (the paper's structure identified from a
@@ -304,7 +306,7 @@ def tuning_comparison(
     return TuningComparison(setup, tuple(objectives), histories, trajectories)
 
 
-def tuning_finding(objectives) -> str:
+def tuning_finding(objectives: Iterable[ObjectiveComparison]) -> str:
     """The account of the measured improvements (`ObjectiveComparison`s), in words."""
     by = {r.objective: r for r in objectives}
     q, s = by.get("quadratic"), by.get("settling")

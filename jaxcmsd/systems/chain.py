@@ -1,8 +1,12 @@
 """A chain of N masses joined by linear and cubic springs."""
 
+from collections.abc import Iterable
+
 import equinox as eqx
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float, Real
 
+from .._custom_types import ScalarLike
 from .._system import AbstractSystem
 
 
@@ -29,21 +33,21 @@ class MassSpringChain(AbstractSystem):
     indices of the forced masses (static tuple; default every mass).
     """
 
-    masses: jnp.ndarray
-    stiffness: jnp.ndarray
-    cubic: jnp.ndarray
-    damping: jnp.ndarray
+    masses: Float[Array, "*batch N"]
+    stiffness: Float[Array, "*batch N"]
+    cubic: Float[Array, "*batch N"]
+    damping: Float[Array, "*batch N"]
     n_masses: int = eqx.field(static=True)
     forced: tuple[int, ...] = eqx.field(static=True)
 
     def __init__(
         self,
         n_masses: int,
-        masses=1.0,
-        stiffness=1.0,
-        cubic=0.0,
-        damping=0.1,
-        forced=None,
+        masses: ScalarLike | Real[ArrayLike, " N"] = 1.0,
+        stiffness: ScalarLike | Real[ArrayLike, " N"] = 1.0,
+        cubic: ScalarLike | Real[ArrayLike, " N"] = 0.0,
+        damping: ScalarLike | Real[ArrayLike, " N"] = 0.1,
+        forced: Iterable[int] | None = None,
     ):
         if not isinstance(n_masses, int) or isinstance(n_masses, bool) or n_masses < 1:
             raise ValueError(f"n_masses must be a positive int, got {n_masses!r}")
@@ -83,14 +87,14 @@ class MassSpringChain(AbstractSystem):
         return len(self.forced)
 
     @property
-    def state_names(self):
+    def state_names(self) -> tuple[str, ...]:
         return tuple(f"{s}{j + 1}" for j in range(self.n_masses) for s in ("x", "v"))
 
     @property
-    def input_names(self):
+    def input_names(self) -> tuple[str, ...]:
         return tuple(f"u{j + 1}" for j in self.forced)
 
-    def check(self):
+    def check(self) -> "MassSpringChain":
         masses = eqx.error_if(
             self.masses,
             ~jnp.all(self.masses > 0),
@@ -98,7 +102,9 @@ class MassSpringChain(AbstractSystem):
         )
         return eqx.tree_at(lambda s: s.masses, super().check(), masses)
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         pos, vel = x[0::2], x[1::2]
         ext = pos - jnp.concatenate([jnp.zeros((1,), x.dtype), pos[:-1]])
         pull = self.stiffness * ext - self.cubic * ext**3

@@ -15,8 +15,9 @@ from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, DTypeLike, Float
 
-from .._custom_types import Input, ScalarLike, State
+from .._custom_types import ParamLike, ScalarLike, State, StateLike
 from .._system import AbstractSystem
 
 Convention = Literal["printed", "table3"]
@@ -44,14 +45,14 @@ class CMSDParams(AbstractSystem):
     spring coefficients (N/m^3).
     """
 
-    m1: ScalarLike = 1.0
-    m2: ScalarLike = 2.0
-    k1: ScalarLike = 0.4
-    k2: ScalarLike = 1.0
-    delta1: ScalarLike = 0.1
-    delta2: ScalarLike = 0.2
-    mu1: ScalarLike = 1.0 / 6.0
-    mu2: ScalarLike = 0.1
+    m1: ParamLike = 1.0
+    m2: ParamLike = 2.0
+    k1: ParamLike = 0.4
+    k2: ParamLike = 1.0
+    delta1: ParamLike = 0.1
+    delta2: ParamLike = 0.2
+    mu1: ParamLike = 1.0 / 6.0
+    mu2: ParamLike = 0.1
 
     n_states: ClassVar[int] = 4
     n_inputs: ClassVar[int] = 2
@@ -98,12 +99,16 @@ class CMSDParams(AbstractSystem):
             out[name] = value
         return CMSDParams(**out)
 
-    def vector_field(self, t, x: State, u: Input) -> State:
+    def vector_field(
+        self, t: ScalarLike, x: StateLike, u: Float[ArrayLike, "2"]
+    ) -> State:
         """Eq. (21) in first-order form (the plant is autonomous: `t` is unused)."""
         return cmsd_vector_field(self, x, u)
 
 
-def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
+def cmsd_vector_field(
+    params: CMSDParams, x: StateLike, u: Float[ArrayLike, "2"]
+) -> State:
     """Right-hand side of eq. (21) in first-order form, ``dX/dt = f(X, U)``.
 
     **Arguments:**
@@ -128,7 +133,9 @@ def cmsd_vector_field(params: CMSDParams, x: State, u: Input) -> State:
     return jnp.stack([x[1::2], accelerations], axis=-1).reshape(4)
 
 
-def linearised_plant(params: CMSDParams, dtype=None):
+def linearised_plant(
+    params: CMSDParams, dtype: DTypeLike | None = None
+) -> tuple[Float[Array, "4 4"], Float[Array, "4 2"]]:
     """The continuous-time linearisation of eq. (21) at the origin, in closed form.
 
     **Arguments:**

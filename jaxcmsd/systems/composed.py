@@ -8,8 +8,9 @@ disturbances is one `Disturbed` with a leading axis on its phases).
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, DTypeLike, Float, Int, PRNGKeyArray, Real
 
-from .._custom_types import is_concrete, positive_finite
+from .._custom_types import ParamLike, ScalarLike, is_concrete, positive_finite
 from .._system import AbstractSystem
 
 
@@ -29,11 +30,11 @@ class _Composed(AbstractSystem):
         return self._base.n_inputs
 
     @property
-    def state_names(self):
+    def state_names(self) -> tuple[str, ...]:
         return self._base.state_names
 
     @property
-    def input_names(self):
+    def input_names(self) -> tuple[str, ...]:
         return self._base.input_names
 
 
@@ -62,7 +63,7 @@ class Switched(_Composed):
 
     before: AbstractSystem
     after: AbstractSystem
-    t_switch: jax.Array | float
+    t_switch: ParamLike
 
     def __check_init__(self):
         for name in ("before", "after"):
@@ -79,7 +80,9 @@ class Switched(_Composed):
     def _base(self) -> AbstractSystem:
         return self.before
 
-    def on_interval(self, k, t0, dt):
+    def on_interval(
+        self, k: Int[ArrayLike, ""], t0: ScalarLike, dt: ScalarLike
+    ) -> AbstractSystem:
         before = self.before.on_interval(k, t0, dt)
         after = self.after.on_interval(k, t0, dt)
         early = t0 + 0.5 * dt < self.t_switch
@@ -93,11 +96,13 @@ class Switched(_Composed):
         inf = jnp.asarray(jnp.inf, jnp.result_type(t0, float))
         return Switched(before, after, jnp.where(early, inf, -inf))
 
-    def check(self):
+    def check(self) -> "Switched":
         """The switch with the checks of both systems (their `check()`)."""
         return Switched(self.before.check(), self.after.check(), self.t_switch)
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         early = jnp.asarray(t) < self.t_switch
         # Two systems of one kind that differ only in array values (one system with
         # parameters replaced, the usual case): the parameters are selected and the
@@ -166,20 +171,26 @@ class SinusoidalDisturbance(eqx.Module):
     Build a random one with `SinusoidalDisturbance.random(key, m, ...)`.
     """
 
-    amplitudes: jax.Array
-    frequencies: jax.Array
-    phases: jax.Array
+    amplitudes: Float[ArrayLike, "*#batch m F"]
+    frequencies: Float[ArrayLike, "*#batch F"]
+    phases: Float[ArrayLike, "*#batch m F"]
 
     @classmethod
-    def random(cls, key, n_inputs: int, *, rms=0.1, f_max=1.0, n_tones=8,
-               dtype=None) -> "SinusoidalDisturbance":  # fmt: skip
+    def random(
+        cls,
+        key: PRNGKeyArray,
+        n_inputs: int,
+        *,
+        rms: ScalarLike | Real[ArrayLike, " m"] = 0.1,
+        f_max: ScalarLike = 1.0,
+        n_tones: int = 8,
+        dtype: DTypeLike | None = None,
+    ) -> "SinusoidalDisturbance":
         """`n_tones` tones on ``(0, f_max]`` (equally spaced), random phases, each
         input of root-mean-square `rms` (a scalar or `(n_inputs,)`)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         freqs = f_max * jnp.arange(1, n_tones + 1, dtype=dtype) / n_tones
-        phases = jax.random.uniform(
-            key, (n_inputs, n_tones), dtype, 0.0, 2 * jnp.pi
-        )
+        phases = jax.random.uniform(key, (n_inputs, n_tones), dtype, 0.0, 2 * jnp.pi)
         rms = jnp.broadcast_to(jnp.asarray(rms, dtype), (n_inputs,))
         amps = jnp.broadcast_to((rms * jnp.sqrt(2.0 / n_tones))[:, None],
                                 (n_inputs, n_tones))  # fmt: skip
@@ -210,8 +221,8 @@ class SampledDisturbance(eqx.Module):
     samples.
     """
 
-    values: jax.Array = eqx.field(converter=jnp.asarray)  # NumPy too, under jit
-    dt: jax.Array | float
+    values: Float[Array, "*batch N m"] = eqx.field(converter=jnp.asarray)  # NumPy too
+    dt: ScalarLike
 
     def __check_init__(self):
         # A concrete sample time is checked now (a traced one by `on_interval`).
@@ -219,14 +230,21 @@ class SampledDisturbance(eqx.Module):
             positive_finite(self.dt, "SampledDisturbance: dt")
 
     @classmethod
-    def white(cls, key, n_samples: int, n_inputs: int, std, dt,
-              dtype=None) -> "SampledDisturbance":  # fmt: skip
+    def white(
+        cls,
+        key: PRNGKeyArray,
+        n_samples: int,
+        n_inputs: int,
+        std: ScalarLike | Real[ArrayLike, " m"],
+        dt: ScalarLike,
+        dtype: DTypeLike | None = None,
+    ) -> "SampledDisturbance":
         """Independent ``N(0, std^2)`` samples (`std` a scalar or `(n_inputs,)`)."""
         dtype = jnp.result_type(float) if dtype is None else dtype
         w = jax.random.normal(key, (n_samples, n_inputs), dtype)
         return cls(w * jnp.asarray(std, dtype), dt)
 
-    def held(self, k):
+    def held(self, k: Int[ArrayLike, ""]) -> Float[Array, " m"]:
         """``w_k`` (zero past the last sample)."""
         n = self.values.shape[-2]
         inside = (k >= 0) & (k < n)
@@ -236,7 +254,9 @@ class SampledDisturbance(eqx.Module):
         """The disturbance at time `t`: ``w_k`` for ``k = floor(t / dt)``."""
         return self.held(jnp.floor(jnp.asarray(t) / self.dt).astype(jnp.int32))
 
-    def on_interval(self, k, t0, dt):
+    def on_interval(
+        self, k: Int[ArrayLike, ""], t0: ScalarLike, dt: ScalarLike
+    ) -> "_Held":
         """The disturbance of interval `k`: ``w_k``, constant."""
         dt = jnp.asarray(dt)
         own = jnp.asarray(self.dt, dt.dtype)
@@ -249,7 +269,7 @@ class SampledDisturbance(eqx.Module):
 
 
 class _Held(eqx.Module):
-    value: jax.Array
+    value: Float[Array, " m"]
 
     def __call__(self, t):
         return self.value
@@ -288,7 +308,9 @@ class Disturbed(_Composed):
     def _base(self) -> AbstractSystem:
         return self.system
 
-    def on_interval(self, k, t0, dt):
+    def on_interval(
+        self, k: Int[ArrayLike, ""], t0: ScalarLike, dt: ScalarLike
+    ) -> "Disturbed":
         # A disturbance that changes on sample instants fixes its interval's value
         # (an `on_interval` of its own, as `SampledDisturbance`); others are
         # functions of time.
@@ -298,10 +320,12 @@ class Disturbed(_Composed):
             self.system.on_interval(k, t0, dt), d if held is None else held(k, t0, dt)
         )
 
-    def check(self):
+    def check(self) -> "Disturbed":
         """The disturbed system with its system's checks (`check()`)."""
         return Disturbed(self.system.check(), self.disturbance)
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+    ) -> Float[Array, " n"]:
         d = jnp.asarray(self.disturbance(t), x.dtype)
         return self.system.vector_field(t, x, u + d)

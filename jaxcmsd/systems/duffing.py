@@ -3,8 +3,9 @@
 from typing import ClassVar
 
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
-from .._custom_types import ScalarLike
+from .._custom_types import ParamLike, ScalarLike
 from .._system import AbstractSystem
 
 
@@ -24,19 +25,21 @@ class Duffing(AbstractSystem):
     (`jaxcmsd.parameter_identifiability` shows it).
     """
 
-    m: ScalarLike = 1.0
-    c: ScalarLike = 0.2
-    k: ScalarLike = 1.0
-    alpha: ScalarLike = 0.5
-    gain: ScalarLike = 1.0
-    offset: ScalarLike = 0.0
+    m: ParamLike = 1.0
+    c: ParamLike = 0.2
+    k: ParamLike = 1.0
+    alpha: ParamLike = 0.5
+    gain: ParamLike = 1.0
+    offset: ParamLike = 0.0
 
     n_states: ClassVar[int] = 2
     n_inputs: ClassVar[int] = 1
     state_names: ClassVar[tuple[str, ...]] = ("x", "v")
     input_names: ClassVar[tuple[str, ...]] = ("u",)
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, "2"], u: Float[ArrayLike, "1"]
+    ) -> Float[Array, "2"]:
         drive = self.gain * u[0] + self.offset
         force = drive - self.c * x[1] - self.k * x[0] - self.alpha * x[0] ** 3
         return jnp.stack([x[1], force / self.m])

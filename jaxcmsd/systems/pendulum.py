@@ -3,8 +3,9 @@
 from typing import ClassVar
 
 import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
 
-from .._custom_types import ScalarLike
+from .._custom_types import ParamLike, ScalarLike
 from .._system import AbstractSystem
 
 
@@ -24,17 +25,19 @@ class Pendulum(AbstractSystem):
     viscous damping.
     """
 
-    m: ScalarLike = 1.0
-    l: ScalarLike = 1.0  # noqa: E741 - the pendulum's length
-    g: ScalarLike = 9.81
-    b: ScalarLike = 0.5
+    m: ParamLike = 1.0
+    l: ParamLike = 1.0  # noqa: E741 - the pendulum's length
+    g: ParamLike = 9.81
+    b: ParamLike = 0.5
 
     n_states: ClassVar[int] = 2
     n_inputs: ClassVar[int] = 1
     state_names: ClassVar[tuple[str, ...]] = ("theta", "omega")
     input_names: ClassVar[tuple[str, ...]] = ("tau",)
 
-    def vector_field(self, t, x, u):
+    def vector_field(
+        self, t: ScalarLike, x: Float[ArrayLike, "2"], u: Float[ArrayLike, "1"]
+    ) -> Float[Array, "2"]:
         inertia = self.m * self.l**2
         torque = u[0] - self.b * x[1] - self.m * self.g * self.l * jnp.sin(x[0])
         return jnp.stack([x[1], torque / inertia])

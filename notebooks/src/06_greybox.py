@@ -187,8 +187,7 @@ shot = jc.fit_parameters(
     clean,
     free=FIELDS,
     positive=FIELDS,
-    shooting=100,
-    polish=False,
+    shooting=jc.MultipleShooting(100, polish=False),
     integrator=FIXED,
 )
 print(f"fit: {time.perf_counter() - t0:.1f} s (compile included), {shot.method}")
@@ -293,10 +292,9 @@ if silverbox is not None:
         measure=(0,),
         x0=jnp.array([y_sb[begin], 0.0]),
         fit_x0=True,
-        shooting=2000,
+        shooting=jc.MultipleShooting(2000, polish=False),
         integrator=FIXED,
         max_steps=60,
-        polish=False,
     )
     print(f"fit: {time.perf_counter() - t0:.1f} s (compile included), {sb_fit.method}")
     print("status:", jc.status_name(sb_fit.status))
