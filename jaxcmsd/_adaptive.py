@@ -82,11 +82,11 @@ def _stein(ac, w, doublings: int):
 
 
 def newton_dare(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"],
-    K: Float[ArrayLike, "m n"],
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"],
+    K: Real[ArrayLike, "m n"],
     steps: int | np.integer = 1,
     doublings: int | np.integer = 12,
 ) -> tuple[Float[Array, "m n"], Float[Array, "n n"], Bool[Array, ""], Bool[Array, ""]]:
@@ -271,12 +271,12 @@ class AdaptiveLQR(AbstractDynamicController):
     """
 
     # p = n + m regressors: a symbolic "n+m" cannot come first, before n, m are bound.
-    theta0: Float[ArrayLike, "p n"]
-    gain0: Float[ArrayLike, "m n"]
-    Q: Float[ArrayLike, "n n"]
-    R: Float[ArrayLike, "m m"]
+    theta0: Real[ArrayLike, "p n"]
+    gain0: Real[ArrayLike, "m n"]
+    Q: Real[ArrayLike, "n n"]
+    R: Real[ArrayLike, "m m"]
     forgetting: ScalarLike = 1.0
-    p0: ScalarLike | Float[ArrayLike, "p p"] = 1.0
+    p0: ScalarLike | Real[ArrayLike, "p p"] = 1.0
     dither: ScalarLike | Real[ArrayLike, " m"] = 0.0
     key: PRNGKeyArray | None = None
     min_excitation: ScalarLike = 0.0
@@ -334,11 +334,11 @@ class AdaptiveLQR(AbstractDynamicController):
     @classmethod
     def from_model(
         cls,
-        A: Float[ArrayLike, "n n"],
-        B: Float[ArrayLike, "n m"],
-        gain0: Float[ArrayLike, "m n"],
-        Q: Float[ArrayLike, "n n"],
-        R: Float[ArrayLike, "m m"],
+        A: Real[ArrayLike, "n n"],
+        B: Real[ArrayLike, "n m"],
+        gain0: Real[ArrayLike, "m n"],
+        Q: Real[ArrayLike, "n n"],
+        R: Real[ArrayLike, "m m"],
         **kwargs: Any,
     ) -> "AdaptiveLQR":
         """From a prior linear model ``x+ = A x + B u``."""
@@ -420,7 +420,7 @@ class AdaptiveLQR(AbstractDynamicController):
         )
 
     def step(
-        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: AdaptiveState
+        self, k: Int[ArrayLike, ""], x: Real[ArrayLike, " n"], state: AdaptiveState
     ) -> tuple[Float[Array, " m"], AdaptiveState, Float[Array, "m n"]]:
         dtype = x.dtype
         # 1. The sample (psi_{k-1}, x_k), unless it is the first or the monitor

@@ -21,7 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from . import _status as st
 from ._custom_types import ScalarLike, escape_radius_checked
@@ -67,7 +67,7 @@ class PolynomialClosedLoop(eqx.Module):
 
     @classmethod
     def from_design(
-        cls, model: PolynomialModel, gains: Sequence[Float[ArrayLike, "m _"]]
+        cls, model: PolynomialModel, gains: Sequence[Real[ArrayLike, "m _"]]
     ) -> "PolynomialClosedLoop":
         """From a [`jaxcmsd.PolynomialModel`][] and gains ``(K_1, ..., K_r)``."""
         coeffs = closed_loop_coefficients(model, gains)
@@ -108,7 +108,7 @@ class PolynomialClosedLoop(eqx.Module):
         )
 
     def step(
-        self, x: Float[ArrayLike, "n ..."]
+        self, x: Real[ArrayLike, "n ..."]
     ) -> tuple[Float[Array, "n ..."], Float[Array, "m ..."]]:
         """One closed-loop step: ``(X+, U)`` for `x` of shape `(n,)` (or `(n, B)`,
         state-major)."""
@@ -124,11 +124,11 @@ class PolynomialClosedLoop(eqx.Module):
 
     def rollout_batch(
         self,
-        x0s: Float[ArrayLike, "B n"],
+        x0s: Real[ArrayLike, "B n"],
         n_steps: int,
         *,
-        Q: Float[ArrayLike, "n n"] | None = None,
-        R: Float[ArrayLike, "m m"] | None = None,
+        Q: Real[ArrayLike, "n n"] | None = None,
+        R: Real[ArrayLike, "m m"] | None = None,
         tol: float = 1e-3,
         escape_radius: ScalarLike = st.ESCAPE_RADIUS,
         chunk_size: int = 4096,

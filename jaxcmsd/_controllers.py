@@ -58,7 +58,7 @@ class LinearController(eqx.Module):
 
     def __init__(
         self,
-        K: Float[ArrayLike, "m n"],
+        K: Real[ArrayLike, "m n"],
         u_max: ScalarLike | Real[ArrayLike, " m"] | None = None,
     ):
         self.K = jnp.asarray(K)
@@ -66,7 +66,7 @@ class LinearController(eqx.Module):
             raise ValueError(f"K must have shape (m, n), got {self.K.shape}")
         self.u_max = check_u_max(u_max, self.K.shape[0])
 
-    def __call__(self, x: Float[ArrayLike, " n"]) -> Float[Array, " m"]:
+    def __call__(self, x: Real[ArrayLike, " n"]) -> Float[Array, " m"]:
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
         return _saturate(-self.K @ x, self.u_max)
 
@@ -89,7 +89,7 @@ class PolynomialController(eqx.Module):
 
     def __init__(
         self,
-        gains: Sequence[Float[ArrayLike, "m _"]],
+        gains: Sequence[Real[ArrayLike, "m _"]],
         u_max: ScalarLike | Real[ArrayLike, " m"] | None = None,
         status: Int[ArrayLike, ""] | None = None,
     ):
@@ -104,7 +104,7 @@ class PolynomialController(eqx.Module):
         self.u_max = check_u_max(u_max, m)
         self.status = None if status is None else jnp.asarray(status, jnp.int32)
 
-    def __call__(self, x: Float[ArrayLike, " n"]) -> Float[Array, " m"]:
+    def __call__(self, x: Real[ArrayLike, " n"]) -> Float[Array, " m"]:
         """The input for state `x` `(n,)`; returns shape `(m,)`."""
         u = -sum(k @ kron_power(x, j) for j, k in enumerate(self.gains, start=1))
         return _saturate(u, self.u_max)
@@ -165,7 +165,7 @@ class AbstractDynamicController(eqx.Module):
 
     @abc.abstractmethod
     def step(
-        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: PyTree
+        self, k: Int[ArrayLike, ""], x: Real[ArrayLike, " n"], state: PyTree
     ) -> tuple[Float[Array, " m"], PyTree, PyTree]:
         """``(u_k, state_{k+1}, record_k)`` at sample `k` for true state `x`."""
 

@@ -59,7 +59,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, ArrayLike, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float, Real
 
 from ._linalg import (
     cho_solve,
@@ -371,11 +371,11 @@ def _solve_dare(a, b, q, r, s, max_steps, throw, name):
 
 
 def solve_dare(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"],
-    S: Float[ArrayLike, "n m"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"],
+    S: Real[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,

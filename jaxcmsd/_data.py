@@ -180,8 +180,8 @@ def add_measurement_noise(
 
 def run_experiment(
     params: AbstractSystem,
-    x0: Float[ArrayLike, " n"],
-    u: Float[ArrayLike, "N m"],
+    x0: Real[ArrayLike, " n"],
+    u: Real[ArrayLike, "N m"],
     dt: ScalarLike,
     *,
     noise_std: ScalarLike | Real[ArrayLike, " n"] = 0.0,

@@ -71,7 +71,7 @@ class LQRDesign(eqx.Module):
         self.u_max = check_u_max(u_max, model.m)
 
     def gains(
-        self, Q: Float[ArrayLike, "n n"], R: Float[ArrayLike, "m m"]
+        self, Q: Real[ArrayLike, "n n"], R: Real[ArrayLike, "m m"]
     ) -> tuple[tuple[Float[Array, "m _"], ...], Bool[Array, ""]]:
         """``((K_1, ..., K_r), ok)``: the gains (``K_j`` of shape `(m, n^j)`) for
         weights `Q` `(n, n)` and `R` `(m, m)`, and whether the design succeeded:
@@ -82,7 +82,7 @@ class LQRDesign(eqx.Module):
         return _design_gains(self, Q, R)
 
     def __call__(
-        self, Q: Float[ArrayLike, "n n"], R: Float[ArrayLike, "m m"]
+        self, Q: Real[ArrayLike, "n n"], R: Real[ArrayLike, "m m"]
     ) -> PolynomialController:
         """The controller ``U = sat(-sum_j K_j X^[j])`` for `Q` `(n, n)`, `R`
         `(m, m)`; where the DARE has no solution its `status` is `DESIGN_FAILED`

@@ -27,7 +27,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, ArrayLike, Bool, Complex, Float
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Real
 
 from ._custom_types import ScalarLike, is_concrete
 from ._dare import DEFAULT_MAX_STEPS, should_throw
@@ -60,11 +60,11 @@ def _square(a, fn, name="A"):
 
 
 def dlqe(
-    A: Float[ArrayLike, "n n"],
-    G: Float[ArrayLike, "n p"] | Float[ArrayLike, " n"],
-    C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
-    QN: Float[ArrayLike, "p p"] | ScalarLike,
-    RN: Float[ArrayLike, "q q"] | ScalarLike,
+    A: Real[ArrayLike, "n n"],
+    G: Real[ArrayLike, "n p"] | Real[ArrayLike, " n"],
+    C: Real[ArrayLike, "q n"] | Real[ArrayLike, " n"],
+    QN: Real[ArrayLike, "p p"] | ScalarLike,
+    RN: Real[ArrayLike, "q q"] | ScalarLike,
     *,
     throw: bool | None = None,
     return_status: bool = False,
@@ -176,7 +176,7 @@ def _noise_code(qn, rn):
 
 
 def ctrb(
-    A: Float[ArrayLike, "n n"], B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"]
+    A: Real[ArrayLike, "n n"], B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"]
 ) -> Float[Array, "n nm"]:
     """The controllability matrix ``[B, A B, ..., A^(n-1) B]`` `(n, n m)` of `A`
     `(n, n)` and `B` `(n, m)`, as python-control's `ctrb`.
@@ -206,7 +206,7 @@ def ctrb(
 
 
 def obsv(
-    A: Float[ArrayLike, "n n"], C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"]
+    A: Real[ArrayLike, "n n"], C: Real[ArrayLike, "q n"] | Real[ArrayLike, " n"]
 ) -> Float[Array, "nq n"]:
     """The observability matrix ``[C; C A; ...; C A^(n-1)]`` `(n q, n)` of `A`
     `(n, n)` and `C` `(q, n)`, as python-control's `obsv`: the transpose of
@@ -241,8 +241,8 @@ def _rank(m, tol):
 
 
 def is_controllable(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"],
     tol: float | None = None,
 ) -> bool:
     """Whether ``rank ctrb(A, B) = n`` (singular values above `tol`, default
@@ -267,8 +267,8 @@ def is_controllable(
 
 
 def is_observable(
-    A: Float[ArrayLike, "n n"],
-    C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
+    A: Real[ArrayLike, "n n"],
+    C: Real[ArrayLike, "q n"] | Real[ArrayLike, " n"],
     tol: float | None = None,
 ) -> bool:
     """Whether ``rank obsv(A, C) = n`` (as `is_controllable`). Eager.
@@ -399,11 +399,11 @@ def _finish(fn, x, k, ok, throw, return_status):
 
 
 def care(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"] | ScalarLike,
-    S: Float[ArrayLike, "n m"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"] | ScalarLike,
+    S: Real[ArrayLike, "n m"] | None = None,
     *,
     iterations: int = 60,
     throw: bool | None = None,
@@ -439,11 +439,11 @@ def care(
 
 
 def lqr(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"] | ScalarLike,
-    N: Float[ArrayLike, "n m"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"] | ScalarLike,
+    N: Real[ArrayLike, "n m"] | None = None,
     *,
     iterations: int = 60,
     throw: bool | None = None,

@@ -33,7 +33,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from . import _status as st
 from ._custom_types import ScalarLike, all_finite, is_concrete, positive_finite
@@ -191,16 +191,16 @@ def _io(fn, x0, p0, inputs, outputs, n, m, q):
 
 
 def kalman_filter(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"],
-    C: Float[ArrayLike, "q n"],
-    QN: Float[ArrayLike, "n n"],
-    RN: Float[ArrayLike, "q q"] | ScalarLike,
-    outputs: Float[ArrayLike, "N q"] | Float[ArrayLike, " N"],
-    inputs: Float[ArrayLike, "N m"] | Float[ArrayLike, " N"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"],
+    C: Real[ArrayLike, "q n"],
+    QN: Real[ArrayLike, "n n"],
+    RN: Real[ArrayLike, "q q"] | ScalarLike,
+    outputs: Real[ArrayLike, "N q"] | Real[ArrayLike, " N"],
+    inputs: Real[ArrayLike, "N m"] | Real[ArrayLike, " N"] | None = None,
     *,
-    x0: Float[ArrayLike, " n"],
-    P0: Float[ArrayLike, "n n"],
+    x0: Real[ArrayLike, " n"],
+    P0: Real[ArrayLike, "n n"],
 ) -> KalmanResult:
     """The time-varying Kalman filter of ``x[k+1] = A x[k] + B u[k] + w[k]``,
     ``y[k] = C x[k] + v[k]`` (``cov w = QN`` on the state, ``cov v = RN``), from the
@@ -293,15 +293,15 @@ class _PlantStep(eqx.Module):
 
 def extended_kalman_filter(
     system: AbstractSystem,
-    outputs: Float[ArrayLike, "N q"] | Float[ArrayLike, " N"],
-    inputs: Float[ArrayLike, "N m"] | Float[ArrayLike, " N"],
+    outputs: Real[ArrayLike, "N q"] | Real[ArrayLike, " N"],
+    inputs: Real[ArrayLike, "N m"] | Real[ArrayLike, " N"],
     dt: ScalarLike,
     *,
     measure: Callable[[Float[Array, " n"]], Float[Array, " q"]],
-    QN: Float[ArrayLike, "n n"],
-    RN: Float[ArrayLike, "q q"] | ScalarLike,
-    x0: Float[ArrayLike, " n"],
-    P0: Float[ArrayLike, "n n"],
+    QN: Real[ArrayLike, "n n"],
+    RN: Real[ArrayLike, "q q"] | ScalarLike,
+    x0: Real[ArrayLike, " n"],
+    P0: Real[ArrayLike, "n n"],
     integrator: Integrator | None = None,
 ) -> KalmanResult:
     """The extended Kalman filter of `system` sampled every `dt` with its input held

@@ -34,7 +34,7 @@ from collections.abc import Sequence
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._custom_types import all_finite, check_fits
 from ._kron import kron_gain_lift
@@ -98,7 +98,7 @@ def _input_pinv(b0):
 
 def kronecker_gains(
     model: PolynomialModel,
-    K1: Float[ArrayLike, "m n"],
+    K1: Real[ArrayLike, "m n"],
     degree: int,
     *,
     throw: bool = True,
@@ -196,7 +196,7 @@ def _uncancelled(model: PolynomialModel, gains, p: int):
 
 
 def closed_loop_coefficients(
-    model: PolynomialModel, gains: Sequence[Float[ArrayLike, "m _"]]
+    model: PolynomialModel, gains: Sequence[Real[ArrayLike, "m _"]]
 ) -> tuple[Float[Array, "n _"], ...]:
     """The coefficients ``(C_1, ..., C_P)`` of the closed loop
     ``X+ = sum_p C_p X^[p]`` of eq. (13) under ``U = -sum_j K_j X^[j]``, for every

@@ -5,7 +5,7 @@ from collections.abc import Iterable
 
 import equinox as eqx
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from ._custom_types import ScalarLike
 from ._data import Dataset
@@ -20,8 +20,8 @@ def identify(
     structure: Structure,
     *,
     forgetting: ScalarLike = 1.0,
-    p0: ScalarLike | Float[ArrayLike, "n_params n_params"] = 1e6,
-    theta0: Float[ArrayLike, "n_params n"] | None = None,
+    p0: ScalarLike | Real[ArrayLike, "n_params n_params"] = 1e6,
+    theta0: Real[ArrayLike, "n_params n"] | None = None,
     checkpoints: Iterable[int | np.integer] = (),
     block_size: int | None = None,
     throw: bool = True,

@@ -14,12 +14,12 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from ._custom_types import check_fits
 
 
-def kron_power(x: Float[ArrayLike, "*batch n"], i: int) -> Float[Array, "*batch ni"]:
+def kron_power(x: Real[ArrayLike, "*batch n"], i: int) -> Float[Array, "*batch ni"]:
     """The Kronecker power ``X^[i]`` of eq. (4).
 
     **Arguments:**
@@ -44,7 +44,7 @@ def kron_power(x: Float[ArrayLike, "*batch n"], i: int) -> Float[Array, "*batch 
 
 
 def input_kron(
-    u: Float[ArrayLike, "*batch m"], x: Float[ArrayLike, "*batch n"], i: int
+    u: Real[ArrayLike, "*batch m"], x: Real[ArrayLike, "*batch n"], i: int
 ) -> Float[Array, "*batch mni"]:
     """``(I_m (x) X^[i]) U = U (x) X^[i]``, the factor that B_i multiplies in eq. (3).
 
@@ -58,7 +58,7 @@ def input_kron(
 
 
 def kron_gain_lift(
-    k: Float[ArrayLike, "m nj"], n: int, i: int
+    k: Real[ArrayLike, "m nj"], n: int, i: int
 ) -> Float[Array, "mni nij"]:
     """``K (x) I_{n^i}``: the matrix of the eq. (13) identity
     ``(I_m (x) X^[i]) K X^[j] = (K (x) I_{n^i}) X^[i+j]`` (docs/ERRATA.md, note 2).
@@ -162,7 +162,7 @@ def unique_to_kron(n: int, i: int) -> Float[np.ndarray, "ni c"]:
 
 
 def unique_monomials(
-    x: Float[ArrayLike, "*batch n"], i: int
+    x: Real[ArrayLike, "*batch n"], i: int
 ) -> Float[Array, "*batch c"]:
     """The distinct monomials of degree `i` of `x` (shape `(..., n)`), shape
     `(..., C(n+i-1, i))`, ordered as `monomials(n, i)`.

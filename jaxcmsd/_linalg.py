@@ -20,7 +20,7 @@ differentiable (fixed trip counts).
 
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 # Products with a contraction of at most this many terms are written as fused sums.
 _FUSED_MATMUL_UP_TO = 8
@@ -85,7 +85,7 @@ def quadratic_form(v, w):
     return inner(v, matvec(w, v))
 
 
-def cholesky(a: Float[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n"]:
+def cholesky(a: Real[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n"]:
     """Lower Cholesky factor ``L`` with ``a = L L^T``, as `jnp.linalg.cholesky`.
 
     Only the lower triangle of `a` is read. If `a` is not numerically positive
@@ -110,7 +110,7 @@ def cholesky(a: Float[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n"]:
 
 
 def solve_lower(
-    low: Float[ArrayLike, "*batch n n"], b: Float[ArrayLike, "*batch n k"]
+    low: Real[ArrayLike, "*batch n n"], b: Real[ArrayLike, "*batch n k"]
 ) -> Float[Array, "*batch n k"]:
     """``L^-1 b`` for lower-triangular `low` (forward substitution)."""
     low, b = jnp.asarray(low), jnp.asarray(b)
@@ -124,7 +124,7 @@ def solve_lower(
 
 
 def solve_upper_t(
-    low: Float[ArrayLike, "*batch n n"], b: Float[ArrayLike, "*batch n k"]
+    low: Real[ArrayLike, "*batch n n"], b: Real[ArrayLike, "*batch n k"]
 ) -> Float[Array, "*batch n k"]:
     """``L^-T b`` for lower-triangular `low` (back substitution with ``L^T``)."""
     low, b = jnp.asarray(low), jnp.asarray(b)
@@ -139,13 +139,13 @@ def solve_upper_t(
 
 
 def cho_solve(
-    low: Float[ArrayLike, "*batch n n"], b: Float[ArrayLike, "*batch n k"]
+    low: Real[ArrayLike, "*batch n n"], b: Real[ArrayLike, "*batch n k"]
 ) -> Float[Array, "*batch n k"]:
     """``a^-1 b`` given ``L = cholesky(a)``, as `jax.scipy.linalg.cho_solve`."""
     return solve_upper_t(low, solve_lower(low, b))
 
 
-def spd_inverse(low: Float[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n"]:
+def spd_inverse(low: Real[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n"]:
     """``a^-1`` given ``L = cholesky(a)``, symmetrised."""
     low = jnp.asarray(low)
     n = low.shape[-1]
@@ -155,7 +155,7 @@ def spd_inverse(low: Float[ArrayLike, "*batch n n"]) -> Float[Array, "*batch n n
 
 
 def lu_factor(
-    a: Float[ArrayLike, "*batch n n"],
+    a: Real[ArrayLike, "*batch n n"],
 ) -> tuple[Float[Array, "*batch n n"], Int[Array, "*batch n"]]:
     """LU factorisation with partial pivoting, ``a[perm] = L U``.
 
@@ -203,9 +203,9 @@ def lu_factor(
 
 
 def lu_solve(
-    lu: Float[ArrayLike, "*batch n n"],
+    lu: Real[ArrayLike, "*batch n n"],
     perm: Int[ArrayLike, "*batch n"],
-    b: Float[ArrayLike, "*batch n k"],
+    b: Real[ArrayLike, "*batch n k"],
 ) -> Float[Array, "*batch n k"]:
     """``a^-1 b`` given ``(lu, perm) = lu_factor(a)``."""
     lu, b = jnp.asarray(lu), jnp.asarray(b)
@@ -229,7 +229,7 @@ def lu_solve(
 
 
 def solve(
-    a: Float[ArrayLike, "*batch n n"], b: Float[ArrayLike, "*batch n k"]
+    a: Real[ArrayLike, "*batch n n"], b: Real[ArrayLike, "*batch n k"]
 ) -> Float[Array, "*batch n k"]:
     """``a^-1 b`` for a general square `a` (LU with partial pivoting), as
     `jnp.linalg.solve` with a matrix right-hand side.
@@ -254,7 +254,7 @@ def solve(
 
 
 def spectral_radius(
-    a: Float[ArrayLike, "*batch n n"], squarings: int = 60
+    a: Real[ArrayLike, "*batch n n"], squarings: int = 60
 ) -> Float[Array, "*batch"]:
     """The spectral radius ``max |eig(a)|`` without an eigensolver, by Gelfand's
     formula ``rho = lim |a^k|^(1/k)`` with ``k = 2^squarings``.
@@ -298,7 +298,7 @@ _EXPM_DEGREE = 16
 
 
 def expm(
-    a: Float[ArrayLike, "*batch n n"], max_squarings: int = 40
+    a: Real[ArrayLike, "*batch n n"], max_squarings: int = 40
 ) -> Float[Array, "*batch n n"]:
     """The matrix exponential ``e^a``, by scaling and squaring a Taylor polynomial.
 

@@ -12,7 +12,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Complex, Float
+from jaxtyping import Array, ArrayLike, Bool, Complex, Float, Real
 
 from ._custom_types import ScalarLike
 from ._dare import (
@@ -75,11 +75,11 @@ def _dlqr(a, b, q, r, s, max_steps, throw, eigenvalues, name):
 
 
 def dlqr(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"] | ScalarLike,
-    S: Float[ArrayLike, "n m"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"] | ScalarLike,
+    S: Real[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,
@@ -154,11 +154,11 @@ def dlqr(
 
 
 def lqr_gain(
-    A: Float[ArrayLike, "n n"],
-    B: Float[ArrayLike, "n m"] | Float[ArrayLike, " n"],
-    Q: Float[ArrayLike, "n n"],
-    R: Float[ArrayLike, "m m"] | ScalarLike,
-    S: Float[ArrayLike, "n m"] | None = None,
+    A: Real[ArrayLike, "n n"],
+    B: Real[ArrayLike, "n m"] | Real[ArrayLike, " n"],
+    Q: Real[ArrayLike, "n n"],
+    R: Real[ArrayLike, "m m"] | ScalarLike,
+    S: Real[ArrayLike, "n m"] | None = None,
     *,
     throw: bool | None = None,
     return_status: bool = False,

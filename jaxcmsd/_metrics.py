@@ -32,7 +32,7 @@ large for the dtype saturates at its largest finite value.
 """
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._custom_types import all_finite
 
@@ -56,7 +56,7 @@ def _pair(y, y_hat):
 
 
 def mse(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """Mean square error, eq. (9): ``(1/N) sum_k (y_k - y_hat_k)^2``, per column.
 
@@ -71,7 +71,7 @@ def mse(
 
 
 def vaf(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """Variance accounted for, eq. (10), in percent and clipped at 0, per column:
     ``max(1 - var(y - y_hat) / var(y), 0) * 100``.
@@ -133,7 +133,7 @@ def _sqrt(x):
 
 
 def rmse(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """Root-mean-square error, per column: ``sqrt((1/N) sum_k (y_k - y_hat_k)^2)``,
     the square root of `mse`, in the units of `y`.
@@ -163,7 +163,7 @@ def _normalised(y, y_hat):
 
 
 def nrmse(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """Normalised root-mean-square error, per column: ``rmse(y, y_hat) / std(y)``,
     the RMSE in units of the output's (population, divisor N) standard deviation.
@@ -186,7 +186,7 @@ def nrmse(
 
 
 def r2(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """Coefficient of determination, per column: ``1 - SS_res / SS_tot`` with
     ``SS_res = sum_k (y_k - y_hat_k)^2`` and ``SS_tot = sum_k (y_k - mean(y))^2``
@@ -207,7 +207,7 @@ def r2(
 
 
 def fit_percent(
-    y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+    y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
 ) -> Float[Array, "*q"]:
     """The fit of MATLAB's ``compare``, in percent, per column (the normalised RMSE
     fit): ``100 (1 - ||y - y_hat|| / ||y - mean(y)||)``, norms over the samples

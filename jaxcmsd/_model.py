@@ -9,7 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax import lax
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from . import _status as st
 from ._custom_types import (
@@ -45,7 +45,7 @@ class PolynomialModel(eqx.Module):
     B: tuple[Float[Array, "*batch n _"], ...]
 
     def __init__(
-        self, A: Sequence[Float[ArrayLike, "n _"]], B: Sequence[Float[ArrayLike, "n _"]]
+        self, A: Sequence[Real[ArrayLike, "n _"]], B: Sequence[Real[ArrayLike, "n _"]]
     ):
         raw = {"A": tuple(A), "B": tuple(B)}
         A = tuple(jnp.asarray(a) for a in raw["A"])
@@ -82,7 +82,7 @@ class PolynomialModel(eqx.Module):
         return self.B[0].shape[-1]
 
     def step(
-        self, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         """One step of eq. (1): ``X_{k+1}`` from `x` `(n,)` and `u` `(m,)`."""
         x, u = jnp.asarray(x), jnp.asarray(u)
@@ -95,7 +95,7 @@ class PolynomialModel(eqx.Module):
         return out + sum(b @ input_kron(u, x, i) for i, b in enumerate(self.B))
 
     def predict(
-        self, states: Float[ArrayLike, "Ns n"], inputs: Float[ArrayLike, "N m"]
+        self, states: Real[ArrayLike, "Ns n"], inputs: Real[ArrayLike, "N m"]
     ) -> Float[Array, "N n"]:
         """One-step-ahead prediction ``X_hat_{k+1} = f(X_k, U_k)`` from measured states.
 
@@ -113,8 +113,8 @@ class PolynomialModel(eqx.Module):
 
     def simulate(
         self,
-        x0: Float[ArrayLike, " n"],
-        inputs: Float[ArrayLike, "N m"],
+        x0: Real[ArrayLike, " n"],
+        inputs: Real[ArrayLike, "N m"],
         *,
         escape_radius: ScalarLike = st.ESCAPE_RADIUS,
         return_status: bool = False,

@@ -47,7 +47,7 @@ class PerRunObjective(Protocol):
 
 
 def mean_over_runs(
-    values: Float[ArrayLike, " B"],
+    values: Real[ArrayLike, " B"],
     status: Int[ArrayLike, " B"],
     failure_penalty: ScalarLike,
 ) -> Float[Array, ""]:

@@ -54,7 +54,7 @@ class LinearSensor(eqx.Module):
 
     def __init__(
         self,
-        C: Float[ArrayLike, "q n"],
+        C: Real[ArrayLike, "q n"],
         noise_std: ScalarLike | Real[ArrayLike, " q"] = 0.0,
         key: PRNGKeyArray | None = None,
     ):
@@ -84,7 +84,7 @@ class LinearSensor(eqx.Module):
         self.key = key
 
     def __call__(
-        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"]
+        self, k: Int[ArrayLike, ""], x: Real[ArrayLike, " n"]
     ) -> Float[Array, " q"]:
         """The measurement ``y_k = C x_k + v_k`` of state `x` at sample `k`."""
         y = self.C.astype(x.dtype) @ x
@@ -122,8 +122,8 @@ class KalmanObserver(eqx.Module):
     """
 
     model: PolynomialModel
-    C: Float[ArrayLike, "q n"]
-    gain: Float[ArrayLike, "n q"]
+    C: Real[ArrayLike, "q n"]
+    gain: Real[ArrayLike, "n q"]
 
     def __check_init__(self):
         n = self.model.n
@@ -139,10 +139,10 @@ class KalmanObserver(eqx.Module):
     def design(
         cls,
         model: PolynomialModel,
-        C: Float[ArrayLike, "q n"] | Float[ArrayLike, " n"],
-        QN: Float[ArrayLike, "p p"] | ScalarLike,
-        RN: Float[ArrayLike, "q q"] | ScalarLike,
-        G: Float[ArrayLike, "n p"] | None = None,
+        C: Real[ArrayLike, "q n"] | Real[ArrayLike, " n"],
+        QN: Real[ArrayLike, "p p"] | ScalarLike,
+        RN: Real[ArrayLike, "q q"] | ScalarLike,
+        G: Real[ArrayLike, "n p"] | None = None,
     ) -> "KalmanObserver":
         """The steady-state Kalman observer of the model's linear part
         ``x+ = A_1 x + B_0 u + G w``, ``y = C x + v`` (`jaxcmsd.dlqe`'s problem;
@@ -159,7 +159,7 @@ class KalmanObserver(eqx.Module):
         return cls(model, c, filter_gain(p, c, rn))
 
     def correct(
-        self, x_pred: Float[Array, " n"], y: Float[ArrayLike, " q"]
+        self, x_pred: Float[Array, " n"], y: Real[ArrayLike, " q"]
     ) -> Float[Array, " n"]:
         """The measurement update ``x_pred + M (y - C x_pred)``."""
         return x_pred + self.gain.astype(x_pred.dtype) @ (
@@ -167,7 +167,7 @@ class KalmanObserver(eqx.Module):
         )
 
     def predict(
-        self, x_filt: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, x_filt: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         """The model's prediction ``f(x_filt, u)``, in the estimate's dtype."""
         return self.model.step(x_filt, u).astype(x_filt.dtype)
@@ -220,7 +220,7 @@ class OutputFeedback(AbstractDynamicController):
         feedback: Callable[[Float[Array, " n"]], Float[Array, " m"]],
         observer: KalmanObserver,
         sensor: LinearSensor | None = None,
-        x0_estimate: Float[ArrayLike, " n"] | None = None,
+        x0_estimate: Real[ArrayLike, " n"] | None = None,
     ):
         self.feedback = feedback
         self.observer = observer
@@ -255,7 +255,7 @@ class OutputFeedback(AbstractDynamicController):
     def step(
         self,
         k: Int[ArrayLike, ""],
-        x: Float[ArrayLike, " n"],
+        x: Real[ArrayLike, " n"],
         state: Float[Array, " n"],
     ) -> tuple[Float[Array, " m"], Float[Array, " n"], Float[Array, " n"]]:
         y = self.sensor(k, x)
@@ -285,7 +285,7 @@ class ScheduledController(AbstractDynamicController):
         return ()
 
     def step(
-        self, k: Int[ArrayLike, ""], x: Float[ArrayLike, " n"], state: tuple[()]
+        self, k: Int[ArrayLike, ""], x: Real[ArrayLike, " n"], state: tuple[()]
     ) -> tuple[Float[Array, " m"], tuple[()], None]:
         early = k < self.k_switch
         u = jnp.where(early, self.before(x), self.after(x))

@@ -85,7 +85,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, ArrayLike, Bool, DTypeLike, Float
+from jaxtyping import Array, ArrayLike, Bool, DTypeLike, Float, Real
 
 from ._custom_types import ScalarLike, is_concrete
 from ._linalg import cho_solve, cholesky, spd_inverse
@@ -171,8 +171,8 @@ class RecursiveLeastSquares(eqx.Module):
     """
 
     forgetting: ScalarLike = 1.0
-    p0: ScalarLike | Float[ArrayLike, "p p"] = 1e6
-    theta0: Float[ArrayLike, "p q"] | None = None
+    p0: ScalarLike | Real[ArrayLike, "p p"] = 1e6
+    theta0: Real[ArrayLike, "p q"] | None = None
     forgetting_mode: str = eqx.field(default="exponential", static=True)
 
     def __check_init__(self):
@@ -239,8 +239,8 @@ class RecursiveLeastSquares(eqx.Module):
     def update(
         self,
         state: RLSState,
-        psi: Float[ArrayLike, "*B p"],
-        y: Float[ArrayLike, "*B q"],
+        psi: Real[ArrayLike, "*B p"],
+        y: Real[ArrayLike, "*B q"],
     ) -> RLSState:
         """Absorb one sample (`psi` `(p,)`, `y` `(q,)`: eq. (7)-(8)) or a block of
         samples (`psi` `(B, p)`, `y` `(B, q)`, oldest first; with directional
@@ -430,12 +430,12 @@ def _raise_if_failed(outputs, ok, regressors, targets):
 
 
 def rls(
-    regressors: Float[ArrayLike, "N p"],
-    targets: Float[ArrayLike, "N q"],
+    regressors: Real[ArrayLike, "N p"],
+    targets: Real[ArrayLike, "N q"],
     *,
     forgetting: ScalarLike = 1.0,
-    p0: ScalarLike | Float[ArrayLike, "p p"] = 1e6,
-    theta0: Float[ArrayLike, "p q"] | None = None,
+    p0: ScalarLike | Real[ArrayLike, "p p"] = 1e6,
+    theta0: Real[ArrayLike, "p q"] | None = None,
     checkpoints: Iterable[int | np.integer] = (),
     block_size: int | None = None,
     throw: bool = True,

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Real
 
 from . import _status as st
 from ._controllers import AbstractDynamicController, design_status
@@ -168,11 +168,11 @@ def check_steps(n_steps):
 def rollout_model(
     model: PolynomialModel,
     controller: Controller,
-    x0: Float[ArrayLike, " n"],
+    x0: Real[ArrayLike, " n"],
     n_steps: int,
     *,
-    Q: Float[ArrayLike, "n n"] | None = None,
-    R: Float[ArrayLike, "m m"] | None = None,
+    Q: Real[ArrayLike, "n n"] | None = None,
+    R: Real[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     escape_radius: ScalarLike = st.ESCAPE_RADIUS,
 ) -> Rollout:
@@ -250,12 +250,12 @@ def model_run_unchecked(model, controller, x0, n_steps, Q, R, tol, escape_radius
 def rollout_plant(
     system: AbstractSystem,
     controller: Controller,
-    x0: Float[ArrayLike, " n"],
+    x0: Real[ArrayLike, " n"],
     n_steps: int,
     dt: ScalarLike,
     *,
-    Q: Float[ArrayLike, "n n"] | None = None,
-    R: Float[ArrayLike, "m m"] | None = None,
+    Q: Real[ArrayLike, "n n"] | None = None,
+    R: Real[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     integrator: Integrator | None = None,
     escape_radius: ScalarLike | None = None,

@@ -36,7 +36,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._data import Dataset
 from ._model import PolynomialModel
@@ -369,7 +369,7 @@ def _check_gains(gains) -> tuple:
 
 def save_gains(
     path: str | os.PathLike[str],
-    gains: Sequence[Float[ArrayLike, "m _"]],
+    gains: Sequence[Real[ArrayLike, "m _"]],
     config: dict[str, Any] | None = None,
 ) -> None:
     """Save the gains ``(K_1, ..., K_r)`` of the feedback of eq. (12), atomically.

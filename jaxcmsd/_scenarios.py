@@ -125,13 +125,13 @@ class Scenarios(eqx.Module):
     `per_scenario_plant` is not given.
     """
 
-    x0s: Float[Array, "B n"]
+    x0s: Real[Array, "B n"]
     plant: AbstractSystem | PolynomialModel
     per_scenario_plant: bool = eqx.field(static=True)
 
     def __init__(
         self,
-        x0s: Float[ArrayLike, "B n"],
+        x0s: Real[ArrayLike, "B n"],
         plant: AbstractSystem | PolynomialModel,
         per_scenario_plant: bool | None = None,
     ):

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from . import _status as st
 from ._custom_types import (
@@ -155,11 +155,11 @@ def _classify(result, y, escaped=None):
 
 def simulate_plant(
     system: AbstractSystem,
-    x0: Float[ArrayLike, " n"],
-    u: Float[ArrayLike, "N m"] | Callable[..., Float[ArrayLike, " m"]],
+    x0: Real[ArrayLike, " n"],
+    u: Real[ArrayLike, "N m"] | Callable[..., Real[ArrayLike, " m"]],
     dt: ScalarLike | None = None,
     *,
-    ts: Float[ArrayLike, " T"] | None = None,
+    ts: Real[ArrayLike, " T"] | None = None,
     integrator: Integrator | None = None,
     solver: diffrax.AbstractSolver | None = None,
     rtol: ScalarLike | None = None,

@@ -16,7 +16,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Shaped
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree, Real, Shaped
 
 from ._custom_types import IntScalar, ScalarLike
 from ._linalg import max_abs
@@ -156,8 +156,8 @@ def raise_on_failure(x: PyTree, code: Int[ArrayLike, ""], where: str) -> PyTree:
 
 def held_step(
     step: Callable[..., tuple[Float[Array, "*n"], Int[Array, ""]]],
-    x: Float[ArrayLike, "*n"],
-    u: Float[ArrayLike, "*m"],
+    x: Real[ArrayLike, "*n"],
+    u: Real[ArrayLike, "*m"],
     code: Int[ArrayLike, ""],
 ) -> tuple[Float[Array, "*n"], Float[Array, "*m"], IntScalar]:
     """One step of a run that stops at its first failure.
@@ -181,7 +181,7 @@ def held_step(
     return jnp.where(code == SUCCESS, y, x), u, code
 
 
-def bounded_status(y: Float[ArrayLike, "..."], escape_radius: ScalarLike) -> IntScalar:
+def bounded_status(y: Real[ArrayLike, "..."], escape_radius: ScalarLike) -> IntScalar:
     """`SUCCESS`, `ESCAPED` (``max |y_i| > escape_radius``) or `NONFINITE` for a new
     state `y`."""
     return jnp.where(

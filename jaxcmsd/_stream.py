@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh
-from jaxtyping import ArrayLike, Float, Int
+from jaxtyping import ArrayLike, Int, Real
 
 from . import _status as st
 from ._checkpoint import Checkpoint, checked_directory, fingerprint, mismatch
@@ -346,8 +346,8 @@ def stream_sweep(
     *,
     dt: ScalarLike | None = None,
     objective: PerRunObjective | None = None,
-    Q: Float[ArrayLike, "n n"] | None = None,
-    R: Float[ArrayLike, "m m"] | None = None,
+    Q: Real[ArrayLike, "n n"] | None = None,
+    R: Real[ArrayLike, "m m"] | None = None,
     tol: float = 1e-3,
     chunk_size: int = 256,
     chunks_per_block: int = 16,

@@ -16,7 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._kron import canonical_columns, input_kron, kron_power
 from ._model import PolynomialModel
@@ -108,7 +108,7 @@ class Structure(eqx.Module):
         return sum(map(len, self.a_columns)) + sum(map(len, self.b_columns))
 
     def regressor(
-        self, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n_params"]:
         """The regressor psi of eq. (6) for state `x` `(n,)` and input `u` `(m,)`;
         shape `(n_params,)`. Batch with `jax.vmap` or use `regressors`."""
@@ -129,7 +129,7 @@ class Structure(eqx.Module):
         return jnp.concatenate(parts)
 
     def regressors(
-        self, states: Float[ArrayLike, "Ns n"], inputs: Float[ArrayLike, "N m"]
+        self, states: Real[ArrayLike, "Ns n"], inputs: Real[ArrayLike, "N m"]
     ) -> Float[Array, "N n_params"]:
         """Regressors of a dataset: ``psi_k`` from ``(X_k, U_k)``, ``k = 0..N-1``.
 
@@ -153,7 +153,7 @@ class Structure(eqx.Module):
             )
         return _regressors(self, states, inputs)
 
-    def to_model(self, theta: Float[ArrayLike, "n_params n"]) -> PolynomialModel:
+    def to_model(self, theta: Real[ArrayLike, "n_params n"]) -> PolynomialModel:
         """Scatter ``theta`` `(n_params, n)` into the matrices of a `PolynomialModel`;
         coefficients that are not free are zero."""
         theta = jnp.asarray(theta)

@@ -15,7 +15,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, DTypeLike, Float, Int, PyTree
+from jaxtyping import Array, ArrayLike, DTypeLike, Float, Int, PyTree, Real
 
 from ._custom_types import ScalarLike, all_finite, positive_finite
 from ._linalg import expm
@@ -75,7 +75,7 @@ class AbstractSystem(eqx.Module):
 
     @abc.abstractmethod
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, t: ScalarLike, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         """``dx/dt`` at time `t` (scalar), state `x` `(n_states,)` and input `u`
         `(n_inputs,)`; returns shape `(n_states,)`."""
@@ -118,8 +118,8 @@ class AbstractSystem(eqx.Module):
 
     def linearise(
         self,
-        x: Float[ArrayLike, " n"] | None = None,
-        u: Float[ArrayLike, " m"] | None = None,
+        x: Real[ArrayLike, " n"] | None = None,
+        u: Real[ArrayLike, " m"] | None = None,
         t: ScalarLike = 0.0,
         dtype: DTypeLike | None = None,
     ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
@@ -161,8 +161,8 @@ class AbstractSystem(eqx.Module):
     def discretise(
         self,
         dt: ScalarLike,
-        x: Float[ArrayLike, " n"] | None = None,
-        u: Float[ArrayLike, " m"] | None = None,
+        x: Real[ArrayLike, " n"] | None = None,
+        u: Real[ArrayLike, " m"] | None = None,
         dtype: DTypeLike | None = None,
     ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
         """``(Ad, Bd)``: the exact zero-order-hold discretisation, at sample time
@@ -212,7 +212,7 @@ class ODESystem(AbstractSystem):
             raise ValueError("ODESystem: fn must be callable as fn(t, x, u, params)")
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, t: ScalarLike, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         return self.fn(t, x, u, self.params)
 
@@ -313,7 +313,7 @@ def _set_path(node, parts, value):
 
 
 def zoh_discretise(
-    a: Float[ArrayLike, "n n"], b: Float[ArrayLike, "n m"], dt: ScalarLike
+    a: Real[ArrayLike, "n n"], b: Real[ArrayLike, "n m"], dt: ScalarLike
 ) -> tuple[Float[Array, "n n"], Float[Array, "n m"]]:
     """Exact zero-order-hold discretisation of ``dX/dt = A X + B U``.
 

@@ -129,7 +129,7 @@ class DiagonalWeights(eqx.Module):
 
     @classmethod
     def from_matrices(
-        cls, Q: Float[ArrayLike, "*batch n n"], R: Float[ArrayLike, "*batch m m"]
+        cls, Q: Real[ArrayLike, "*batch n n"], R: Real[ArrayLike, "*batch m m"]
     ) -> "DiagonalWeights":
         """The parameters of diagonal `Q` `(n, n)` and `R` `(m, m)`.
 
@@ -203,7 +203,7 @@ class CholeskyWeights(eqx.Module):
 
     @classmethod
     def from_matrices(
-        cls, Q: Float[ArrayLike, "*batch n n"], R: Float[ArrayLike, "*batch m m"]
+        cls, Q: Real[ArrayLike, "*batch n n"], R: Real[ArrayLike, "*batch m m"]
     ) -> "CholeskyWeights":
         """The parameters of symmetric positive definite `Q` `(n, n)`, `R` `(m, m)`.
 

@@ -484,6 +484,20 @@ def test_bad_shooting_options_are_clear_errors(make, match):
         make()
 
 
+def test_numpy_scalars_are_read_as_python_values():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "JAX array set as static" warning
+        shooting = jc.MultipleShooting(np.int64(10), polish=np.True_)
+    assert type(shooting.segment_length) is int and shooting.polish is True
+    assert hash(shooting) == hash(jc.MultipleShooting(10))
+    # The deprecated form read `polish` by truth, as it did.
+    with pytest.warns(DeprecationWarning):
+        old = gb_fit._shooting(40, None, 0)
+    assert old == jc.MultipleShooting(40, 100.0, False)
+
+
 def test_options_beside_a_shooting_object_are_refused(duffing_data):
     with pytest.raises(ValueError, match="continuity belong to MultipleShooting"):
         jc.fit_parameters(

@@ -10,7 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import ArrayLike, Float
+from jaxtyping import ArrayLike, Real
 
 from .._custom_types import nonnegative_finite
 from .._data import Dataset, IODataset
@@ -29,15 +29,15 @@ def fit_parameters(
     data: Dataset | IODataset | None = None,
     *,
     free: Sequence[str],
-    ts: Float[ArrayLike, " T"] | None = None,
-    states: Float[ArrayLike, "T n"] | None = None,
-    outputs: Float[ArrayLike, "T ny"] | Float[ArrayLike, " T"] | None = None,
-    u_fn: Callable[[Any], Float[ArrayLike, " m"]] | None = None,
-    x0: Float[ArrayLike, " n"] | None = None,
+    ts: Real[ArrayLike, " T"] | None = None,
+    states: Real[ArrayLike, "T n"] | None = None,
+    outputs: Real[ArrayLike, "T ny"] | Real[ArrayLike, " T"] | None = None,
+    u_fn: Callable[[Any], Real[ArrayLike, " m"]] | None = None,
+    x0: Real[ArrayLike, " n"] | None = None,
     fit_x0: bool = False,
     positive: Sequence[str] = (),
     bounds: Mapping[str, tuple[float, float]] | None = None,
-    weights: Float[ArrayLike, " ny"] | None = None,
+    weights: Real[ArrayLike, " ny"] | None = None,
     measure: Sequence[int] | Callable[[AbstractSystem, Any], Any] | None = None,
     shooting: SingleShooting | MultipleShooting | int | None = None,
     continuity: float | None = None,
@@ -214,8 +214,9 @@ def _shooting(shooting, continuity, polish) -> SingleShooting | MultipleShooting
     )
     if shooting is None:
         return SingleShooting()
+    # As the old form read them: any integer length, any truthy `polish`.
     return MultipleShooting(
-        int(shooting), continuity, True if polish is None else polish
+        int(shooting), continuity, True if polish is None else bool(polish)
     )
 
 
@@ -284,12 +285,12 @@ def parameter_identifiability(
     data: Dataset | IODataset | None = None,
     *,
     free: Sequence[str],
-    ts: Float[ArrayLike, " T"] | None = None,
-    states: Float[ArrayLike, "T n"] | None = None,
-    outputs: Float[ArrayLike, "T ny"] | Float[ArrayLike, " T"] | None = None,
-    u_fn: Callable[[Any], Float[ArrayLike, " m"]] | None = None,
-    x0: Float[ArrayLike, " n"] | None = None,
-    weights: Float[ArrayLike, " ny"] | None = None,
+    ts: Real[ArrayLike, " T"] | None = None,
+    states: Real[ArrayLike, "T n"] | None = None,
+    outputs: Real[ArrayLike, "T ny"] | Real[ArrayLike, " T"] | None = None,
+    u_fn: Callable[[Any], Real[ArrayLike, " m"]] | None = None,
+    x0: Real[ArrayLike, " n"] | None = None,
+    weights: Real[ArrayLike, " ny"] | None = None,
     measure: Sequence[int] | Callable[[AbstractSystem, Any], Any] | None = None,
     integrator: Integrator | None = None,
 ) -> Identifiability:

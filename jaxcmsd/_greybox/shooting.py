@@ -33,6 +33,14 @@ class SingleShooting(eqx.Module):
     """
 
 
+def _python(value):
+    """A NumPy integer or bool as the Python one (a static field must hash as a
+    Python value); anything else as it is, for the checks to name."""
+    if isinstance(value, np.integer | np.bool_):
+        return value.item()
+    return value
+
+
 class MultipleShooting(eqx.Module):
     """Cut the record into segments of `segment_length` sample intervals, each
     simulated from its own initial state, which is fitted too; continuity between
@@ -68,9 +76,9 @@ class MultipleShooting(eqx.Module):
     bool.
     """
 
-    segment_length: int = eqx.field(static=True)
+    segment_length: int | np.integer = eqx.field(static=True, converter=_python)
     continuity: ScalarLike = 100.0
-    polish: bool = eqx.field(default=True, static=True)
+    polish: bool | np.bool_ = eqx.field(default=True, static=True, converter=_python)
 
     def __check_init__(self):
         length = self.segment_length

@@ -4,7 +4,7 @@
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from .. import _status as st
 from .._custom_types import ScalarLike, escape_radius_checked
@@ -32,7 +32,7 @@ class FitMetrics(eqx.Module):
 
     @classmethod
     def of(
-        cls, y: Float[ArrayLike, " N *q"], y_hat: Float[ArrayLike, " N *q"]
+        cls, y: Real[ArrayLike, " N *q"], y_hat: Real[ArrayLike, " N *q"]
     ) -> "FitMetrics":
         """The metrics of `y_hat` against `y`, both of shape `(N, q)` (or `(N,)`:
         then every field is a scalar). **Raises:** as `jaxcmsd.vaf`."""

@@ -23,7 +23,7 @@ from collections.abc import Iterable, Sequence
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from .._custom_types import (
     check_fits,
@@ -391,7 +391,7 @@ class NARXStructure(eqx.Module):
         return index
 
     def phi(
-        self, z: Float[ArrayLike, "*batch n_variables"]
+        self, z: Real[ArrayLike, "*batch n_variables"]
     ) -> Float[Array, "*batch n_terms"]:
         """The terms ``phi(z)`` of regressor variables `z` `(..., n_variables)`;
         shape `(..., n_terms)`."""
@@ -437,7 +437,7 @@ class NARXStructure(eqx.Module):
         return outputs, inputs
 
     def variables(
-        self, outputs: Float[ArrayLike, "N ny"], inputs: Float[ArrayLike, "N nu"]
+        self, outputs: Real[ArrayLike, "N ny"], inputs: Real[ArrayLike, "N nu"]
     ) -> Float[Array, "M n_variables"]:
         """``z_k`` for ``k = max_lag .. N-1``, shape `(N - max_lag, n_variables)`."""
         outputs, inputs = self._check_data(outputs, inputs, "variables")

@@ -5,7 +5,7 @@ from typing import Any
 
 import jax.numpy as jnp
 from jax.typing import DTypeLike
-from jaxtyping import ArrayLike, Float, PRNGKeyArray, Real
+from jaxtyping import ArrayLike, PRNGKeyArray, Real
 
 import jaxcmsd as jc
 from jaxcmsd.systems import CMSDParams
@@ -25,7 +25,7 @@ def paper_experiment(
     convention: str = "printed",
     n_samples: int = N_SAMPLES,
     dt: float = TE,
-    x0: Float[ArrayLike, "4"] | tuple[float, ...] = PAPER_X0,
+    x0: Real[ArrayLike, "4"] | tuple[float, ...] = PAPER_X0,
     noise_std: Real[ArrayLike, ""] = 0.0,
     key: PRNGKeyArray | None = None,
     dtype: DTypeLike | None = None,

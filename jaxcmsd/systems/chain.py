@@ -103,7 +103,7 @@ class MassSpringChain(AbstractSystem):
         return eqx.tree_at(lambda s: s.masses, super().check(), masses)
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, t: ScalarLike, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         pos, vel = x[0::2], x[1::2]
         ext = pos - jnp.concatenate([jnp.zeros((1,), x.dtype), pos[:-1]])

@@ -15,7 +15,7 @@ from typing import ClassVar, Literal
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, DTypeLike, Float
+from jaxtyping import Array, ArrayLike, DTypeLike, Float, Real
 
 from .._custom_types import ParamLike, ScalarLike, State, StateLike
 from .._system import AbstractSystem
@@ -100,14 +100,14 @@ class CMSDParams(AbstractSystem):
         return CMSDParams(**out)
 
     def vector_field(
-        self, t: ScalarLike, x: StateLike, u: Float[ArrayLike, "2"]
+        self, t: ScalarLike, x: StateLike, u: Real[ArrayLike, "2"]
     ) -> State:
         """Eq. (21) in first-order form (the plant is autonomous: `t` is unused)."""
         return cmsd_vector_field(self, x, u)
 
 
 def cmsd_vector_field(
-    params: CMSDParams, x: StateLike, u: Float[ArrayLike, "2"]
+    params: CMSDParams, x: StateLike, u: Real[ArrayLike, "2"]
 ) -> State:
     """Right-hand side of eq. (21) in first-order form, ``dX/dt = f(X, U)``.
 

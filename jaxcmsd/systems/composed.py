@@ -101,7 +101,7 @@ class Switched(_Composed):
         return Switched(self.before.check(), self.after.check(), self.t_switch)
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, t: ScalarLike, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         early = jnp.asarray(t) < self.t_switch
         # Two systems of one kind that differ only in array values (one system with
@@ -171,9 +171,9 @@ class SinusoidalDisturbance(eqx.Module):
     Build a random one with `SinusoidalDisturbance.random(key, m, ...)`.
     """
 
-    amplitudes: Float[ArrayLike, "*#batch m F"]
-    frequencies: Float[ArrayLike, "*#batch F"]
-    phases: Float[ArrayLike, "*#batch m F"]
+    amplitudes: Real[ArrayLike, "*#batch m F"]
+    frequencies: Real[ArrayLike, "*#batch F"]
+    phases: Real[ArrayLike, "*#batch m F"]
 
     @classmethod
     def random(
@@ -325,7 +325,7 @@ class Disturbed(_Composed):
         return Disturbed(self.system.check(), self.disturbance)
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, " n"], u: Float[ArrayLike, " m"]
+        self, t: ScalarLike, x: Real[ArrayLike, " n"], u: Real[ArrayLike, " m"]
     ) -> Float[Array, " n"]:
         d = jnp.asarray(self.disturbance(t), x.dtype)
         return self.system.vector_field(t, x, u + d)

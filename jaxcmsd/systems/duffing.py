@@ -3,7 +3,7 @@
 from typing import ClassVar
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from .._custom_types import ParamLike, ScalarLike
 from .._system import AbstractSystem
@@ -38,7 +38,7 @@ class Duffing(AbstractSystem):
     input_names: ClassVar[tuple[str, ...]] = ("u",)
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, "2"], u: Float[ArrayLike, "1"]
+        self, t: ScalarLike, x: Real[ArrayLike, "2"], u: Real[ArrayLike, "1"]
     ) -> Float[Array, "2"]:
         drive = self.gain * u[0] + self.offset
         force = drive - self.c * x[1] - self.k * x[0] - self.alpha * x[0] ** 3

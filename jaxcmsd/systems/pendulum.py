@@ -3,7 +3,7 @@
 from typing import ClassVar
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Float, Real
 
 from .._custom_types import ParamLike, ScalarLike
 from .._system import AbstractSystem
@@ -36,7 +36,7 @@ class Pendulum(AbstractSystem):
     input_names: ClassVar[tuple[str, ...]] = ("tau",)
 
     def vector_field(
-        self, t: ScalarLike, x: Float[ArrayLike, "2"], u: Float[ArrayLike, "1"]
+        self, t: ScalarLike, x: Real[ArrayLike, "2"], u: Real[ArrayLike, "1"]
     ) -> Float[Array, "2"]:
         inertia = self.m * self.l**2
         torque = u[0] - self.b * x[1] - self.m * self.g * self.l * jnp.sin(x[0])
