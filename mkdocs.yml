@@ -131,6 +131,7 @@ nav:
       - Identification: api/identification.md
       - Metrics: api/metrics.md
       - NARX: api/narx.md
+      - Subspace identification: api/subspace.md
       - Gray-box: api/greybox.md
       - Control design: api/control.md
       - Estimation: api/estimation.md

@@ -176,6 +176,10 @@ from ._stream import (
     stream_sweep as stream_sweep,
 )
 from ._structure import Structure as Structure
+from ._subspace import (
+    LinearStateSpace as LinearStateSpace,
+    n4sid as n4sid,
+)
 from ._sweep import (
     RegionOfAttraction as RegionOfAttraction,
     SweepResult as SweepResult,

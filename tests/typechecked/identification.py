@@ -183,3 +183,17 @@ with warnings.catch_warnings():
     jc.compilation_cache_dir()
     assert isinstance(jc.compilation_cache_callbacks(), bool)
     assert isinstance(jc.cache_programs_with_callbacks(), bool)
+
+# Subspace identification.
+rng_s = np.random.default_rng(7)
+u_s = rng_s.normal(size=(300, 1))
+y_s = np.zeros((300, 1))
+x_s = np.zeros(2)
+for k in range(300):
+    y_s[k] = x_s[0]
+    x_s = np.array([[0.9, 0.2], [-0.2, 0.9]]) @ x_s + np.array([0.0, 1.0]) * u_s[k, 0]
+y_s += 0.01 * rng_s.normal(size=y_s.shape)
+lin = jc.n4sid(jc.IODataset(y_s, u_s, 0.1), 2, block_rows=5, kalman=True)
+assert lin.markov_parameters(5).shape == (5, 1, 1) and lin.order == 2
+assert lin.simulate(u_s).shape == (300, 1)
+assert lin.simulate(u_s, np.zeros(2)).shape == (300, 1)
