@@ -41,6 +41,7 @@ from jaxtyping import Array, ArrayLike, Float, Real
 
 from ._dare import solve_dare
 from ._data import IODataset
+from ._linalg import solve
 
 __all__ = ["LinearStateSpace", "n4sid"]
 
@@ -193,7 +194,7 @@ def n4sid(
     K = jnp.zeros((n, p), dtype)
     if kalman:
         P = solve_dare(A.T, C.T, Q, R, S)
-        K = jnp.linalg.solve((C @ P @ C.T + R).T, (A @ P @ C.T + S).T).T
+        K = solve((C @ P @ C.T + R).T, (A @ P @ C.T + S).T).T
     return LinearStateSpace(A, B, C, D, K, Q, R, S, sv, jnp.asarray(data.dt, dtype))
 
 

@@ -29,23 +29,27 @@ assert getattr(jaxcmsd.solve_dare, "__wrapped__", None) is not None, "not checke
 """
 
 
+def _run_checked(code: str, folder: Path) -> subprocess.CompletedProcess:
+    """`code` after `PRELUDE` in a fresh interpreter, working in `folder`."""
+    env = dict(os.environ, MPLBACKEND="Agg", JAXCMSD_TMP=str(folder))
+    return subprocess.run(
+        [sys.executable, "-c", PRELUDE + code], capture_output=True, text=True,
+        env=env, cwd=folder, timeout=600,
+    )  # fmt: skip
+
+
 def test_there_are_scripts():
     assert len(SCRIPTS) >= 1
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=[s.stem for s in SCRIPTS])
 def test_the_public_api_under_runtime_type_checks(script, tmp_path):
-    code = PRELUDE + script.read_text()
-    env = dict(os.environ, MPLBACKEND="Agg", JAXCMSD_TMP=str(tmp_path))
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env,
-        cwd=tmp_path, timeout=600,
-    )  # fmt: skip
+    done = _run_checked(script.read_text(), tmp_path)
     assert done.returncode == 0, done.stderr[-6000:]
 
 
 def test_the_hook_rejects_a_call_that_breaks_an_annotation(tmp_path):
-    code = PRELUDE + (
+    code = (
         "try:\n"
         "    jaxcmsd.RecursiveLeastSquares(forgetting='x')\n"
         "except jaxtyping.TypeCheckError:\n"
@@ -53,8 +57,5 @@ def test_the_hook_rejects_a_call_that_breaks_an_annotation(tmp_path):
         "else:\n"
         "    raise SystemExit('the hook let a string through as a forgetting factor')\n"
     )
-    done = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
-        timeout=600,
-    )  # fmt: skip
+    done = _run_checked(code, tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]

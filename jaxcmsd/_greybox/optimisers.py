@@ -168,13 +168,7 @@ def _optimiser(optimizer, rtol, atol, dtype, max_steps: int):
     solver (which has its own)."""
     import optimistix as optx
 
-    if isinstance(optimizer, str):
-        if optimizer != "levenberg_marquardt":
-            raise ValueError(
-                "optimizer must be None (Levenberg-Marquardt), an optimistix "
-                "Gauss-Newton solver or an optax GradientTransformation, got "
-                f"{optimizer!r}"
-            )
+    if isinstance(optimizer, str) and optimizer == "levenberg_marquardt":
         warnings.warn(
             'fit_parameters(optimizer="levenberg_marquardt") is deprecated and will '
             "be removed in the next release: leave optimizer out (None) for the "
